@@ -1,0 +1,46 @@
+# scenecl — `make run` runs the default benchmark, `make test` runs the test suite.
+# Both install what is missing first; `make setup` is a no-op once done.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.scenecl-installed
+CONFIG ?= configs/synthetic.yaml
+# Debian packages the stack needs at run time (open3d loads libusb-1.0).
+SYSTEM_LIBS := libusb-1.0-0
+
+.PHONY: setup system-libs run test lint clean
+
+setup: system-libs $(STAMP)
+
+system-libs:
+	@missing=""; for lib in $(SYSTEM_LIBS); do \
+	  dpkg -s $$lib >/dev/null 2>&1 || ldconfig -p 2>/dev/null | grep -q "$${lib%-0}" || missing="$$missing $$lib"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing system libraries:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	  else \
+	    echo "scenecl needs the system libraries:$$missing"; \
+	    echo "install them, e.g.: sudo apt-get install$$missing"; exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): setup.cfg pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+run: setup
+	$(BIN)/scenecl run --config $(CONFIG)
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+lint: setup
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf $(VENV) .cache runs *.egg-info

@@ -1,0 +1,1 @@
+"""Benchmark framework: data, models, metrics, the Avalanche stream, runner, reports, CLI."""

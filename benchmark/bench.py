@@ -1,0 +1,10 @@
+"""``scenecl bench``: reproducible speed benchmarks that report ratios against a baseline
+measured side by side in the same run."""
+
+import importlib
+
+TARGETS = {"mapping": "benchmark.bench_mapping", "train": "benchmark.bench_train"}
+
+
+def cli(args) -> int:
+    return importlib.import_module(TARGETS[args.target]).run(args)

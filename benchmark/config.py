@@ -1,0 +1,263 @@
+"""Typed config schema, YAML loading and ``key.sub=value`` overrides.
+
+Every number of the benchmark lives here; presets are in ``configs/``. Unknown keys and wrong
+types are :class:`ConfigError`, naming the key, the file and the valid keys.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from benchmark.errors import ConfigError
+
+Size = tuple[int, int]  # (height, width)
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class SyntheticConfig(Section):
+    """The embedded benchmark written in ScanNet's layout by ``scenecl generate``."""
+
+    seed: int = 0
+    pretrain_rooms: int = Field(40, ge=2)
+    pretrain_frames_per_room: int = Field(60, ge=1)
+    adaptation_scenes: int = Field(5, ge=1, le=100)
+    sequences_per_scene: int = Field(3, ge=1, le=3)
+    frames_per_sequence: int = Field(60, ge=5)
+    depth_size: Size = (240, 320)
+    color_scale: int = Field(2, ge=1, description="colour resolution = depth resolution × this")
+    domain_shift: float = Field(1.0, ge=0.0, le=1.0, description="0 = same style as pre-training")
+    invalid_pose_fraction: float = Field(0.02, ge=0.0, lt=0.5)
+    noise: float = Field(1.0, ge=0.0, description="scales every sensor effect; 0 = clean")
+
+
+class DataConfig(Section):
+    """Where the ScanNet-layout data is, and how it is split and subsampled."""
+
+    source: Literal["synthetic", "scannet"] = "synthetic"
+    root: str = "data/synthetic"
+    labels_tsv: str = "scannetv2-labels.combined.tsv"
+    scenes: list[str] = ["scene0000", "scene0001", "scene0002", "scene0003", "scene0004"]
+    pretrain_scenes: list[str] | Literal["rest"] = "rest"
+    pretrain_scene_range: tuple[int, int] | None = Field(
+        None, description="inclusive scene numbers for 'rest', e.g. (11, 706) on ScanNet"
+    )
+    frame_step: int = Field(1, ge=1, description="use every n-th frame of adaptation sequences")
+    pretrain_frame_step: int = Field(1, ge=1)
+    pretrain_max_frames: int | None = Field(None, ge=1)
+    image_size: Size = (128, 160)
+    adapt_fraction: float = Field(0.8, gt=0.0, lt=1.0)
+    pretrain_test_fraction: float = Field(0.2, gt=0.0, lt=1.0)
+    on_bad_frame: Literal["error", "skip"] = "error"
+    cache_dir: str = ".cache/scenecl"
+
+    @field_validator("image_size")
+    @classmethod
+    def _multiple_of_32(cls, v: Size) -> Size:
+        # Fast-SCNN fuses a 1/32 map upsampled x4 into a 1/8 map.
+        if v[0] % 32 or v[1] % 32:
+            raise ValueError(f"{v[0]}x{v[1]}: height and width must be multiples of 32")
+        return v
+
+
+class MappingConfig(Section):
+    voxel_size: float = Field(0.03, gt=0.0)
+    truncation_voxels: float = Field(4.0, gt=0.0)
+    depth_min: float = Field(0.1, ge=0.0)
+    depth_max: float = Field(5.0, gt=0.0)
+    measurement_prob: float = Field(0.6, gt=0.5, lt=1.0)
+    min_confidence: float = Field(0.0, ge=0.0, le=1.0)
+    fallback: Literal["ignore", "prediction"] = "prediction"
+    block_count: int = Field(40000, ge=1000)
+    device: str = "auto"
+
+
+class ModelConfig(Section):
+    name: str = Field("fast_scnn", description="registered network, or 'package.module:name'")
+    num_classes: int = Field(40, ge=1, description="network outputs: NYU40 ids 1..40 = class 0..39")
+    aux: bool = Field(False, description="auxiliary deep-supervision heads during pre-training")
+    aux_weight: float = Field(0.4, ge=0.0, description="weight of each auxiliary loss")
+    options: dict[str, Any] = Field({}, description="extra keyword arguments of the network")
+    pretrained_checkpoint: str | None = Field(
+        None, description="use this checkpoint instead of pre-training (scenecl run)"
+    )
+
+
+class AugmentConfig(Section):
+    color_jitter: float = Field(0.3, ge=0.0, le=1.0)
+    hflip: bool = True
+    scale: tuple[float, float] = (0.75, 1.5)
+
+
+class PretrainConfig(Section):
+    epochs: int = Field(12, ge=1)
+    schedule_epochs: int | None = Field(None, ge=1, description="poly decay horizon; None = epochs")
+    batch_size: int = Field(8, ge=1)
+    lr: float = Field(1e-3, gt=0.0)
+    lr_end: float = Field(1e-6, ge=0.0)
+    poly_power: float = 0.9
+    weight_decay: float = Field(0.0, ge=0.0)
+    augment: AugmentConfig = AugmentConfig()
+    num_workers: int = Field(0, ge=0)
+
+
+class ReplayConfig(Section):
+    memory_size: int | None = Field(None, ge=1, description="N_M; None = memory_fraction of pool")
+    memory_fraction: float = Field(0.1, gt=0.0, le=1.0)
+    ratio: tuple[int, int] = (4, 1)
+    scene_memory_size: int = Field(0, ge=0, description="sequential: pseudo-labelled slots")
+
+
+class UrmaConfig(Section):
+    epochs: int = Field(10, ge=1)
+    aux_decoders: int = Field(4, ge=1)
+    dropout: float = Field(0.5, ge=0.0, lt=1.0)
+    lambda_ent: float = 1.0
+    lambda_unc: float = 0.1
+    aux_lr_mult: float = 10.0
+    confident_top: float = Field(0.2, gt=0.0, le=1.0)
+    lr: float = Field(1e-3, gt=0.0)
+
+
+class AdaptConfig(Section):
+    strategies: list[str] = ["finetune", "replay", "urma"]
+    rounds: int = Field(2, ge=1)
+    epochs: int = Field(10, ge=1)
+    batch_size: int = Field(8, ge=1)
+    lr_start: float = 1e-6
+    lr_max: float = 0.05
+    lr_end: float = 1e-3
+    warmup_fraction: float = Field(0.1, gt=0.0, lt=1.0)
+    momentum: float = 0.9
+    weight_decay: float = 4e-5
+    augment: AugmentConfig = AugmentConfig()
+    replay: ReplayConfig = ReplayConfig()
+    urma: UrmaConfig = UrmaConfig()
+    plugin_args: dict[str, dict[str, Any]] = {}
+
+
+class TrackingConfig(Section):
+    uri: str | None = Field(None, description="None = sqlite file in the run directory")
+    experiment: str | None = None
+    log_meshes: bool = False
+
+
+class Config(Section):
+    name: str = "synthetic"
+    seeds: list[int] = [0]
+    device: str = "auto"
+    protocol: Literal["independent", "sequential"] = "independent"
+    runs_dir: str = "runs"
+    results_dir: str = "results"
+    data: DataConfig = DataConfig()
+    synthetic: SyntheticConfig = SyntheticConfig()
+    mapping: MappingConfig = MappingConfig()
+    model: ModelConfig = ModelConfig()
+    pretrain: PretrainConfig = PretrainConfig()
+    adapt: AdaptConfig = AdaptConfig()
+    tracking: TrackingConfig = TrackingConfig()
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+    def hash(self, *sections: str) -> str:
+        """Short content hash of the named sections (all when none): cache keys."""
+        d = self.to_dict()
+        if sections:
+            d = {s: d[s] for s in sections}
+        blob = json.dumps(d, sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:12]
+
+
+def _set_path(tree: dict, dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = tree
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {dotted!r}: {k!r} is not a section")
+    node[keys[-1]] = value
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["adapt.epochs=3", "data.scenes=[scene0000]"]`` → nested dict (values parsed as YAML)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"override {item!r} must look like key.sub=value")
+        _set_path(out, key.strip(), yaml.safe_load(raw) if raw.strip() else None)
+    return out
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _section_model(loc: tuple) -> type[BaseModel]:
+    model: type[BaseModel] = Config
+    for part in loc:
+        field = model.model_fields.get(str(part))
+        ann = getattr(field, "annotation", None)
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            model = ann
+        else:
+            break
+    return model
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    lines = [f"invalid config {source}:"]
+    for e in err.errors():
+        loc = tuple(p for p in e["loc"] if not isinstance(p, int))
+        key = ".".join(str(p) for p in e["loc"]) or "<root>"
+        if e["type"] == "extra_forbidden":
+            valid = ", ".join(_section_model(loc[:-1]).model_fields)
+            lines.append(f"  unknown key {key!r}; valid keys here: {valid}")
+        else:
+            got = e.get("input")
+            shown = "" if isinstance(got, dict) else f" (got {got!r})"
+            lines.append(f"  {key}: {e['msg']}{shown}")
+    return "\n".join(lines)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Load a YAML preset (or the defaults when ``path`` is None) and apply CLI overrides."""
+    raw: dict[str, Any] = {}
+    source = "<defaults>"
+    if path is not None:
+        source = str(path)
+        try:
+            text = Path(path).read_text()
+        except OSError as e:
+            raise ConfigError(f"cannot read config {path}: {e.strerror}") from None
+        try:
+            raw = yaml.safe_load(text) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config {path} is not valid YAML: {e}") from None
+        if not isinstance(raw, dict):
+            raise ConfigError(f"config {path} must be a mapping of keys to values")
+    if overrides:
+        raw = _merge(raw, parse_overrides(overrides))
+        source += " (with overrides " + " ".join(overrides) + ")"
+    try:
+        return Config.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(_format_error(e, source)) from None
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    """Write the fully resolved config (what a run actually used)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))

@@ -1,0 +1,143 @@
+"""Frames decoded once, resized to the training resolution and kept as arrays on disk.
+
+Epochs then read memory-mapped uint8 arrays instead of re-decoding JPEGs. The cache key is a hash
+of the frame list, each file's size and modification time, and the resolution, so edited or
+re-exported frames are decoded again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from benchmark.data.scannet import ScanNetScene
+from benchmark.data.splits import FrameRef
+from benchmark.errors import BadFrameError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FrameArrays:
+    """Frames at training resolution. ``labels`` are NYU40 ids (0 where a scene has none)."""
+
+    images: np.ndarray  # (N, H, W, 3) uint8
+    labels: np.ndarray  # (N, H, W) uint8
+    poses: np.ndarray  # (N, 4, 4) float64 camera-to-world
+    refs: list[FrameRef]
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+
+@lru_cache(maxsize=256)
+def open_scene(scene_dir: str) -> ScanNetScene:
+    return ScanNetScene(scene_dir)
+
+
+def _fingerprint(refs: list[FrameRef], size: tuple[int, int]) -> str:
+    h = hashlib.sha256(json.dumps(list(size)).encode())
+    for r in refs:
+        scene = open_scene(r.scene_dir)
+        h.update(f"{r.scene_dir}/{r.name}".encode())
+        for kind in ("color", "label-filt", "pose"):
+            p = scene.path(kind, r.name)
+            try:
+                st = p.stat()
+                h.update(f"{st.st_size}:{st.st_mtime_ns}".encode())
+            except FileNotFoundError:
+                h.update(b"missing")
+    return h.hexdigest()[:16]
+
+
+def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    h, w = size
+    if img.shape[:2] == (h, w):
+        return img
+    return np.asarray(Image.fromarray(img).resize((w, h), Image.BILINEAR))
+
+
+def resize_labels(labels: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    h, w = size
+    if labels.shape[:2] == (h, w):
+        return labels
+    return np.asarray(Image.fromarray(labels).resize((w, h), Image.NEAREST))
+
+
+def _decode(ref: FrameRef, size: tuple[int, int]):
+    scene = open_scene(ref.scene_dir)
+    pose = scene.pose(ref.name)
+    if pose is None:
+        raise BadFrameError(f"{scene.path('pose', ref.name)}: pose is invalid (-inf)")
+    image = resize_image(scene.color(ref.name), size)
+    if scene.has_labels:
+        labels = resize_labels(scene.label(ref.name), size)
+    else:
+        labels = np.zeros(size, np.uint8)
+    return image, labels, pose
+
+
+def load_frames(
+    refs: list[FrameRef],
+    size: tuple[int, int],
+    cache_dir: str | Path,
+    on_bad_frame: str = "error",
+    desc: str = "decoding frames",
+) -> FrameArrays:
+    """Decode ``refs`` at ``size`` (h, w), or read them from the cache. Bad frames raise
+    :class:`BadFrameError` naming the file, or are skipped (and logged) with ``on_bad_frame=skip``."""
+    size = tuple(size)
+    key = _fingerprint(refs, size)
+    folder = Path(cache_dir) / "frames" / key
+    if (folder / "refs.json").is_file():
+        kept = [FrameRef(*r) for r in json.loads((folder / "refs.json").read_text())]
+        return FrameArrays(
+            images=np.load(folder / "images.npy", mmap_mode="r"),
+            labels=np.load(folder / "labels.npy", mmap_mode="r"),
+            poses=np.load(folder / "poses.npy"),
+            refs=kept,
+        )
+
+    images = np.empty((len(refs), *size, 3), np.uint8)
+    labels = np.empty((len(refs), *size), np.uint8)
+    poses = np.empty((len(refs), 4, 4), np.float64)
+    ok = np.ones(len(refs), bool)
+
+    def work(i: int):
+        try:
+            images[i], labels[i], poses[i] = _decode(refs[i], size)
+        except BadFrameError as e:
+            if on_bad_frame != "skip":
+                raise
+            log.warning("skipping frame: %s", e)
+            ok[i] = False
+
+    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+        for _ in tqdm(pool.map(work, range(len(refs))), total=len(refs), desc=desc, leave=False):
+            pass
+    kept = [r for r, k in zip(refs, ok, strict=True) if k]
+    arrays = FrameArrays(images[ok], labels[ok], poses[ok], kept)
+
+    tmp = folder.with_name(f".{key}.{os.getpid()}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    np.save(tmp / "images.npy", arrays.images)
+    np.save(tmp / "labels.npy", arrays.labels)
+    np.save(tmp / "poses.npy", arrays.poses)
+    (tmp / "refs.json").write_text(json.dumps([[r.scene_dir, r.name] for r in kept]))
+    try:
+        os.replace(tmp, folder)
+    except OSError:  # another process finished the same cache first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return arrays

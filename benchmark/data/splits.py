@@ -1,0 +1,126 @@
+"""Train/test splits.
+
+- Adaptation scenes: per sequence, the first ``adapt_fraction`` of the (subsampled, valid-pose)
+  frames adapt, the rest test on novel views of the same scene.
+- Pre-training pool: scene-disjoint train/test split of the other scenes, written once as a
+  manifest with a checksum, so every run (and every user) trains and tests on the same frames.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmark.config import Config
+from benchmark.data.scannet import ScanNetScene, list_scenes, scene_sequences
+from benchmark.errors import UserError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, order=True)
+class FrameRef:
+    """A frame of a sequence: ``scene_dir`` is ``<root>/scans/<scene>_NN``."""
+
+    scene_dir: str
+    name: str
+
+    @property
+    def sequence(self) -> str:
+        return Path(self.scene_dir).name
+
+
+def split_sequence(scene: ScanNetScene, step: int, adapt_fraction: float):
+    """(adapt, test) FrameRefs of one sequence: every ``step``-th valid frame, split in time."""
+    frames = scene.valid_frames()[::step]
+    cut = int(round(len(frames) * adapt_fraction))
+    refs = [FrameRef(str(scene.dir), n) for n in frames]
+    return refs[:cut], refs[cut:]
+
+
+def adaptation_split(cfg: Config, scene: str) -> tuple[list[FrameRef], list[FrameRef]]:
+    """Adaptation and test frames of a scene id (all of its sequences)."""
+    adapt: list[FrameRef] = []
+    test: list[FrameRef] = []
+    for seq in scene_sequences(cfg.data.root, scene):
+        a, t = split_sequence(seq, cfg.data.frame_step, cfg.data.adapt_fraction)
+        adapt += a
+        test += t
+    if not adapt or not test:
+        raise UserError(f"scene {scene} under {cfg.data.root} has too few valid frames to split")
+    return adapt, test
+
+
+def pretrain_scene_ids(cfg: Config) -> list[str]:
+    d = cfg.data
+    if d.pretrain_scenes != "rest":
+        return list(d.pretrain_scenes)
+    ids = [s for s in list_scenes(d.root) if s not in set(d.scenes)]
+    if d.pretrain_scene_range is not None:
+        lo, hi = d.pretrain_scene_range
+        ids = [s for s in ids if s[5:].isdigit() and lo <= int(s[5:]) <= hi]
+    if len(ids) < 2:
+        raise UserError(
+            f"need at least 2 pre-training scenes under {d.root}/scans besides the adaptation "
+            f"scenes {d.scenes}; found {ids}"
+        )
+    return ids
+
+
+def _checksum(train: list, test: list) -> str:
+    return hashlib.sha256(json.dumps([train, test]).encode()).hexdigest()
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def manifest_path(cfg: Config) -> Path:
+    key = cfg.hash("data")
+    return Path(cfg.data.cache_dir) / "splits" / f"pretrain-{key}.json"
+
+
+def pretrain_split(cfg: Config, seed: int = 0) -> tuple[list[FrameRef], list[FrameRef]]:
+    """Scene-disjoint (train, test) frames of the pre-training pool, via a checksummed manifest."""
+    path = manifest_path(cfg)
+    if path.is_file():
+        m = json.loads(path.read_text())
+        if m.get("checksum") != _checksum(m["train"], m["test"]):
+            raise UserError(f"split manifest {path} fails its checksum; delete it to rebuild")
+        return [FrameRef(*r) for r in m["train"]], [FrameRef(*r) for r in m["test"]]
+
+    ids = pretrain_scene_ids(cfg)
+    rng = np.random.default_rng(seed)
+    order = [ids[i] for i in rng.permutation(len(ids))]
+    n_test = max(1, int(round(len(ids) * cfg.data.pretrain_test_fraction)))
+    test_ids = set(order[:n_test])
+    train: list[list[str]] = []
+    test: list[list[str]] = []
+    for sid in ids:
+        for seq in scene_sequences(cfg.data.root, sid):
+            refs = [[str(seq.dir), n] for n in seq.valid_frames()[:: cfg.data.pretrain_frame_step]]
+            (test if sid in test_ids else train).extend(refs)
+    cap = cfg.data.pretrain_max_frames
+    if cap is not None and len(train) > cap:
+        keep = np.sort(rng.choice(len(train), cap, replace=False))
+        train = [train[i] for i in keep]
+    manifest = {
+        "root": str(cfg.data.root),
+        "train_scenes": sorted(set(ids) - test_ids),
+        "test_scenes": sorted(test_ids),
+        "train": train,
+        "test": test,
+        "checksum": _checksum(train, test),
+    }
+    _write_atomic(path, json.dumps(manifest, indent=1))
+    log.info("pre-training split: %d train / %d test frames -> %s", len(train), len(test), path)
+    return [FrameRef(*r) for r in train], [FrameRef(*r) for r in test]

@@ -1,0 +1,37 @@
+# Default benchmark: the embedded synthetic ScanNet-layout data set (`make run`).
+name: synthetic
+seeds: [0]
+device: auto
+protocol: independent
+
+data:
+  source: synthetic
+  root: data/synthetic
+  scenes: [scene0000, scene0001, scene0002, scene0003, scene0004]
+  image_size: [128, 160]
+
+synthetic:
+  seed: 0
+  pretrain_rooms: 40
+  pretrain_frames_per_room: 60
+  adaptation_scenes: 5
+  sequences_per_scene: 3
+  frames_per_sequence: 60
+  depth_size: [240, 320]
+  color_scale: 2
+  domain_shift: 1.0
+
+mapping:
+  voxel_size: 0.03
+  fallback: prediction
+
+pretrain:
+  epochs: 12
+  batch_size: 8
+  lr: 1.0e-3
+
+adapt:
+  strategies: [finetune, replay, urma]
+  rounds: 2
+  epochs: 10
+  batch_size: 8

@@ -1,0 +1,69 @@
+import pytest
+import yaml
+
+from benchmark.cli import main
+from benchmark.config import Config, load_config, parse_overrides, save_config
+from benchmark.errors import ConfigError
+
+
+@pytest.mark.parametrize("preset", ["synthetic", "smoke", "scannet"])
+def test_presets_load(preset):
+    cfg = load_config(f"configs/{preset}.yaml")
+    assert cfg.name == preset
+    assert cfg.data.image_size[0] % 32 == 0 and cfg.data.image_size[1] % 32 == 0
+
+
+def test_scannet_preset_is_the_papers_protocol():
+    cfg = load_config("configs/scannet.yaml")
+    assert cfg.data.scenes == [f"scene000{i}" for i in range(5)]
+    assert cfg.data.image_size == (320, 640)
+    assert cfg.data.pretrain_frame_step == 100
+    assert (cfg.adapt.lr_start, cfg.adapt.lr_max, cfg.adapt.lr_end) == (1e-6, 0.05, 1e-3)
+    assert (cfg.adapt.momentum, cfg.adapt.weight_decay, cfg.adapt.batch_size) == (0.9, 4e-5, 8)
+    assert cfg.adapt.epochs == 50 and cfg.adapt.replay.ratio == (4, 1)
+    assert cfg.mapping.voxel_size == 0.03
+
+
+def test_overrides_are_parsed_as_yaml_and_nested():
+    cfg = load_config("configs/smoke.yaml", ["adapt.epochs=3", "data.scenes=[scene0001]"])
+    assert cfg.adapt.epochs == 3
+    assert cfg.data.scenes == ["scene0001"]
+    assert parse_overrides(["a.b.c=1.5"]) == {"a": {"b": {"c": 1.5}}}
+
+
+def test_unknown_key_names_key_file_and_valid_keys(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"adapt": {"epoch": 3}}))
+    with pytest.raises(ConfigError) as e:
+        load_config(bad)
+    msg = str(e.value)
+    assert "adapt.epoch" in msg and str(bad) in msg and "epochs" in msg and "strategies" in msg
+
+
+def test_wrong_type_names_the_key():
+    with pytest.raises(ConfigError, match="adapt.epochs"):
+        load_config("configs/smoke.yaml", ["adapt.epochs=many"])
+    with pytest.raises(ConfigError, match="multiples of 32"):
+        load_config("configs/smoke.yaml", ["data.image_size=[100,160]"])
+
+
+def test_malformed_override_is_a_config_error():
+    with pytest.raises(ConfigError, match="key.sub=value"):
+        parse_overrides(["adapt.epochs"])
+
+
+def test_cli_reports_user_errors_without_traceback(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("protocol: sideways\n")
+    assert main(["generate", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "protocol" in err and str(bad) in err and "Traceback" not in err
+    assert main(["generate", "--config", str(tmp_path / "missing.yaml")]) == 2
+
+
+def test_resolved_config_round_trips(tmp_path):
+    cfg = load_config("configs/smoke.yaml", ["adapt.epochs=2"])
+    save_config(cfg, tmp_path / "config.yaml")
+    again = load_config(tmp_path / "config.yaml")
+    assert again == cfg
+    assert again.hash() == cfg.hash() and cfg.hash() != Config().hash()

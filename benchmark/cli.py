@@ -94,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scenecl {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"scenecl {args.command}: interrupted; rerun the same command to resume", file=sys.stderr)
+        msg = f"scenecl {args.command}: interrupted; rerun the same command to resume"
+        print(msg, file=sys.stderr)
         return 130
 
 

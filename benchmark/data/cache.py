@@ -96,7 +96,8 @@ def load_frames(
     desc: str = "decoding frames",
 ) -> FrameArrays:
     """Decode ``refs`` at ``size`` (h, w), or read them from the cache. Bad frames raise
-    :class:`BadFrameError` naming the file, or are skipped (and logged) with ``on_bad_frame=skip``."""
+    :class:`BadFrameError` naming the file, or are skipped (and logged) with
+    ``on_bad_frame=skip``."""
     size = tuple(size)
     key = _fingerprint(refs, size)
     folder = Path(cache_dir) / "frames" / key

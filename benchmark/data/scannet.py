@@ -152,7 +152,9 @@ class ScanNetScene:
         """Camera-to-world 4x4, or None where ScanNet marks the pose invalid (non-finite)."""
         path = self.path("pose", name)
         if not path.is_file():
-            raise BadFrameError(f"{path}: pose is missing. Restore it, or set data.on_bad_frame=skip")
+            raise BadFrameError(
+                f"{path}: pose is missing. Restore it, or set data.on_bad_frame=skip"
+            )
         m = read_matrix(path)
         return m if np.isfinite(m).all() else None
 

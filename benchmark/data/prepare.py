@@ -1,0 +1,24 @@
+"""Make sure the configured data set is on disk before a run starts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from benchmark.config import Config
+from benchmark.errors import UserError
+
+
+def ensure_dataset(cfg: Config) -> Path:
+    """Synthetic: generate what is missing (generation resumes scene by scene). ScanNet: check
+    that the export is there."""
+    root = Path(cfg.data.root)
+    if cfg.data.source == "synthetic":
+        from benchmark.data.synthetic.generate import generate_dataset
+
+        generate_dataset(cfg.synthetic, root)
+    elif not (root / "scans").is_dir():
+        raise UserError(
+            f"no ScanNet export at {root} (expected {root}/scans/<scene>/...). "
+            "Set data.root to your export; see README 'Real ScanNet'"
+        )
+    return root

@@ -1,0 +1,169 @@
+"""MLflow tracking: one parent run per ``scenecl run``, a nested run per job, and an Avalanche
+logger that writes the evaluator's metrics into the job's run.
+
+Runs are addressed by id through ``MlflowClient`` (no global active-run state), so a resumed
+``scenecl run`` reattaches to its parent run and its nested runs stay together.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from urllib.parse import urlparse
+
+from benchmark.errors import UserError
+
+RUN_NAME_TAG = "scenecl.run_name"
+JOB_TAG = "scenecl.job"
+
+
+def default_tracking_uri(run_dir: str | Path) -> str:
+    return f"sqlite:///{Path(run_dir).resolve() / 'mlflow.db'}"
+
+
+def check_reachable(uri: str, timeout: float = 5.0) -> None:
+    """Fail fast, before any work starts, if an HTTP tracking server does not answer."""
+    parsed = urlparse(uri)
+    if parsed.scheme not in ("http", "https"):
+        return
+    url = uri.rstrip("/") + "/health"
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as r:
+            if r.status >= 400:
+                raise urllib.error.HTTPError(url, r.status, "bad status", r.headers, None)
+    except (TimeoutError, urllib.error.URLError, OSError, ValueError) as e:
+        reason = getattr(e, "reason", e)
+        raise UserError(
+            f"cannot reach the MLflow tracking server at {uri} ({reason}). Start it "
+            "(e.g. `mlflow server --port 5000`), fix --tracking-uri, or leave it out to log "
+            "to a local sqlite file in the run directory"
+        ) from None
+
+
+def client(uri: str):
+    # Fail quickly instead of MLflow's default minutes of retries against a dead server.
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=uri)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, str]:
+    out: dict[str, str] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = str(v)[:500]
+    return out
+
+
+class Tracker:
+    """The MLflow side of one ``scenecl run``."""
+
+    def __init__(
+        self, uri: str, experiment: str, run_name: str, artifacts: str | Path | None = None
+    ):
+        """``artifacts``: where a new experiment stores artifacts (default: MLflow's, which for
+        a sqlite store is ./mlruns of the working directory)."""
+        self.uri = uri
+        self.client = client(uri)
+        exp = self.client.get_experiment_by_name(experiment)
+        if exp is None:
+            location = Path(artifacts).resolve().as_uri() if artifacts else None
+            self.experiment_id = self.client.create_experiment(experiment, location)
+        else:
+            self.experiment_id = exp.experiment_id
+        self.run_name = run_name
+        self.parent_id = self._parent()
+
+    def _search(self, filter_string: str):
+        return self.client.search_runs([self.experiment_id], filter_string, max_results=1000)
+
+    def _parent(self) -> str:
+        found = self._search(
+            f"tags.`{RUN_NAME_TAG}` = '{self.run_name}' and tags.`scenecl.kind` = 'parent'"
+        )
+        if found:
+            run_id = found[0].info.run_id
+            self.client.update_run(run_id, status="RUNNING")
+            return run_id
+        run = self.client.create_run(
+            self.experiment_id,
+            run_name=self.run_name,
+            tags={RUN_NAME_TAG: self.run_name, "scenecl.kind": "parent"},
+        )
+        return run.info.run_id
+
+    def log_config(self, config: dict) -> None:
+        from mlflow.entities import Param
+
+        params = [Param(k, v) for k, v in _flatten(config).items()]
+        existing = self.client.get_run(self.parent_id).data.params
+        new = [p for p in params if p.key not in existing]
+        for i in range(0, len(new), 100):
+            self.client.log_batch(self.parent_id, params=new[i : i + 100])
+
+    def start_job(self, job_id: str, tags: dict[str, str], config: dict) -> str:
+        """A nested run for a job. A run left RUNNING by a killed process is marked KILLED."""
+        for old in self._search(f"tags.`{JOB_TAG}` = '{job_id}'"):
+            if old.info.status == "RUNNING":
+                self.client.set_terminated(old.info.run_id, status="KILLED")
+        run = self.client.create_run(
+            self.experiment_id,
+            run_name=job_id,
+            tags={
+                "mlflow.parentRunId": self.parent_id,
+                RUN_NAME_TAG: self.run_name,
+                JOB_TAG: job_id,
+                "scenecl.kind": "job",
+                **tags,
+            },
+        )
+        from mlflow.entities import Param
+
+        params = [Param(k, v) for k, v in _flatten(config).items()]
+        for i in range(0, len(params), 100):
+            self.client.log_batch(run.info.run_id, params=params[i : i + 100])
+        return run.info.run_id
+
+    def log_metrics(self, run_id: str, metrics: dict[str, float], step: int = 0) -> None:
+        from mlflow.entities import Metric
+
+        ts = int(time.time() * 1000)
+        batch = [Metric(_metric_key(k), float(v), ts, step) for k, v in metrics.items()]
+        if batch:
+            self.client.log_batch(run_id, metrics=batch)
+
+    def log_artifact(self, run_id: str, path: str | Path, subdir: str | None = None) -> None:
+        self.client.log_artifact(run_id, str(path), subdir)
+
+    def end_job(self, run_id: str, status: str = "FINISHED") -> None:
+        self.client.set_terminated(run_id, status=status)
+
+    def end(self, status: str = "FINISHED") -> None:
+        self.client.set_terminated(self.parent_id, status=status)
+
+
+def _metric_key(name: str) -> str:
+    # MLflow keys: alphanumerics, _ - . space : and /
+    return "".join(c if c.isalnum() or c in "_-. :/" else "_" for c in name)
+
+
+def make_avalanche_logger(tracker: Tracker, run_id: str):
+    """An Avalanche logger for ``EvaluationPlugin(..., loggers=[...])``: every scalar metric the
+    evaluator emits (loss per epoch, accuracy/mIoU per experience and stream) goes to the job's
+    MLflow run, with Avalanche's x-axis (iteration/epoch/experience counter) as the step."""
+    from avalanche.logging import BaseLogger
+
+    class MLflowLogger(BaseLogger):
+        def log_single_metric(self, name, value, x_plot) -> None:
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                tracker.log_metrics(run_id, {name: value}, step=int(x_plot))
+
+    return MLflowLogger()

@@ -1,0 +1,129 @@
+"""What every adaptation strategy shares: the paper's training recipe as Avalanche plugins.
+
+- SGD (momentum, weight decay from the config), cross-entropy with label 0 ignored;
+- a 1cycle learning-rate schedule rebuilt for every experience (experiences differ in length,
+  so Avalanche's ``LRSchedulerPlugin`` with one schedule does not fit);
+- the same joint image/label augmentation on every sample of a mini-batch (pseudo-labelled and
+  replayed alike).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import psutil
+import torch
+from avalanche.core import SupervisedPlugin
+
+from benchmark.augment import augment
+from benchmark.config import AdaptConfig, AugmentConfig, Config
+from benchmark.datasets import IGNORE_INDEX
+
+
+@dataclass
+class StrategyContext:
+    """Everything a strategy factory may need besides the model."""
+
+    cfg: Config
+    device: torch.device
+    seed: int
+    evaluator: Any = None  # avalanche EvaluationPlugin
+    plugins: list = field(default_factory=list)  # extra plugins (loggers, cost meters)
+    memory: Any = None  # AvalancheDataset of replay samples (pre-training frames + GT)
+    pretrain_data: Any = None  # AvalancheDataset of pre-training frames, for priming regularisers
+    eval_streams: list = field(default_factory=list)  # for per-epoch (oracle) evaluation
+
+    @property
+    def adapt(self) -> AdaptConfig:
+        return self.cfg.adapt
+
+
+def criterion() -> torch.nn.Module:
+    return torch.nn.CrossEntropyLoss(ignore_index=IGNORE_INDEX)
+
+
+def sgd(params, adapt: AdaptConfig) -> torch.optim.SGD:
+    return torch.optim.SGD(
+        params, lr=adapt.lr_start, momentum=adapt.momentum, weight_decay=adapt.weight_decay
+    )
+
+
+class OneCycleSchedule(SupervisedPlugin):
+    """Per experience: linear warm-up lr_start → lr_max over ``warmup_fraction`` of the steps,
+    then linear decay to lr_end (the paper's 1cycle: 1e-6 → 0.05 in 5 epochs → 1e-3 at 50).
+
+    Param groups keep their relative scale (e.g. URMA's auxiliary decoders at 10× lr)."""
+
+    def __init__(self, adapt: AdaptConfig):
+        super().__init__()
+        self.adapt = adapt
+        self.scheduler: torch.optim.lr_scheduler.LambdaLR | None = None
+
+    def lr_factor(self, step: int, total: int) -> float:
+        """Learning rate at ``step`` of ``total``, relative to lr_max."""
+        a = self.adapt
+        warm = max(1, int(round(total * a.warmup_fraction)))
+        if step < warm:
+            lr = a.lr_start + (a.lr_max - a.lr_start) * step / warm
+        else:
+            frac = (step - warm) / max(1, total - 1 - warm)
+            lr = a.lr_max + (a.lr_end - a.lr_max) * min(1.0, frac)
+        return lr / a.lr_max
+
+    def before_training_exp(self, strategy, **kwargs):
+        total = max(1, strategy.train_epochs * len(strategy.dataloader))
+        opt = strategy.optimizer
+        for g in opt.param_groups:
+            g.setdefault("lr_scale", g.get("lr_scale", 1.0))
+            g["initial_lr"] = self.adapt.lr_max * g["lr_scale"]
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda step: self.lr_factor(step, total)
+        )
+
+    def after_update(self, strategy, **kwargs):
+        self.scheduler.step()
+
+    def after_training_exp(self, strategy, **kwargs):
+        self.scheduler = None
+
+
+class Augmentation(SupervisedPlugin):
+    """Joint augmentation of the whole training mini-batch, on its device, seeded."""
+
+    def __init__(self, aug: AugmentConfig, seed: int):
+        super().__init__()
+        self.aug = aug
+        self.seed = seed
+        self.generator: torch.Generator | None = None
+
+    def before_training_exp(self, strategy, **kwargs):
+        # a CPU generator: the draws do not depend on the device
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    def before_forward(self, strategy, **kwargs):
+        if not strategy.is_training:
+            return
+        x, y = strategy.mbatch[0], strategy.mbatch[1]
+        strategy.mbatch[0], strategy.mbatch[1] = augment(x, y, self.aug, self.generator)
+
+
+def recipe_plugins(ctx: StrategyContext) -> list:
+    """The shared recipe (schedule + augmentation) plus the run's loggers and meters."""
+    return [OneCycleSchedule(ctx.adapt), Augmentation(ctx.adapt.augment, ctx.seed), *ctx.plugins]
+
+
+class CostMeter(SupervisedPlugin):
+    """Cost accounting of a training run: gradient steps, samples seen, peak resident memory."""
+
+    def __init__(self):
+        super().__init__()
+        self.steps = 0
+        self.samples = 0
+        self.peak_rss = 0
+        self._process = psutil.Process()
+
+    def after_update(self, strategy, **kwargs):
+        self.steps += 1
+        self.samples += len(strategy.mb_x)
+        self.peak_rss = max(self.peak_rss, self._process.memory_info().rss)

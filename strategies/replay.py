@@ -1,0 +1,72 @@
+"""Experience replay, the paper's method (2-Pred): every mini-batch mixes pseudo-labelled frames
+of the current scene with replayed samples from a fixed memory, at an exact ratio.
+
+The memory holds N_M pre-training samples with ground truth, drawn once with a local seeded RNG
+(and, in the sequential protocol, ``replay.scene_memory_size`` pseudo-labelled samples of past
+scenes, assembled by the runner; the total is explicit in the cost accounting). With
+``adapt.batch_size`` new samples and ratio new:memory = a:b, each batch holds exactly
+``batch_size`` new and ``batch_size * b / a`` replayed samples (8 + 2 for 4:1), so replay and
+fine-tuning see the same new samples per step. Batches are exact because the runner trains with
+``drop_last=True`` (Avalanche's ``ReplayDataLoader`` mixes exactly only on full batches).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from avalanche.training.plugins import ReplayPlugin
+from avalanche.training.storage_policy import ExemplarsBuffer
+
+from benchmark.config import ReplayConfig
+from benchmark.errors import ConfigError
+from strategies.base import StrategyContext
+from strategies.finetune import make_finetune
+
+
+def memory_size(cfg: ReplayConfig, pool: int) -> int:
+    """N_M: explicit ``memory_size``, else ``memory_fraction`` of the pre-training pool."""
+    n = cfg.memory_size if cfg.memory_size is not None else round(cfg.memory_fraction * pool)
+    return max(1, min(n, pool))
+
+
+def draw_memory(pool: int, cfg: ReplayConfig, seed: int) -> np.ndarray:
+    """Indices of the replay memory in the pre-training pool (local RNG, sorted)."""
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(pool, memory_size(cfg, pool), replace=False))
+
+
+def memory_batch_size(batch_size: int, ratio: tuple[int, int]) -> int:
+    new, mem = ratio
+    if (batch_size * mem) % new:
+        raise ConfigError(
+            f"adapt.replay.ratio {new}:{mem} with adapt.batch_size {batch_size} gives no whole "
+            f"number of replayed samples per batch; choose batch_size a multiple of {new}"
+        )
+    return batch_size * mem // new
+
+
+class FixedMemory(ExemplarsBuffer):
+    """A replay memory filled once and never updated by training."""
+
+    def __init__(self, memory):
+        super().__init__(max_size=len(memory))
+        self.buffer = memory
+
+    def post_adapt(self, agent_state, exp) -> None:
+        pass  # fixed: the runner decides what the memory holds
+
+    def resize(self, strategy, new_size: int) -> None:
+        raise NotImplementedError("the replay memory has a fixed size")
+
+
+def make_replay(model, ctx: StrategyContext):
+    if ctx.memory is None:
+        raise ValueError("replay needs ctx.memory (pre-training samples with ground truth)")
+    a = ctx.adapt
+    storage = FixedMemory(ctx.memory)
+    plugin = ReplayPlugin(
+        mem_size=storage.max_size,
+        batch_size=a.batch_size,
+        batch_size_mem=memory_batch_size(a.batch_size, a.replay.ratio),
+        storage_policy=storage,
+    )
+    return make_finetune(model, ctx, plugins=[plugin])

@@ -37,6 +37,8 @@ class SyntheticConfig(Section):
     domain_shift: float = Field(1.0, ge=0.0, le=1.0, description="0 = same style as pre-training")
     invalid_pose_fraction: float = Field(0.02, ge=0.0, lt=0.5)
     noise: float = Field(1.0, ge=0.0, description="scales every sensor effect; 0 = clean")
+    max_depth: float = Field(5.0, gt=0.0, description="depth sensor range (m); beyond = missing")
+    workers: int = Field(0, ge=0, description="generator processes; 0 = one per CPU core")
 
 
 class DataConfig(Section):
@@ -69,15 +71,28 @@ class DataConfig(Section):
 
 
 class MappingConfig(Section):
-    voxel_size: float = Field(0.03, gt=0.0)
-    truncation_voxels: float = Field(4.0, gt=0.0)
-    depth_min: float = Field(0.1, ge=0.0)
-    depth_max: float = Field(5.0, gt=0.0)
-    measurement_prob: float = Field(0.6, gt=0.5, lt=1.0)
-    min_confidence: float = Field(0.0, ge=0.0, le=1.0)
+    """Semantic TSDF fusion and pseudo-label rendering (``mapping``)."""
+
+    voxel_size: float = Field(0.03, gt=0.0, description="metres")
+    truncation_voxels: float = Field(4.0, gt=0.0, description="TSDF truncation, in voxels")
+    depth_min: float = Field(0.1, ge=0.0, description="metres; nearer readings are ignored")
+    depth_max: float = Field(5.0, gt=0.0, description="metres; farther readings are ignored")
+    measurement_prob: float = Field(
+        0.6, gt=0.5, lt=1.0, description="Kimera's p: P(c) ∝ (p/(1-p))^count; sets confidence"
+    )
+    min_confidence: float = Field(0.0, ge=0.0, le=1.0, description="undefined below this")
     fallback: Literal["ignore", "prediction"] = "prediction"
-    block_count: int = Field(40000, ge=1000)
-    device: str = "auto"
+    block_count: int = Field(
+        4000, ge=64, description="initial hash capacity in 8³-voxel blocks; grows on demand"
+    )
+    weight_threshold: float = Field(
+        1.0, ge=0.0, description="minimum TSDF weight (observations) of a meshed voxel"
+    )
+    label_stride: int = Field(
+        0, ge=0, description="every n-th depth pixel votes for its voxel's class; 0 = auto "
+        "(a voxel at depth_max keeps 1.5 votes per side: 2 for 640-wide depth at 3 cm), 1 = all"
+    )
+    device: str = Field("auto", description="TSDF device: cpu, cuda, cuda:N or auto")
 
 
 class ModelConfig(Section):
@@ -92,9 +107,18 @@ class ModelConfig(Section):
 
 
 class AugmentConfig(Section):
-    color_jitter: float = Field(0.3, ge=0.0, le=1.0)
+    """Joint image/label augmentation (benchmark/augment.py); all off = identity."""
+
+    color_jitter: float = Field(0.3, ge=0.0, le=1.0, description="brightness/contrast/saturation ±")
     hflip: bool = True
-    scale: tuple[float, float] = (0.75, 1.5)
+    scale: tuple[float, float] = Field((0.75, 1.5), description="random scale, cropped back")
+
+    @field_validator("scale")
+    @classmethod
+    def _scale_order(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0 < v[0] <= v[1]:
+            raise ValueError(f"scale {v}: need 0 < low <= high")
+        return v
 
 
 class PretrainConfig(Section):
@@ -107,6 +131,8 @@ class PretrainConfig(Section):
     weight_decay: float = Field(0.0, ge=0.0)
     augment: AugmentConfig = AugmentConfig()
     num_workers: int = Field(0, ge=0)
+    seed: int = Field(0, description="initialisation, data order and augmentation draws")
+    log_mlflow: bool = Field(True, description="log params/metrics (tracking.uri or the cache)")
 
 
 class ReplayConfig(Section):
@@ -117,14 +143,19 @@ class ReplayConfig(Section):
 
 
 class UrmaConfig(Section):
+    """The URMA baseline (strategies/urma.py): K auxiliary decoders on Dropout2d features, loss
+    CE(confident self pseudo-labels) + lambda_ent·entropy + lambda_unc·Σ MSE(aux, main); SGD at
+    ``lr`` (auxiliary decoders × ``aux_lr_mult``) with poly decay; best and last of ``epochs``."""
+
     epochs: int = Field(10, ge=1)
     aux_decoders: int = Field(4, ge=1)
     dropout: float = Field(0.5, ge=0.0, lt=1.0)
     lambda_ent: float = 1.0
     lambda_unc: float = 0.1
     aux_lr_mult: float = 10.0
-    confident_top: float = Field(0.2, gt=0.0, le=1.0)
+    confident_top: float = Field(0.2, gt=0.0, le=1.0, description="kept fraction per class")
     lr: float = Field(1e-3, gt=0.0)
+    poly_power: float = Field(0.9, ge=0.0, description="lr = lr·(1 − step/steps)^power")
 
 
 class AdaptConfig(Section):

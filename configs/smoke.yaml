@@ -22,7 +22,6 @@ synthetic:
 
 mapping:
   voxel_size: 0.05
-  block_count: 20000
 
 pretrain:
   epochs: 2

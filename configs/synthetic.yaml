@@ -26,7 +26,7 @@ mapping:
   fallback: prediction
 
 pretrain:
-  epochs: 12
+  epochs: 10             # ~9-10 min on 2 CPU cores (~48 s per epoch of 236 steps)
   batch_size: 8
   lr: 1.0e-3
 

@@ -108,6 +108,22 @@ class Augmentation(SupervisedPlugin):
         strategy.mbatch[0], strategy.mbatch[1] = augment(x, y, self.aug, self.generator)
 
 
+def recipe_kwargs(model, ctx: StrategyContext) -> dict:
+    """The shared training recipe as keyword arguments of an Avalanche template (plugins
+    apart: see :func:`recipe_plugins`)."""
+    a = ctx.adapt
+    return dict(
+        model=model,
+        optimizer=sgd(model.parameters(), a),
+        criterion=criterion(),
+        train_mb_size=a.batch_size,
+        train_epochs=a.epochs,
+        eval_mb_size=2 * a.batch_size,
+        device=ctx.device,
+        evaluator=ctx.evaluator,
+    )
+
+
 def recipe_plugins(ctx: StrategyContext) -> list:
     """The shared recipe (schedule + augmentation) plus the run's loggers and meters."""
     return [OneCycleSchedule(ctx.adapt), Augmentation(ctx.adapt.augment, ctx.seed), *ctx.plugins]

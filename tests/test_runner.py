@@ -39,8 +39,9 @@ def test_run_produces_every_table_column(full_run):
         assert 0.0 <= float(r["accuracy"]) <= 1.0 and 0.0 <= float(r["miou"]) <= 1.0
     streams = {(r["method"], r["stream"]) for r in rows}
     assert ("2-Pred", "pretrain_test") in streams and ("1-Pse", "adapt") in streams
-    # GT-Pse is the mapping's correctness check: far above the network
-    gt = [float(r["accuracy"]) for r in rows if r["method"] == "GT-Pse" and r["stream"] == "test"]
+    # GT-Pse is the mapping's correctness check: on the frames that built the map it
+    # reproduces ground truth (test poses also see surfaces the adaptation frames never saw)
+    gt = [float(r["accuracy"]) for r in rows if r["method"] == "GT-Pse" and r["stream"] == "adapt"]
     assert min(gt) > 0.8
     # cost columns are present and plausible for adaptation jobs
     for r in rows:

@@ -1,0 +1,218 @@
+"""``scenecl bench train``: training and inference throughput of the segmentation network.
+
+Training, same model, batches and metric work, measured side by side (interleaved repeats):
+
+- ``avalanche``: ``avalanche.training.Naive`` on an experience of the benchmark's
+  ``AvalancheDataset`` with the segmentation plugin metrics (no loggers);
+- ``plain``: a PyTorch loop over a ``DataLoader`` of the same dataset, updating the same metrics.
+
+Throughput counts steady-state iterations (after warm-up). Inference: :func:`predict` at the
+config's resolution and at 240×320, next to the variants it improves on (NCHW, ``no_grad``,
+unfolded batch norm) so that the gain of each setting is visible.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+
+from benchmark.config import Config, load_config
+from benchmark.datasets import IGNORE_INDEX, SegmentationDataset, to_image_tensor
+from benchmark.device import configure_threads, resolve_device
+from benchmark.evaluate import predict
+from benchmark.models import build_model
+from benchmark.models.inference import inference_copy
+
+log = logging.getLogger(__name__)
+
+WARMUP = 3  # iterations excluded from timing (oneDNN primitive creation, allocator growth)
+ITERATIONS = 24
+REPEATS = 3
+INFER_SIZES = [None, (240, 320)]  # None = the config's data.image_size
+
+
+def random_frames(n: int, size: tuple[int, int], seed: int = 0):
+    """Blocky random labels with images that depend on them (a learnable, realistic load)."""
+    rng = np.random.default_rng(seed)
+    h, w = size
+    labels = rng.integers(0, 41, (n, h // 16 + 1, w // 16 + 1), dtype=np.uint8)
+    labels = labels.repeat(16, 1).repeat(16, 2)[:, :h, :w]
+    images = (labels[..., None] * np.array([37, 91, 151])) % 256 + rng.integers(0, 32, (n, h, w, 3))
+    return images.astype(np.uint8), np.ascontiguousarray(labels)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _throughput(stamps: list[float], batch: int) -> float:
+    steady = stamps[WARMUP:]
+    return (len(steady) - 1) * batch / (steady[-1] - steady[0])
+
+
+def _model(cfg: Config, device: torch.device, seed: int = 0):
+    torch.manual_seed(seed)
+    return build_model(cfg.model).to(device)
+
+
+def time_plain(cfg, images, labels, batch, device) -> float:
+    from benchmark.plugin_metrics import ConfusionMetric
+
+    model = _model(cfg, device)
+    opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9)
+    metrics = [ConfusionMetric("accuracy"), ConfusionMetric("miou")]
+    loader = DataLoader(SegmentationDataset(images, labels), batch_size=batch, shuffle=True,
+                        drop_last=True, pin_memory=device.type == "cuda")
+    stamps = []
+    model.train()
+    for x, y in loader:
+        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        out = model(x)
+        loss = F.cross_entropy(out, y, ignore_index=IGNORE_INDEX)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        for m in metrics:
+            m.update(out, y)
+        _sync(device)
+        stamps.append(time.perf_counter())
+    return _throughput(stamps, batch)
+
+
+def time_avalanche(cfg, images, labels, batch, device) -> float:
+    from avalanche.benchmarks.scenarios.dataset_scenario import DatasetExperience
+    from avalanche.benchmarks.scenarios.generic_scenario import EagerCLStream
+    from avalanche.core import SupervisedPlugin
+    from avalanche.training import Naive
+    from avalanche.training.plugins import EvaluationPlugin
+
+    from benchmark.plugin_metrics import segmentation_metrics
+    from benchmark.scenario import segmentation_dataset
+
+    class Stamps(SupervisedPlugin):
+        def __init__(self):
+            super().__init__()
+            self.t: list[float] = []
+
+        def after_training_iteration(self, strategy, **kwargs):
+            _sync(device)
+            self.t.append(time.perf_counter())
+
+    model = _model(cfg, device)
+    stamps = Stamps()
+    with warnings.catch_warnings():  # "no loggers": intended, metrics are computed, not logged
+        warnings.simplefilter("ignore", UserWarning)
+        evaluator = EvaluationPlugin(*segmentation_metrics(epoch=True), loggers=[])
+    strategy = Naive(
+        model=model, optimizer=torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9),
+        criterion=torch.nn.CrossEntropyLoss(ignore_index=IGNORE_INDEX), train_mb_size=batch,
+        train_epochs=1, evaluator=evaluator, plugins=[stamps], device=device,
+    )
+    exp = DatasetExperience(dataset=segmentation_dataset(images, labels))
+    EagerCLStream("train", [exp])  # sets the experience's stream info, as the scenario does
+    strategy.train(exp, drop_last=True)
+    return _throughput(stamps.t, batch)
+
+
+def time_inference(model, images, batch, device, variant: str) -> float:
+    """Images/s of ``predict`` (variant ``predict``) or of a simpler loop missing some of its
+    settings (``nchw+no_grad+bn``: plain eval mode; ``+inference_mode``; ``+channels_last``)."""
+    if variant == "predict":
+        net = inference_copy(model)
+        predict(net, images[:batch], batch, device)  # warm-up
+        _sync(device)
+        t = time.perf_counter()
+        predict(net, images, batch, device)
+        _sync(device)
+        return len(images) / (time.perf_counter() - t)
+    nhwc = variant == "+channels_last"
+    net = model.eval()
+    net.channels_last = nhwc  # honoured by Fast-SCNN's forward
+    net.to(memory_format=torch.channels_last if nhwc else torch.contiguous_format)
+    ctx = torch.no_grad if variant.startswith("nchw") else torch.inference_mode
+    h, w = images.shape[1:3]
+    pad = (0, -w % 32, 0, -h % 32)
+    try:
+        with ctx():
+            stamps = []
+            for s in range(0, len(images), batch):
+                x = to_image_tensor(torch.from_numpy(images[s : s + batch])).to(device)
+                x = F.pad(x, pad, mode="replicate") if any(pad) else x
+                if not nhwc:
+                    x = x.contiguous()
+                net(x)[..., :h, :w].argmax(1).to(torch.uint8).cpu()
+                _sync(device)
+                stamps.append(time.perf_counter())
+        return _throughput(stamps, batch)
+    finally:
+        model.channels_last = True
+        model.to(memory_format=torch.channels_last)
+
+
+def run(args) -> int:
+    cfg = load_config(getattr(args, "config", None), getattr(args, "overrides", None))
+    threads = configure_threads()
+    device = resolve_device(cfg.device)
+    size = tuple(cfg.data.image_size)
+    batch = cfg.adapt.batch_size
+    n = batch * (ITERATIONS + WARMUP)
+    images, labels = random_frames(n, size)
+    print(f"bench train: {cfg.model.name}, {size[0]}x{size[1]}, batch {batch}, device {device}, "
+          f"{threads} threads, {ITERATIONS} timed iterations x {REPEATS} repeats", flush=True)
+
+    t0 = time.perf_counter()
+    import avalanche  # noqa: F401  (import time is reported, not timed as training)
+
+    results: dict = {"config": cfg.name, "device": str(device), "threads": threads,
+                     "image_size": list(size), "batch_size": batch,
+                     "avalanche_import_s": round(time.perf_counter() - t0, 2)}
+    runs: dict[str, list[float]] = {"plain": [], "avalanche": []}
+    for r in range(REPEATS):  # interleaved, so that background load hits both alike
+        for name, fn in (("plain", time_plain), ("avalanche", time_avalanche)):
+            runs[name].append(fn(cfg, images, labels, batch, device))
+            print(f"  train repeat {r + 1}: {name:9s} {runs[name][-1]:7.1f} img/s", flush=True)
+    plain, aval = (statistics.median(runs[k]) for k in ("plain", "avalanche"))
+    results["train"] = {
+        "plain_img_s": round(plain, 2), "avalanche_img_s": round(aval, 2),
+        "avalanche_overhead": round(plain / aval - 1, 4), "runs": runs,
+    }
+
+    model = _model(cfg, device)
+    variants = ["nchw+no_grad+bn", "+inference_mode", "+channels_last", "predict"]
+    results["inference"] = {}
+    for s in INFER_SIZES:
+        s = tuple(s or size)
+        imgs, _ = random_frames(16 * (WARMUP + 8), s, seed=1)
+        row = {}
+        for v in variants:
+            row[v] = round(statistics.median(time_inference(model, imgs, 16, device, v)
+                                             for _ in range(REPEATS)), 2)
+        if device.type == "cpu" and threads > 1:
+            torch.set_num_threads(1)
+            row["predict_1_thread"] = round(time_inference(model, imgs, 16, device, "predict"), 2)
+            torch.set_num_threads(threads)
+        results["inference"][f"{s[0]}x{s[1]}"] = row
+
+    t = results["train"]
+    print(f"\ntraining at {size[0]}x{size[1]}, batch {batch} (median of {REPEATS}):")
+    print(f"  plain PyTorch loop   {t['plain_img_s']:7.1f} img/s")
+    print(f"  Avalanche Naive      {t['avalanche_img_s']:7.1f} img/s   "
+          f"overhead {100 * t['avalanche_overhead']:+.1f}%")
+    print("inference, batch 16 (img/s):")
+    for res, row in results["inference"].items():
+        print(f"  {res:>8s}  " + "  ".join(f"{k} {v:.1f}" for k, v in row.items()))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(results, indent=1))
+        print(f"figures written to {args.json}")
+    return 0

@@ -1,0 +1,30 @@
+"""Synthetic ScanNet-layout benchmark generator (``scenecl generate``).
+
+Modules, in data-flow order:
+
+- :mod:`.rooms` — procedural furnished rooms (shell, door, windows, furniture groups).
+- :mod:`.shapes` — mesh primitives with face ids.
+- :mod:`.styles` — material families, source/target palettes, lighting, the domain shift.
+- :mod:`.textures` — solid 3D textures (albedo as a function of the world point).
+- :mod:`.camera` — intrinsics and handheld trajectories.
+- :mod:`.render` — Open3D ray casting, shadow map and vectorised shading.
+- :mod:`.sensor` — colour camera (exposure, white balance, blur, noise) and depth sensor.
+- :mod:`.writer` — atomic ScanNet-layout output; :mod:`.categories` — raw ids and the tsv.
+- :mod:`.generate` — orchestration, ``generate_dataset``, ``generate_scene``, ``cli``;
+  :mod:`.preview` — ``preview.png``.
+
+``generate_dataset`` and ``generate_scene`` are re-exported here (imported on first use:
+the renderer pulls in Open3D).
+"""
+
+from __future__ import annotations
+
+__all__ = ["generate_dataset", "generate_scene"]
+
+
+def __getattr__(name: str):
+    if name in __all__:
+        from benchmark.data.synthetic import generate
+
+        return getattr(generate, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,192 @@
+"""Batched prediction and ``scenecl evaluate``: score predictions against a scene's labels.
+
+``scenecl evaluate --pred DIR --scene SCENE`` scores uint8 NYU40 PNGs named like the frames
+(``<n>.png``, at label resolution); ``--checkpoint CKPT`` runs a network instead (colour resized
+to the checkpoint's training size, predicted ids upsampled back to label resolution, nearest).
+torch is imported only where a network runs.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from benchmark.data.cache import resize_image, resize_labels
+from benchmark.data.scannet import ScanNetScene
+from benchmark.errors import BadFrameError, UserError
+from benchmark.metrics import ConfusionMatrix
+from mapping.nyu40 import NAMES
+
+log = logging.getLogger(__name__)
+
+CHUNK = 256  # frames predicted per chunk when scoring, bounding memory on large pools
+
+
+def predict(model, images: np.ndarray, batch_size: int = 16, device=None,
+            progress: str | None = None) -> np.ndarray:
+    """NYU40 ids (N, H, W) uint8 for uint8 images (N, H, W, 3) (arrays or memmaps).
+
+    Runs an inference copy of ``model`` (eval mode, batch norms folded; the model itself is not
+    changed; pass one from :func:`benchmark.models.inference.inference_copy` to reuse it) under
+    ``torch.inference_mode`` on ``device`` (default: the model's). Sides that are not multiples
+    of 32 are padded (edge-replicated) and the logits cropped back.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    from benchmark.datasets import as_tensor, to_image_tensor, to_nyu40
+    from benchmark.models.inference import as_inference
+
+    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ValueError(f"expected uint8 images (N, H, W, 3), got {images.dtype} {images.shape}")
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    net = as_inference(model).to(device)
+    n, h, w = images.shape[:3]
+    pad_h, pad_w = -h % 32, -w % 32
+    out = np.empty((n, h, w), np.uint8)
+    starts = range(0, n, batch_size)
+    with torch.inference_mode():
+        for s in tqdm(starts, desc=progress, disable=progress is None, leave=False):
+            batch = as_tensor(np.ascontiguousarray(images[s : s + batch_size]))
+            x = to_image_tensor(batch.to(device, non_blocking=True))
+            if pad_h or pad_w:
+                x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
+            logits = net(x)[..., :h, :w]
+            out[s : s + batch_size] = to_nyu40(logits.argmax(1)).cpu().numpy()
+    return out
+
+
+def score_model(model, images: np.ndarray, labels: np.ndarray, batch_size: int = 16,
+                device=None, progress: str | None = None) -> ConfusionMatrix:
+    """Confusion matrix of ``model`` on frames with NYU40 ``labels`` (N, H, W)."""
+    from benchmark.models.inference import as_inference
+
+    net = as_inference(model)
+    cm = ConfusionMatrix()
+    for s in tqdm(range(0, len(images), CHUNK), desc=progress, disable=progress is None,
+                  leave=False):
+        pred = predict(net, images[s : s + CHUNK], batch_size, device)
+        cm.update(pred, np.asarray(labels[s : s + CHUNK]))
+    return cm
+
+
+# -- scoring a scene folder -------------------------------------------------------------------
+def read_prediction(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """A uint8 NYU40 id PNG of ``shape``; anything else is a :class:`BadFrameError`."""
+    try:
+        with Image.open(path) as im:
+            mode = im.mode
+            arr = np.asarray(im)
+    except OSError as e:
+        raise BadFrameError(f"{path}: cannot read prediction PNG ({e})") from None
+    if arr.ndim != 2 or arr.dtype != np.uint8:
+        raise BadFrameError(
+            f"{path}: expected a single-channel uint8 PNG of NYU40 ids, got mode {mode} "
+            f"{arr.dtype} {arr.shape}; write class ids (0..40), not colours"
+        )
+    if arr.shape != shape:
+        raise BadFrameError(f"{path}: prediction is {arr.shape}, labels are {shape} (h, w)")
+    if arr.max(initial=0) > 40:
+        raise BadFrameError(f"{path}: values up to {arr.max()}; NYU40 ids are 0..40")
+    return arr
+
+
+def _labelled_scene(scene_dir: str | Path) -> ScanNetScene:
+    scene = ScanNetScene(scene_dir)
+    if not scene.has_labels:
+        raise UserError(f"{scene.dir} has no label-filt/ folder: nothing to score against")
+    return scene
+
+
+def score_prediction_dir(pred_dir: str | Path, scene_dir: str | Path):
+    """(confusion matrix, frames scored) of the PNGs in ``pred_dir`` against the scene."""
+    scene = _labelled_scene(scene_dir)
+    pred_dir = Path(pred_dir)
+    if not pred_dir.is_dir():
+        raise UserError(f"prediction folder {pred_dir} does not exist")
+    frames = set(scene.frames)
+    names = sorted((p.stem for p in pred_dir.glob("*.png")), key=lambda n: (len(n), n))
+    if not names:
+        raise UserError(f"{pred_dir} has no <frame>.png predictions")
+    unknown = [n for n in names if n not in frames]
+    if unknown:
+        raise UserError(f"{pred_dir}: {len(unknown)} PNG(s) name no frame of {scene.dir}, "
+                        f"e.g. {unknown[:3]}")
+
+    def pair(name: str):
+        return read_prediction(pred_dir / f"{name}.png", scene.color_size), scene.label(name)
+
+    cm = ConfusionMatrix()
+    with ThreadPoolExecutor(2) as pool:
+        for pred, gt in tqdm(pool.map(pair, names), total=len(names), desc="scoring", leave=False):
+            cm.update(pred, gt)
+    return cm, len(names)
+
+
+def score_checkpoint(ckpt_path: str | Path, scene_dir: str | Path, device="auto",
+                     batch_size: int = 16) -> tuple[ConfusionMatrix, int]:
+    """(confusion matrix, frames scored) of a checkpoint's network on every frame of the scene."""
+    from benchmark.checkpoint import model_from_checkpoint
+    from benchmark.device import configure_threads, resolve_device
+    from benchmark.models.inference import inference_copy
+
+    configure_threads()
+    scene = _labelled_scene(scene_dir)
+    dev = resolve_device(device)
+    model, ckpt = model_from_checkpoint(ckpt_path, dev)
+    net = inference_copy(model)
+    size = tuple(ckpt["image_size"])
+
+    def load(name: str):
+        return resize_image(scene.color(name), size), scene.label(name)
+
+    cm = ConfusionMatrix()
+    names = scene.frames
+    bar = tqdm(total=len(names), desc="predicting", leave=False)
+    with ThreadPoolExecutor(2) as pool, bar:
+        for s in range(0, len(names), batch_size):
+            loaded = list(pool.map(load, names[s : s + batch_size]))
+            pred = predict(net, np.stack([im for im, _ in loaded]), batch_size, dev)
+            for p, (_, gt) in zip(pred, loaded, strict=True):
+                cm.update(resize_labels(p, gt.shape), gt)
+            bar.update(len(loaded))
+    return cm, len(names)
+
+
+def format_table(scores: dict, title: str) -> str:
+    lines = [title]
+    lines.append(f"  accuracy {scores['accuracy']:.4f}   mIoU {scores['miou']:.4f}   "
+                 f"mean class accuracy {scores['mean_class_accuracy']:.4f}")
+    lines.append(f"  pixels {scores['pixels']}   coverage {scores['coverage']:.4f}")
+    lines.append(f"  {'id':>3}  {'class':<16} {'IoU':>7} {'acc':>7}")
+    for cid, iou in scores["per_class_iou"].items():
+        acc = scores["per_class_accuracy"][cid]
+        lines.append(f"  {cid:>3}  {NAMES[cid]:<16} {iou:7.4f} {acc:7.4f}")
+    return "\n".join(lines)
+
+
+def cli(args) -> int:
+    if args.pred:
+        cm, n = score_prediction_dir(args.pred, args.scene)
+        source = args.pred
+    else:
+        device = "auto"
+        if args.config or args.overrides:
+            from benchmark.config import load_config
+
+            device = load_config(args.config, args.overrides).device
+        cm, n = score_checkpoint(args.checkpoint, args.scene, device)
+        source = args.checkpoint
+    scores = cm.compute(ignore_undefined=args.ignore_undefined)
+    scores["frames"] = n
+    if args.json:
+        print(json.dumps(scores, indent=1))
+    else:
+        print(format_table(scores, f"{source} on {args.scene} ({n} frames)"))
+    return 0

@@ -1,0 +1,78 @@
+"""Dense segmentation metrics for Avalanche's ``EvaluationPlugin``.
+
+Avalanche's accuracy metric assumes one class per sample; these count pixels instead, through
+:class:`benchmark.metrics.ConfusionMatrix`. Contract with the strategy:
+
+- ``strategy.mb_output``: logits (B, C, H, W), class c = NYU40 id c + 1;
+- ``strategy.mb_y``: long targets (B, H, W) in the training encoding of
+  :func:`benchmark.datasets.to_target` (class index, ``IGNORE_INDEX`` = −1 = unlabeled, ignored).
+
+``EvaluationPlugin(*segmentation_metrics(experience=True, stream=True))`` emits, per evaluation
+experience and per stream, ``Acc_Exp`` / ``mIoU_Exp`` and ``Acc_Stream`` / ``mIoU_Stream``
+(full names like ``mIoU_Exp/eval_phase/test_stream/Task000/Exp000``), fractions in [0, 1].
+"""
+
+from __future__ import annotations
+
+from avalanche.evaluation import GenericPluginMetric
+
+from benchmark.datasets import to_nyu40
+from benchmark.metrics import ConfusionMatrix
+
+SCORES = {"accuracy": "Acc", "miou": "mIoU", "mean_class_accuracy": "mAcc"}
+GRANULARITY = {  # name suffix: (reset_at, emit_at, mode)
+    "MB": ("iteration", "iteration", "train"),
+    "Epoch": ("epoch", "epoch", "train"),
+    "Exp": ("experience", "experience", "eval"),
+    "Stream": ("stream", "stream", "eval"),
+}
+
+
+class ConfusionMetric:
+    """Avalanche standalone metric (``update`` / ``result`` / ``reset``) over logits/targets."""
+
+    def __init__(self, score: str, num_classes: int = 40):
+        self.score = score
+        self.cm = ConfusionMatrix(num_classes)
+
+    def update(self, logits, targets) -> None:
+        self.cm.update(to_nyu40(logits.detach().argmax(1)), to_nyu40(targets))
+
+    def result(self) -> float:
+        return self.cm.compute()[self.score]
+
+    def reset(self) -> None:
+        self.cm.reset()
+
+
+class SegmentationPluginMetric(GenericPluginMetric[float, ConfusionMetric]):
+    def __init__(self, score: str = "accuracy", granularity: str = "Exp", num_classes: int = 40):
+        if score not in SCORES or granularity not in GRANULARITY:
+            raise ValueError(f"score must be one of {list(SCORES)}, granularity one of "
+                             f"{list(GRANULARITY)}; got {score!r}, {granularity!r}")
+        reset_at, emit_at, mode = GRANULARITY[granularity]
+        super().__init__(ConfusionMetric(score, num_classes), reset_at=reset_at,
+                         emit_at=emit_at, mode=mode)
+        self._name = f"{SCORES[score]}_{granularity}"
+
+    def update(self, strategy) -> None:
+        self._metric.update(strategy.mb_output, strategy.mb_y)
+
+    def __str__(self) -> str:
+        return self._name
+
+
+def segmentation_metrics(
+    *,
+    minibatch: bool = False,
+    epoch: bool = False,
+    experience: bool = False,
+    stream: bool = False,
+    scores: tuple[str, ...] = ("accuracy", "miou"),
+    num_classes: int = 40,
+) -> list[SegmentationPluginMetric]:
+    """Plugin metrics for the chosen granularities (train: minibatch, epoch; eval: experience,
+    stream), one per score."""
+    chosen = [g for g, on in (("MB", minibatch), ("Epoch", epoch), ("Exp", experience),
+                              ("Stream", stream)) if on]
+    return [SegmentationPluginMetric(s, g, num_classes) for g in chosen for s in scores]

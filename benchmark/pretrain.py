@@ -1,0 +1,340 @@
+"""``scenecl pretrain``: supervised pre-training on the pre-training pool.
+
+Adam, polynomial learning-rate decay per step (``pretrain.lr`` → ``lr_end`` with ``poly_power``
+over ``schedule_epochs`` or ``epochs``), the shared augmentation, and a test of the pool's held-out
+scenes after every epoch. The result is cached by a hash of everything that changes it, at
+``<cache_dir>/pretrain/<hash>/model.pt``; ``last.pt`` is written after each epoch, and a killed
+run continues from it. Metrics go to MLflow (experiment ``pretrain``; by default a SQLite file in
+the cache folder).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from benchmark.augment import augment
+from benchmark.checkpoint import (
+    check_compatible,
+    load_checkpoint,
+    load_weights,
+    save_checkpoint,
+)
+from benchmark.config import Config, load_config
+from benchmark.data.cache import FrameArrays, load_frames
+from benchmark.data.splits import adaptation_split, pretrain_split
+from benchmark.datasets import IGNORE_INDEX, SegmentationDataset
+from benchmark.device import configure_threads, resolve_device, seed_everything
+from benchmark.errors import UserError
+from benchmark.evaluate import score_model
+from benchmark.models import build_model
+from benchmark.models.inference import inference_copy
+
+log = logging.getLogger(__name__)
+
+EVAL_BATCH = 16
+SCORES = ("accuracy", "miou", "mean_class_accuracy")
+
+
+# -- cache key --------------------------------------------------------------------------------
+def pretrain_key(cfg: Config) -> str:
+    """Hash of the settings that change the pre-trained network, and nothing else."""
+    d = cfg.to_dict()
+    data = dict(d["data"])
+    # adaptation-only settings and the cache location do not change the pool or the training
+    for k in ("frame_step", "adapt_fraction", "cache_dir"):
+        data.pop(k)
+    if data["pretrain_scenes"] != "rest":  # the adaptation scenes only matter by exclusion
+        data.pop("scenes")
+    model = dict(d["model"])
+    model.pop("pretrained_checkpoint")
+    pre = dict(d["pretrain"])
+    for k in ("num_workers", "log_mlflow"):
+        pre.pop(k)
+    key = {"data": data, "model": model, "pretrain": pre}
+    if data["source"] == "synthetic":
+        key["synthetic"] = d["synthetic"]
+    blob = json.dumps(key, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
+
+
+def pretrain_dir(cfg: Config) -> Path:
+    return Path(cfg.data.cache_dir) / "pretrain" / pretrain_key(cfg)
+
+
+def poly_lr(step: int, total: int, lr: float, lr_end: float, power: float) -> float:
+    """``lr`` decaying polynomially to ``lr_end`` at ``total`` steps (constant afterwards)."""
+    frac = min(step, total) / max(total, 1)
+    return (lr - lr_end) * (1.0 - frac) ** power + lr_end
+
+
+# -- MLflow -----------------------------------------------------------------------------------
+class Tracker:
+    """A thin MLflow client wrapper (explicit client: no global active-run state)."""
+
+    def __init__(self, cfg: Config, key: str, run_id: str | None):
+        from mlflow.tracking import MlflowClient
+
+        cache = Path(cfg.data.cache_dir).resolve()
+        cache.mkdir(parents=True, exist_ok=True)
+        uri = cfg.tracking.uri or f"sqlite:///{cache / 'mlflow.db'}"
+        self.client = MlflowClient(tracking_uri=uri)
+        exp = self.client.get_experiment_by_name("pretrain")
+        exp_id = exp.experiment_id if exp else self.client.create_experiment(
+            "pretrain", artifact_location=(cache / "mlartifacts").as_uri()
+        )
+        if run_id is not None:  # resuming: continue the interrupted run if it still exists
+            from mlflow.exceptions import MlflowException
+
+            try:
+                self.client.update_run(run_id, status="RUNNING")
+            except MlflowException:
+                log.warning("MLflow run %s of the interrupted pre-training is gone; "
+                            "starting a new one", run_id)
+                run_id = None
+        if run_id is None:
+            run = self.client.create_run(exp_id, run_name=f"pretrain-{key}",
+                                         tags={"pretrain_key": key, "config": cfg.name})
+            run_id = run.info.run_id
+            params = _flatten({"data": cfg.data.model_dump(mode="json"),
+                               "model": cfg.model.model_dump(mode="json"),
+                               "pretrain": cfg.pretrain.model_dump(mode="json")})
+            items = list(params.items())
+            for s in range(0, len(items), 100):  # MLflow caps a batch at 100 params
+                self.client.log_batch(run_id, params=[_param(k, v) for k, v in items[s:s + 100]])
+        self.run_id = run_id
+        log.info("MLflow: %s run %s", uri, run_id)
+
+    def log(self, metrics: dict, step: int) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        self.client.log_batch(
+            self.run_id, metrics=[Metric(k, float(v), now, step) for k, v in metrics.items()]
+        )
+
+    def finish(self, checkpoint: Path) -> None:
+        self.client.set_tag(self.run_id, "checkpoint", str(checkpoint))
+        self.client.set_terminated(self.run_id)
+
+    def killed(self) -> None:
+        self.client.set_terminated(self.run_id, status="KILLED")
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _param(k: str, v):
+    from mlflow.entities import Param
+
+    return Param(k, json.dumps(v) if not isinstance(v, str) else v)
+
+
+# -- training ---------------------------------------------------------------------------------
+def load_pool(cfg: Config) -> tuple[FrameArrays, FrameArrays]:
+    """(train, test) frames of the pre-training pool at the training resolution."""
+    train_refs, test_refs = pretrain_split(cfg)
+    args = (tuple(cfg.data.image_size), cfg.data.cache_dir, cfg.data.on_bad_frame)
+    return (load_frames(train_refs, *args, desc="pre-training frames"),
+            load_frames(test_refs, *args, desc="pre-training test frames"))
+
+
+def segmentation_loss(model, images, targets, aux: bool, aux_weight: float) -> torch.Tensor:
+    if not aux:
+        return F.cross_entropy(model(images), targets, ignore_index=IGNORE_INDEX)
+    logits, aux_logits = model.forward_with_aux(images)
+    loss = F.cross_entropy(logits, targets, ignore_index=IGNORE_INDEX)
+    for a in aux_logits:
+        loss = loss + aux_weight * F.cross_entropy(a, targets, ignore_index=IGNORE_INDEX)
+    return loss
+
+
+def source_test_scores(model, frames: FrameArrays, device) -> dict:
+    return score_model(inference_copy(model), frames.images, frames.labels, EVAL_BATCH,
+                       device).compute()
+
+
+def train_epoch(model, loader, optimizer, cfg: Config, gen, device, first_step: int,
+                total_steps: int, desc: str) -> tuple[float, float]:
+    """One pass over ``loader`` with per-step poly lr; returns (mean loss, last lr)."""
+    pc = cfg.pretrain
+    model.train()
+    losses = []
+    bar = tqdm(loader, desc=desc, leave=False)
+    for i, (images, targets) in enumerate(bar):
+        lr = poly_lr(first_step + i, total_steps, pc.lr, pc.lr_end, pc.poly_power)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        images, targets = augment(images.to(device, non_blocking=True),
+                                  targets.to(device, non_blocking=True), pc.augment, gen)
+        loss = segmentation_loss(model, images, targets, cfg.model.aux, cfg.model.aux_weight)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+        bar.set_postfix(loss=f"{losses[-1]:.3f}")
+    return float(np.mean(losses)), lr
+
+
+def train(cfg: Config, out: Path) -> Path:
+    """Pre-train into ``out`` (resuming from ``out/last.pt``); returns ``out/model.pt``."""
+    pc = cfg.pretrain
+    out.mkdir(parents=True, exist_ok=True)
+    configure_threads()
+    device = resolve_device(cfg.device)
+    train_set, test_set = load_pool(cfg)
+    if len(train_set) == 0 or len(test_set) == 0:
+        raise UserError(f"pre-training pool under {cfg.data.root} has {len(train_set)} train / "
+                        f"{len(test_set)} test frames; need both")
+    size = tuple(cfg.data.image_size)
+    key = pretrain_key(cfg)
+
+    gen = seed_everything(pc.seed)
+    model = build_model(cfg.model).to(device)
+    # foreach: one fused update over all tensors (~1.5x faster step on CPU, CUDA's default)
+    optimizer = torch.optim.Adam(model.parameters(), lr=pc.lr, weight_decay=pc.weight_decay,
+                                 foreach=True)
+    # drop the last partial batch (a batch of 1 breaks batch norm) unless it is the only one
+    loader = DataLoader(
+        SegmentationDataset.from_frames(train_set), batch_size=pc.batch_size, shuffle=True,
+        generator=gen, drop_last=len(train_set) >= pc.batch_size, num_workers=pc.num_workers,
+        pin_memory=device.type == "cuda",
+    )
+    steps_per_epoch = len(loader)
+    total_steps = (pc.schedule_epochs or pc.epochs) * steps_per_epoch
+
+    start, history, run_id, scores = 0, [], None, None
+    last = out / "last.pt"
+    if last.is_file():
+        ckpt = load_checkpoint(last, device)
+        if ckpt["extra"].get("pretrain_key") != key:
+            raise UserError(f"{last} belongs to another pre-training config; delete it")
+        load_weights(model, ckpt, last)
+        optimizer.load_state_dict(ckpt["optimizer"])
+        gen.set_state(ckpt["extra"]["rng"])
+        start, history = ckpt["epoch"], list(ckpt["extra"]["history"])
+        run_id = ckpt["extra"].get("mlflow_run_id")
+        log.info("resuming pre-training from %s (epoch %d of %d)", last, start, pc.epochs)
+    tracker = Tracker(cfg, key, run_id) if pc.log_mlflow else None
+
+    log.info("pre-training %s on %d frames (%d test), %d epochs x %d steps, device %s",
+             cfg.model.name, len(train_set), len(test_set), pc.epochs, steps_per_epoch, device)
+    try:
+        for epoch in range(start, pc.epochs):
+            t0 = time.perf_counter()
+            loss, lr = train_epoch(model, loader, optimizer, cfg, gen, device,
+                                   epoch * steps_per_epoch, total_steps,
+                                   f"pretrain epoch {epoch + 1}/{pc.epochs}")
+            seconds = time.perf_counter() - t0
+            scores = source_test_scores(model, test_set, device)
+            metrics = {"train_loss": loss, "lr": lr, "epoch_seconds": seconds,
+                       **{f"test_{k}": scores[k] for k in SCORES}}
+            history.append(metrics)
+            log.info("epoch %d/%d: loss %.4f, test accuracy %.4f, mIoU %.4f (%.0f s)",
+                     epoch + 1, pc.epochs, loss, scores["accuracy"], scores["miou"], seconds)
+            if tracker:
+                tracker.log(metrics, step=epoch + 1)
+            save_checkpoint(
+                last, model, cfg.model, size, config=cfg.to_dict(), metrics=metrics,
+                epoch=epoch + 1, optimizer=optimizer,
+                extra={"pretrain_key": key, "rng": gen.get_state(), "history": history,
+                       "mlflow_run_id": tracker.run_id if tracker else None},
+            )
+    except BaseException:  # killed or failed: a rerun resumes from last.pt
+        if tracker:
+            tracker.killed()
+        raise
+
+    final = scores if scores is not None else source_test_scores(model, test_set, device)
+    path = save_checkpoint(
+        out / "model.pt", model, cfg.model, size, config=cfg.to_dict(),
+        metrics={"source_test": final, "history": history}, epoch=pc.epochs,
+        extra={"pretrain_key": key},
+    )
+    last.unlink(missing_ok=True)
+    if tracker:
+        tracker.finish(path)
+    return path
+
+
+@contextlib.contextmanager
+def _exclusive(folder: Path):
+    """One pre-training per folder at a time (parallel runs wait for the first)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def ensure_pretrained(cfg: Config, force: bool = False) -> Path:
+    """Path of the pre-trained checkpoint for ``cfg``: ``model.pretrained_checkpoint`` if set
+    (checked against the config), else the cached result, training it first if missing."""
+    if cfg.model.pretrained_checkpoint:
+        path = Path(cfg.model.pretrained_checkpoint)
+        if force:
+            raise UserError("--force retrains the cached network; model.pretrained_checkpoint "
+                            f"is set to {path}: unset it to pre-train")
+        check_compatible(load_checkpoint(path), path, cfg.model, cfg.data.image_size)
+        return path
+    out = pretrain_dir(cfg)
+    model = out / "model.pt"
+    with _exclusive(out):
+        if force:
+            model.unlink(missing_ok=True)
+            (out / "last.pt").unlink(missing_ok=True)
+        if not model.is_file():
+            train(cfg, out)
+        else:
+            log.info("using cached pre-trained network %s", model)
+    return model
+
+
+def _gap_rows(cfg: Config, path: Path, device) -> list[tuple[str, dict]]:
+    """Scores on the adaptation scenes' test frames (the domain gap)."""
+    from benchmark.checkpoint import model_from_checkpoint
+
+    model, _ = model_from_checkpoint(path, device)
+    net = inference_copy(model)
+    rows = []
+    for scene in cfg.data.scenes:
+        _, test_refs = adaptation_split(cfg, scene)
+        frames = load_frames(test_refs, tuple(cfg.data.image_size), cfg.data.cache_dir,
+                             cfg.data.on_bad_frame, desc=f"{scene} test frames")
+        rows.append((scene, score_model(net, frames.images, frames.labels, EVAL_BATCH,
+                                        device).compute()))
+    return rows
+
+
+def cli(args) -> int:
+    cfg = load_config(args.config, args.overrides)
+    t0 = time.perf_counter()
+    path = ensure_pretrained(cfg, force=args.force)
+    ckpt = load_checkpoint(path)
+    print(f"pre-trained network: {path} ({time.perf_counter() - t0:.0f} s)")
+    src = (ckpt.get("metrics") or {}).get("source_test")
+    if src:
+        print(f"  pre-training pool test: accuracy {src['accuracy']:.4f}  mIoU {src['miou']:.4f}")
+    for scene, s in _gap_rows(cfg, path, resolve_device(cfg.device)):
+        print(f"  {scene} test frames:    accuracy {s['accuracy']:.4f}  mIoU {s['miou']:.4f}")
+    return 0

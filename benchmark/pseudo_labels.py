@@ -1,0 +1,270 @@
+"""``scenecl pseudo-label``: fuse one scene's labels in 3D and render them back per frame.
+
+    scenecl pseudo-label --scene data/synthetic/scans/scene0000_00 --labels gt --out OUT
+    scenecl pseudo-label --scene DIR --labels pred:PRED_DIR --out OUT --fallback prediction
+
+``--labels gt`` fuses ``label-filt`` (mapped to NYU40): GT-Pse, the upper bound. ``pred:DIR``
+fuses uint8 NYU40 PNGs ``DIR/<frame>.png`` of any resolution (read as the colour camera, its
+intrinsics scaled to the PNG size). Every frame with a valid pose gets ``OUT/<frame>.png``
+(uint8 NYU40 at the colour resolution; 0 = undefined), also frames whose depth was unusable.
+``fallback: prediction`` fills undefined pixels from the frame's own prediction (resampled to
+the colour resolution by nearest neighbour); with ``gt`` there is no prediction, so undefined
+pixels stay 0. Also written: ``mesh.ply`` (NYU40 colours), ``confidence.ply`` (viridis: dark =
+uncertain, yellow = certain, grey = no evidence), ``preview.png`` (three frames: image, ground
+truth, pseudo-label) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from pydantic import ValidationError
+from tqdm import tqdm
+
+from benchmark.config import MappingConfig, load_config
+from benchmark.data.scannet import ScanNetScene
+from benchmark.errors import BadFrameError, ConfigError, UserError
+from benchmark.figures import label_grid
+from mapping import PseudoLabelRenderer, SemanticVolume, apply_fallback, scale_intrinsics
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LabelSource:
+    """``gt`` (the scene's label-filt) or a folder of predicted PNGs."""
+
+    pred_dir: Path | None = None
+
+    @classmethod
+    def parse(cls, spec: str) -> LabelSource:
+        if spec == "gt":
+            return cls()
+        if spec.startswith("pred:") and spec[5:]:
+            d = Path(spec[5:])
+            if not d.is_dir():
+                raise UserError(f"--labels {spec}: {d} is not a folder of <frame>.png predictions")
+            return cls(d)
+        raise UserError(f"--labels {spec!r}: use 'gt' or 'pred:DIR'")
+
+    @property
+    def is_gt(self) -> bool:
+        return self.pred_dir is None
+
+    def read(self, scene: ScanNetScene, name: str) -> np.ndarray:
+        """NYU40 uint8 labels of one frame (ground truth at colour resolution, or the PNG)."""
+        if self.is_gt:
+            return scene.label(name)
+        path = self.pred_dir / f"{name}.png"
+        if not path.is_file():
+            raise BadFrameError(
+                f"{path}: prediction is missing. Predict every frame, or set data.on_bad_frame=skip"
+            )
+        try:
+            with Image.open(path) as im:
+                pred = np.asarray(im)
+        except OSError as e:
+            raise BadFrameError(f"{path}: cannot read prediction ({e})") from None
+        if pred.ndim != 2 or pred.dtype != np.uint8:
+            raise BadFrameError(
+                f"{path}: expected a single-channel uint8 PNG of NYU40 ids, got "
+                f"{pred.dtype} shape {pred.shape}"
+            )
+        return pred
+
+
+def mapping_section(cfg_mapping: MappingConfig, **flags) -> MappingConfig:
+    """The config's mapping section with the CLI flags that were given laid over it."""
+    given = {k: v for k, v in flags.items() if v is not None}
+    try:
+        return MappingConfig.model_validate({**cfg_mapping.model_dump(), **given})
+    except ValidationError as e:
+        errs = "; ".join(f"{'.'.join(map(str, x['loc']))}: {x['msg']}" for x in e.errors())
+        raise ConfigError(f"invalid mapping option: {errs}") from None
+
+
+def pseudo_label_scene(
+    scene: ScanNetScene,
+    source: LabelSource,
+    out_dir: str | Path,
+    mapping: MappingConfig,
+    on_bad_frame: str = "error",
+    progress: bool = True,
+) -> dict:
+    """Fuse, mesh and render one scene; writes the outputs and returns the summary."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    K_depth, K_color = scene.intrinsic_depth, scene.intrinsic_color
+    color_size = scene.color_size
+    skipped: dict[str, str] = {}
+
+    def bad(name: str, err: BadFrameError) -> None:
+        if on_bad_frame != "skip":
+            raise err
+        log.warning("skipping frame %s: %s", name, err)
+        skipped[name] = str(err)
+
+    # Poses first: frames with an invalid pose are neither fused nor rendered.
+    poses: dict[str, np.ndarray] = {}
+    for name in scene.frames:
+        try:
+            pose = scene.pose(name)
+        except BadFrameError as e:
+            bad(name, e)
+            continue
+        if pose is None:
+            skipped[name] = "invalid pose"
+        else:
+            poses[name] = pose
+
+    if not poses:
+        raise UserError(f"{scene.dir}: no frame has a valid pose; nothing to map")
+    volume = SemanticVolume.from_config(mapping)
+    integrate_ms: list[float] = []
+    predicted: set[str] = set()  # frames whose prediction could be read: the fallback
+    for name in tqdm(poses, desc=f"fusing {scene.name}", disable=not progress):
+        try:
+            labels = source.read(scene, name)
+            if not source.is_gt:
+                predicted.add(name)
+            depth = scene.depth(name)
+        except BadFrameError as e:
+            bad(name, e)
+            continue
+        K_label = scale_intrinsics(K_color, color_size, labels.shape)
+        t0 = time.perf_counter()
+        ok = volume.integrate(depth, K_depth, poses[name], labels, K_label)
+        integrate_ms.append((time.perf_counter() - t0) * 1e3)
+        if not ok:
+            skipped[name] = "no valid depth"
+
+    if volume.frames_integrated == 0:
+        raise UserError(f"{scene.dir}: no frame could be fused (see the skipped frames above)")
+    t0 = time.perf_counter()
+    renderer = PseudoLabelRenderer(volume, min_confidence=mapping.min_confidence)
+    mesh_s = time.perf_counter() - t0
+    fallback = "ignore" if source.is_gt else mapping.fallback
+    render_ms: list[float] = []
+    defined: list[float] = []
+    agreement = np.zeros(3, np.int64)  # labelled GT pixels, of them defined, of them correct
+    names = list(poses)
+    shown = {names[i] for i in np.linspace(0, len(names) - 1, min(3, len(names))).astype(int)}
+    preview: list[tuple] = []  # (image, ground truth or None, pseudo-label) of the shown frames
+    for name, pose in tqdm(poses.items(), desc=f"rendering {scene.name}", disable=not progress):
+        t0 = time.perf_counter()
+        labels, _ = renderer.render(pose, K_color, color_size)
+        render_ms.append((time.perf_counter() - t0) * 1e3)
+        defined.append(float((labels > 0).mean()))
+        if scene.has_labels:
+            agreement += _agreement(scene, name, labels)
+        if fallback == "prediction" and name in predicted:
+            labels = apply_fallback(labels, source.read(scene, name), "prediction")
+        Image.fromarray(labels).save(out / f"{name}.png")
+        if name in shown:
+            preview += _preview_frame(scene, name, labels)
+
+    if preview:
+        images, gts, pseudo = zip(*preview, strict=True)
+        rows = {"ground truth": np.stack(gts)} if all(g is not None for g in gts) else {}
+        rows["pseudo-label"] = np.stack(pseudo)
+        what = "ground truth" if source.is_gt else "predictions"
+        label_grid(np.stack(images), rows, out / "preview.png",
+                   title=f"{scene.name}: {what} fused in 3D and rendered back")
+    renderer.mesh.save(out / "mesh.ply", colors="labels")
+    renderer.mesh.save(out / "confidence.ply", colors="confidence")
+    frames_integrated = volume.frames_integrated
+    summary = {
+        "scene": scene.name,
+        "labels": "gt" if source.is_gt else f"pred:{source.pred_dir}",
+        "frames": len(scene.frames),
+        "frames_integrated": frames_integrated,
+        "frames_rendered": len(render_ms),
+        "frames_skipped": sorted(skipped, key=int),
+        "skip_reasons": {k: skipped[k] for k in sorted(skipped, key=int)},
+        "integrate_ms_median": _median(integrate_ms),
+        "render_ms_median": _median(render_ms),
+        "mesh_seconds": round(mesh_s, 3),
+        "render_size": list(color_size),
+        "defined_fraction_mean": _mean(defined),
+        "fallback": fallback,
+        "map_bytes": volume.memory_bytes(),
+        "voxels": volume.num_voxels,
+        "mean_confidence": volume.mean_confidence(),
+        # Rendered labels (before fallback) against the scene's ground truth, where it has one.
+        "gt_labelled_pixels": int(agreement[0]),
+        "gt_defined_fraction": _ratio(agreement[1], agreement[0]),
+        "gt_accuracy_defined": _ratio(agreement[2], agreement[1]),
+        "mesh_vertices": len(renderer.mesh.vertices),
+        "mesh_triangles": len(renderer.mesh),
+        "mapping": mapping.model_dump(mode="json"),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _preview_frame(scene: ScanNetScene, name: str, labels: np.ndarray) -> list[tuple]:
+    try:
+        return [(scene.color(name), scene.label(name) if scene.has_labels else None, labels)]
+    except BadFrameError:
+        return []
+
+
+def _agreement(scene: ScanNetScene, name: str, labels: np.ndarray) -> np.ndarray:
+    try:
+        gt = scene.label(name)
+    except BadFrameError:
+        return np.zeros(3, np.int64)
+    lab = gt > 0
+    hit = lab & (labels > 0)
+    return np.array([lab.sum(), hit.sum(), (hit & (labels == gt)).sum()], np.int64)
+
+
+def _ratio(a: int, b: int) -> float | None:
+    return round(float(a) / float(b), 5) if b else None
+
+
+def _median(xs: list[float]) -> float | None:
+    return round(float(np.median(xs)), 3) if xs else None
+
+
+def _mean(xs: list[float]) -> float | None:
+    return round(float(np.mean(xs)), 4) if xs else None
+
+
+def cli(args) -> int:
+    cfg = load_config(args.config, args.overrides)
+    mapping = mapping_section(
+        cfg.mapping,
+        voxel_size=args.voxel_size,
+        fallback=args.fallback,
+        min_confidence=args.min_confidence,
+    )
+    scene = ScanNetScene(args.scene)
+    source = LabelSource.parse(args.labels)
+    if source.is_gt and not scene.has_labels:
+        raise UserError(f"--labels gt: {scene.dir} has no label-filt/ folder")
+    s = pseudo_label_scene(scene, source, args.out, mapping, on_bad_frame=cfg.data.on_bad_frame)
+    lines = [
+        f"{s['scene']}: fused {s['frames_integrated']} frames, skipped "
+        f"{len(s['frames_skipped'])}; median integrate {s['integrate_ms_median']} ms, "
+        f"render {s['render_ms_median']} ms per frame",
+        f"map {s['map_bytes'] / 2**20:.1f} MiB, {s['voxels']} labelled voxels, "
+        f"{s['defined_fraction_mean']:.1%} of pixels defined on average",
+    ]
+    if s["gt_accuracy_defined"] is not None:
+        lines.append(
+            f"against ground truth: {s['gt_defined_fraction']:.1%} of labelled pixels defined, "
+            f"{s['gt_accuracy_defined']:.1%} of those correct"
+        )
+    lines.append(
+        f"wrote {s['frames_rendered']} pseudo-label PNGs, mesh.ply, confidence.ply and "
+        f"summary.json to {args.out}"
+    )
+    print("\n".join(lines))
+    return 0

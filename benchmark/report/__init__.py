@@ -1,0 +1,134 @@
+"""``scenecl report``: the paper's table (Markdown, LaTeX, CSV), paired statistics, the cost
+table, the sequential protocol's transfer summary, and figures, from a run's ``metrics.csv``.
+
+Outputs, in ``<results-dir>/<run>/`` unless ``--out`` says otherwise:
+
+- ``table.md`` / ``table.tex`` / ``table.csv``: Table tab:verify (``tables``), plus in table.md
+  the pseudo-labels' quality on the adaptation frames;
+- ``stats.md`` / ``stats.csv``: paired comparisons over scene × seed (``stats``);
+- ``cost.md`` / ``cost.csv``: time, steps, samples, memory per strategy and round (``cost``);
+- ``sequential.md`` and ``sequential_accuracy.png`` when the run is sequential (``sequential``);
+- ``paper.md`` for ScanNet runs (``data.source: scannet``): ours next to the published numbers;
+- ``bars_accuracy.png`` / ``bars_miou.png`` and the figures of ``figures_data/*.npz``
+  (``plots``).
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from benchmark.errors import UserError
+from benchmark.report import cost, paper, plots, sequential, stats, tables
+from benchmark.report.sources import RunData, from_mlflow, from_results
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Report:
+    out: Path
+    table: tables.ResultTable
+    markdown: str
+    files: list[Path] = field(default_factory=list)
+
+
+def write_report(run: RunData, out: str | Path) -> Report:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+
+    def write(name: str, text: str) -> None:
+        (out / name).write_text(text)
+        files.append(out / name)
+
+    table = tables.build_table(run.metrics, scenes=run.scenes, title=run.name, source=run.source)
+    markdown = f"## Run {run.name}\n\n" + tables.to_markdown(table)
+    if (run.metrics["stream"] == tables.PSEUDO_LABELS.stream).any():
+        pl = tables.build_table(
+            run.metrics, blocks=(tables.PSEUDO_LABELS,), scenes=run.scenes, title=run.name,
+            source=run.source,
+        )  # fmt: skip
+        markdown += f"\n## {tables.PSEUDO_LABELS.name}\n\n" + tables.to_markdown(pl)
+    write("table.md", markdown)
+    write("table.tex", tables.to_latex(table))
+    tables.to_csv(table, out / "table.csv")
+    files.append(out / "table.csv")
+
+    comparisons = stats.compare_all(table)
+    write("stats.md", f"## Paired comparisons, run {run.name}\n\n" + stats.to_markdown(comparisons))
+    stats.to_frame(comparisons).to_csv(out / "stats.csv", index=False)
+    files.append(out / "stats.csv")
+
+    costs = cost.cost_table(run.metrics)
+    write("cost.md", f"## Cost, run {run.name}\n\n" + cost.to_markdown(costs))
+    if not costs.empty:
+        costs.to_csv(out / "cost.csv", index=False)
+        files.append(out / "cost.csv")
+
+    seq = (
+        sequential.matrix_rows(run.sequential) if run.sequential is not None
+        else sequential.rows_from_metrics(run.metrics)
+    )  # fmt: skip
+    if seq is not None and not seq.empty:
+        write("sequential.md", f"## Sequential protocol, run {run.name}\n\n"
+              + sequential.to_markdown(seq))  # fmt: skip
+        matrices = {s: sequential.matrix(seq, s) for s in dict.fromkeys(seq["strategy"])}
+        files.append(plots.sequential_heatmap(
+            matrices, out / "sequential_accuracy.png", "accuracy (%)",
+            title=f"{run.name}: accuracy after each sequential step"))  # fmt: skip
+
+    if run.data_source == "scannet":
+        write("paper.md", f"## Run {run.name} next to Frey et al. 2022 (Table tab:verify)\n\n"
+              + paper.comparison_markdown(table) + "\n## The published table\n\n"
+              + tables.to_markdown(paper.paper_table()))  # fmt: skip
+
+    for metric in tables.METRICS:
+        files.append(plots.bar_chart(table, metric, out / f"bars_{metric}.png"))
+    if run.figures_data is not None:
+        files += plots.figures_from_data(run.figures_data, out)
+    return Report(out=out, table=table, markdown=markdown, files=files)
+
+
+def _log_to_mlflow(run: RunData, report: Report) -> None:
+    from benchmark.tracking import client
+
+    uri, run_id = run.mlflow
+    c = client(uri)
+    for f in report.files:
+        c.log_artifact(run_id, str(f), "report")
+
+
+def cli(args) -> int:
+    if args.tracking_uri:
+        with tempfile.TemporaryDirectory(prefix="scenecl-report-") as tmp:
+            runs = from_mlflow(args.tracking_uri, args.experiment or "scenecl", args.run, Path(tmp))
+            for run in runs:
+                if args.out:
+                    out = Path(args.out) / run.name if len(runs) > 1 else Path(args.out)
+                else:
+                    out = Path(args.results_dir) / run.name
+                report = write_report(run, out)
+                _log_to_mlflow(run, report)
+                _announce(report)
+        return 0
+    if args.experiment:
+        raise UserError("--experiment needs --tracking-uri (the MLflow server to read it from)")
+    if not args.run:
+        raise UserError(
+            "say which run: --run NAME (reads <results-dir>/NAME/metrics.csv) or "
+            "--tracking-uri URI [--experiment NAME] (reads the runs logged to MLflow)"
+        )
+    run = from_results(args.results_dir, args.run)
+    _announce(write_report(run, args.out or Path(args.results_dir) / args.run))
+    return 0
+
+
+def _announce(report: Report) -> None:
+    print(report.markdown)
+    print(f"report: {len(report.files)} files in {report.out}")
+
+
+__all__ = ["cli", "write_report", "Report", "RunData"]

@@ -1,0 +1,80 @@
+"""What each strategy spent: wall time, gradient steps, samples seen, peak memory and the
+replay buffer, per strategy and round (mean over the jobs, i.e. scenes × seeds, and total)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from benchmark.report.tables import markdown_table, method_order, pseudo_label_mask
+
+COST_COLUMNS = ("wall_s", "grad_steps", "samples_seen", "peak_rss_mb", "memory_bytes")
+JOB_KEYS = ("strategy", "round", "scene", "seed")
+
+
+def job_costs(df: pd.DataFrame) -> pd.DataFrame:
+    """One line per job: its cost columns (every row of a job carries the same)."""
+    if not set(JOB_KEYS) <= set(df.columns):
+        return pd.DataFrame()
+    d = df.copy()
+    for c in COST_COLUMNS:
+        d[c] = pd.to_numeric(d[c], errors="coerce") if c in d.columns else np.nan
+    return d.groupby(list(JOB_KEYS), dropna=False)[list(COST_COLUMNS)].max().reset_index()
+
+
+def cost_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Per strategy and round: number of jobs, mean and total of time/steps/samples, peak RSS
+    (max) and buffer bytes (mean)."""
+    jobs = job_costs(df)
+    if jobs.empty:
+        return jobs
+    g = jobs.groupby(["strategy", "round"], sort=True)
+    nets = df[~pseudo_label_mask(df["method"])]
+    made = nets.groupby(["strategy", "round"])["method"].agg(lambda m: ", ".join(method_order(m)))
+    out = pd.DataFrame({
+        "methods": made.reindex(g.size().index).fillna(""),
+        "jobs": g.size(),
+        "wall_s_mean": g["wall_s"].mean(), "wall_s_total": g["wall_s"].sum(min_count=1),
+        "grad_steps_mean": g["grad_steps"].mean(),
+        "grad_steps_total": g["grad_steps"].sum(min_count=1),
+        "samples_seen_mean": g["samples_seen"].mean(),
+        "samples_seen_total": g["samples_seen"].sum(min_count=1),
+        "peak_rss_mb_max": g["peak_rss_mb"].max(), "memory_bytes_mean": g["memory_bytes"].mean(),
+    })  # fmt: skip
+    return out.reset_index()
+
+
+def _num(v, fmt: str) -> str:
+    return "–" if v is None or not np.isfinite(v) else format(v, fmt)
+
+
+def to_markdown(table: pd.DataFrame) -> str:
+    if table.empty:
+        return "No cost columns in metrics.csv.\n"
+    header = [
+        "Strategy", "Round", "Methods", "Jobs", "Wall/job (s)", "Wall total (min)",
+        "Steps/job", "Steps total", "Samples/job", "Samples total", "Peak RSS (MB)",
+        "Buffer (MiB)",
+    ]  # fmt: skip
+    rows = [
+        [
+            str(r.strategy), str(r.round), r.methods, str(r.jobs), _num(r.wall_s_mean, ".1f"),
+            _num(r.wall_s_total / 60, ".1f"), _num(r.grad_steps_mean, ",.0f"),
+            _num(r.grad_steps_total, ",.0f"), _num(r.samples_seen_mean, ",.0f"),
+            _num(r.samples_seen_total, ",.0f"), _num(r.peak_rss_mb_max, ",.0f"),
+            _num(r.memory_bytes_mean / 2**20, ",.1f"),
+        ]  # fmt: skip
+        for r in table.itertuples()
+    ]
+    total = table[["wall_s_total", "grad_steps_total", "samples_seen_total"]].sum(min_count=1)
+    rows.append([
+        "**all**", "", "", str(int(table["jobs"].sum())), "", _num(total.wall_s_total / 60, ".1f"),
+        "", _num(total.grad_steps_total, ",.0f"), "", _num(total.samples_seen_total, ",.0f"),
+        _num(table["peak_rss_mb_max"].max(), ",.0f"), "",
+    ])  # fmt: skip
+    intro = (
+        "Per strategy and round; per-job values are means over scenes × seeds. Round 0 of "
+        "`pretrained` is the reference job (evaluation and 1-Pse/GT-Pse mapping, no training). "
+        "Peak RSS: the largest over the jobs. Buffer: the replay memory's bytes.\n\n"
+    )
+    return intro + markdown_table(header, rows, "lrlrrrrrrrrr")

@@ -1,0 +1,224 @@
+"""Report figures (matplotlib, headless): per-scene bars, the sequential heatmap, and the
+figures that need arrays (qualitative grid, multi-view consistency).
+
+Precomputed arrays can be left in ``runs/<run>/figures_data/`` as ``.npz`` files:
+
+- ``qualitative_<scene>.npz``: ``images`` (N, H, W, 3) uint8 RGB, and one (N, H, W) array of
+  NYU40 ids (0 = undefined) per label row, its key being the row name, e.g. ``1-Pred``,
+  ``1-Pse``, ``2-Pred``, ``GT`` (rows are drawn in that order, other keys after them);
+- ``consistency_<scene>.npz``: ``conf_1pred`` and ``conf_2pred``, 1-D voxel confidences (the
+  voxel's maximum class posterior, in [0, 1]) of the maps fused from 1-Pred and from 2-Pred
+  predictions, and optionally ``view_1pred`` / ``view_2pred``, (H, W, 3) renderings of the
+  meshes coloured by confidence.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from benchmark.errors import UserError
+from benchmark.figures import _pyplot, label_grid
+from benchmark.report.tables import METRICS, UPPER_BOUND, ResultTable, is_pseudo_label
+
+QUALITATIVE_ORDER = ("1-Pred", "1-Pse", "2-Pred", "2-Pse", "3-Pred", "GT-Pse", "GT")
+HIGH_CONFIDENCE = 0.9
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    _pyplot().close(fig)
+    return path
+
+
+def method_colors(methods: list[str]) -> dict[str, tuple]:
+    """A stable colour per method (tab20), GT-Pse in grey."""
+    plt = _pyplot()
+    cmap = plt.get_cmap("tab20")
+    colors = {m: cmap(i % 20) for i, m in enumerate(m for m in methods if m != UPPER_BOUND)}
+    colors[UPPER_BOUND] = (0.75, 0.75, 0.75, 1.0)
+    return colors
+
+
+def bar_chart(table: ResultTable, metric: str, path: str | Path) -> Path:
+    """Grouped bars per scene (and AVG), one panel per block; error bars = std over seeds.
+    Pseudo-labels are hatched."""
+    plt = _pyplot()
+    blocks = [b for b in table.blocks if table.methods(b)]
+    all_methods = list(dict.fromkeys(m for b in blocks for m in table.methods(b)))
+    colors = method_colors(all_methods)
+    widths = [max(len(table.methods(b)), 1) for b in blocks]
+    fig, axes = plt.subplots(
+        1, len(blocks), figsize=(2.0 + 0.16 * len(table.rows) * sum(widths), 3.6),
+        squeeze=False, width_ratios=widths, layout="constrained", sharey=True,
+    )  # fmt: skip
+    x = np.arange(len(table.rows))
+    for ax, b in zip(axes[0], blocks, strict=True):
+        methods = table.methods(b)
+        w = 0.8 / len(methods)
+        for k, m in enumerate(methods):
+            cells = [table.cell(metric, b, m, r) for r in table.rows]
+            mean = np.array([c[0] if c else np.nan for c in cells])
+            std = np.array([c[1] if c else np.nan for c in cells])
+            ax.bar(
+                x - 0.4 + (k + 0.5) * w, mean, w, yerr=np.nan_to_num(std), capsize=1.5,
+                color=colors[m], label=table.header(m), edgecolor="white", linewidth=0.3,
+                hatch="///" if is_pseudo_label(m) else None, error_kw={"linewidth": 0.6},
+            )  # fmt: skip
+        ax.set_xticks(x, table.rows, rotation=30 if len(table.rows) > 4 else 0, fontsize=8)
+        ax.set_title(b.name, fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_axisbelow(True)
+    axes[0, 0].set_ylabel(f"{METRICS[metric]} (%)")
+    handles, labels = {}, {}
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+            labels.setdefault(lab, lab)
+    fig.legend(
+        handles.values(), labels.values(), loc="outside lower center", ncol=min(len(labels), 7),
+        fontsize=7, frameon=False,
+    )  # fmt: skip
+    fig.suptitle(f"{table.title}: {METRICS[metric]} per scene", fontsize=10)
+    return _save(fig, path)
+
+
+def sequential_heatmap(
+    matrices: dict[str, pd.DataFrame], path: str | Path, label: str, title: str | None = None
+) -> Path:
+    """One heatmap per strategy: training step (rows) × evaluated scene (columns), values in
+    percent written in the cells."""
+    plt = _pyplot()
+    n = len(matrices)
+    first = next(iter(matrices.values()))
+    fig, axes = plt.subplots(
+        1, n, figsize=(1.2 + 0.75 * first.shape[1] * n, 1.2 + 0.5 * first.shape[0]),
+        squeeze=False, layout="constrained",
+    )  # fmt: skip
+    vals = np.concatenate([np.asarray(R, float).ravel() for R in matrices.values()])
+    vmin, vmax = np.nanmin(vals), np.nanmax(vals)
+    for ax, (name, R) in zip(axes[0], matrices.items(), strict=True):
+        a = np.asarray(R, float)
+        im = ax.imshow(a, cmap="viridis", vmin=vmin, vmax=vmax, aspect="auto")
+        for (i, j), v in np.ndenumerate(a):
+            if np.isfinite(v):
+                light = v < vmin + 0.6 * (vmax - vmin)
+                ax.text(j, i, f"{v:.1f}", ha="center", va="center", fontsize=7,
+                        color="white" if light else "black")  # fmt: skip
+        ax.set_xticks(range(a.shape[1]), list(R.columns), rotation=45, ha="right", fontsize=7)
+        ax.set_yticks(range(a.shape[0]), list(R.index), fontsize=7)
+        ax.set_xlabel("evaluated scene", fontsize=8)
+        ax.set_title(name, fontsize=9)
+    axes[0, 0].set_ylabel("training step: scene", fontsize=8)
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label=label)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+# -- figures from arrays -------------------------------------------------------------------------
+
+
+def qualitative_figure(
+    images: np.ndarray, rows: dict[str, np.ndarray], path: str | Path, title: str | None = None
+) -> Path:
+    """The paper's qualitative grid (Fig. scannet_matrix): RGB frames, then one row of NYU40
+    label images per source."""
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images must be (N, H, W, 3) RGB; got shape {images.shape}")
+    for name, lab in rows.items():
+        if np.shape(lab)[:1] != images.shape[:1] or np.ndim(lab) != 3:
+            raise ValueError(
+                f"label row {name!r} must be (N, H, W) with N = {len(images)}; got {np.shape(lab)}"
+            )
+    return label_grid(images, rows, path, title=title)
+
+
+def _confidence(values, name: str) -> np.ndarray:
+    c = np.asarray(values, float).ravel()
+    c = c[np.isfinite(c)]
+    if c.size == 0 or c.min() < 0 or c.max() > 1:
+        raise ValueError(f"{name} must be voxel confidences in [0, 1]; got {c.size} values")
+    return c
+
+
+def consistency_figure(
+    conf_1pred, conf_2pred, path: str | Path, mesh_views=None, title: str | None = None
+) -> Path:
+    """Multi-view consistency (Fig. scannet_certainty): voxel confidence of the map fused from
+    1-Pred predictions vs from 2-Pred predictions. Voxels whose fused predictions disagree have
+    low confidence, so a shift to the right is a gain in consistency. ``mesh_views``: optional
+    two (H, W, 3) images (a sequence, or a dict label → image) drawn above the histogram."""
+    plt = _pyplot()
+    c1, c2 = _confidence(conf_1pred, "conf_1pred"), _confidence(conf_2pred, "conf_2pred")
+    if isinstance(mesh_views, dict):
+        views = list(mesh_views.items())
+    elif mesh_views is not None:
+        views = list(zip(("1-Pred map", "2-Pred map"), mesh_views, strict=False))
+    else:
+        views = []
+    if views:
+        fig = plt.figure(figsize=(7.5, 6.2), layout="constrained")
+        grid = fig.add_gridspec(2, len(views), height_ratios=[1.2, 1])
+        for k, (name, img) in enumerate(views):
+            ax = fig.add_subplot(grid[0, k])
+            ax.imshow(np.asarray(img))
+            ax.set_title(name, fontsize=9)
+            ax.axis("off")
+        ax = fig.add_subplot(grid[1, :])
+    else:
+        fig, ax = plt.subplots(figsize=(6.5, 3.4), layout="constrained")
+    bins = np.linspace(0, 1, 41)
+    for c, name, color in ((c1, "1-Pred", "tab:orange"), (c2, "2-Pred", "tab:blue")):
+        ax.hist(c, bins=bins, weights=np.full(c.size, 100.0 / c.size), alpha=0.55, color=color,
+                label=f"{name}: mean {c.mean():.3f}, {c.size:,} voxels")  # fmt: skip
+        ax.axvline(c.mean(), color=color, linestyle="--", linewidth=1)
+    ax.set_xlabel("voxel confidence (max class posterior)")
+    ax.set_ylabel("voxels (%)")
+    ax.legend(fontsize=8, frameon=False, loc="upper left")
+    hi1, hi2 = 100 * (c1 >= HIGH_CONFIDENCE).mean(), 100 * (c2 >= HIGH_CONFIDENCE).mean()
+    head = f"{title}: " if title else ""
+    ax.set_title(
+        f"{head}mean confidence {c1.mean():.3f} (1-Pred) → {c2.mean():.3f} (2-Pred); "
+        f"≥ {HIGH_CONFIDENCE}: {hi1:.1f}% → {hi2:.1f}%",
+        fontsize=9,
+    )
+    return _save(fig, path)
+
+
+def figures_from_data(folder: str | Path, out: str | Path) -> list[Path]:
+    """Draw every ``qualitative_*.npz`` / ``consistency_*.npz`` in ``folder`` into ``out``."""
+    folder, out = Path(folder), Path(out)
+    made = []
+    for f in sorted(folder.glob("qualitative_*.npz")):
+        with np.load(f) as z:
+            if "images" not in z.files:
+                raise UserError(f"{f}: needs an 'images' array (N, H, W, 3) next to label rows")
+            names = [k for k in QUALITATIVE_ORDER if k in z.files]
+            names += sorted(k for k in z.files if k not in names and k != "images")
+            try:
+                made.append(qualitative_figure(
+                    z["images"], {k: z[k] for k in names}, out / f"{f.stem}.png",
+                    title=f.stem.removeprefix("qualitative_"),
+                ))  # fmt: skip
+            except ValueError as e:
+                raise UserError(f"{f}: {e}") from None
+    for f in sorted(folder.glob("consistency_*.npz")):
+        with np.load(f) as z:
+            missing = [k for k in ("conf_1pred", "conf_2pred") if k not in z.files]
+            if missing:
+                raise UserError(f"{f}: missing array(s) {', '.join(missing)}")
+            views = [z[k] for k in ("view_1pred", "view_2pred") if k in z.files]
+            try:
+                made.append(consistency_figure(
+                    z["conf_1pred"], z["conf_2pred"], out / f"{f.stem}.png",
+                    mesh_views=views or None, title=f.stem.removeprefix("consistency_"),
+                ))  # fmt: skip
+            except ValueError as e:
+                raise UserError(f"{f}: {e}") from None
+    return made

@@ -1,0 +1,453 @@
+"""The paper's results table (tab:verify) from ``metrics.csv``: cells, marks, and its Markdown,
+LaTeX and CSV renderings.
+
+A table has one row per scene plus ``AVG`` and, per metric (accuracy, mIoU), column blocks:
+*Adaptation* (each scene's test frames, stream ``test``) and *Generalization* (the pre-training
+test split, stream ``pretrain_test``). Values are percentages. With several seeds a cell is the
+mean ± sample std over seeds; the AVG row averages the scenes per seed first, then over seeds.
+
+Marks, per row and block, compared at the displayed precision (ties are all marked):
+**bold** = best network (Pred/FT/URMA/other strategies; in Generalization the un-adapted 1-Pred,
+the reference every adapted network is measured against, does not compete — as in the paper);
+underline = best pseudo-label (GT-Pse, the upper bound, does not compete). A mark needs at least
+two competitors.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from benchmark.errors import UserError
+
+
+@dataclass(frozen=True)
+class Block:
+    name: str
+    stream: str
+    short: str = ""  # Markdown header prefix (Markdown has no grouped headers)
+    bold_excludes: tuple[str, ...] = ()
+
+
+ADAPTATION = Block("Adaptation", "test")
+GENERALIZATION = Block("Generalization", "pretrain_test", short="Gen.", bold_excludes=("1-Pred",))
+PSEUDO_LABELS = Block("Pseudo-labels on the adaptation frames", "adapt")
+PAPER_BLOCKS = (ADAPTATION, GENERALIZATION)
+
+METRICS = {"accuracy": "accuracy", "miou": "mIoU"}  # metrics.csv column → the paper's label
+AVG = "AVG"
+UPPER_BOUND = "GT-Pse"
+# The paper's column order; other methods follow (by round, networks first), GT-Pse comes last.
+PAPER_ORDER = (
+    "1-Pred", "1-Pse", "URMA", "URMA (last)", "2-FT", "3-FT", "2-Pred", "2-Pse", "3-Pred", "3-Pse",
+)  # fmt: skip
+REQUIRED_COLUMNS = ("seed", "scene", "method", "stream", "accuracy", "miou")
+DIGITS = 1
+
+
+def is_pseudo_label(method: str) -> bool:
+    """``1-Pse``, ``2-Pse (finetune)``, ``GT-Pse``: labels rendered from a map, not a network."""
+    return re.match(r"^[^\s-]+-Pse\b", method) is not None
+
+
+def pseudo_label_mask(methods: pd.Series) -> np.ndarray:
+    return np.array([is_pseudo_label(str(m)) for m in methods], dtype=bool)
+
+
+def method_order(methods) -> list[str]:
+    def key(m: str):
+        if m == UPPER_BOUND:
+            return (2, 0, 0, m)
+        if m in PAPER_ORDER:
+            return (0, PAPER_ORDER.index(m), 0, m)
+        r = re.match(r"^(\d+)-", m)
+        return (1, int(r.group(1)) if r else 99, int(is_pseudo_label(m)), m)
+
+    return sorted(set(methods), key=key)
+
+
+def check_metrics(df: pd.DataFrame, source: str = "metrics.csv") -> pd.DataFrame:
+    """Validate and normalise a metrics table (types, string scene names)."""
+    missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
+    if missing:
+        raise UserError(
+            f"{source}: missing column(s) {', '.join(missing)}; it must have the columns of "
+            "benchmark.jobs.COLUMNS (written by `scenecl run`). Regenerate it with `scenecl run`"
+        )
+    if df.empty:
+        raise UserError(f"{source} has no rows; run `scenecl run` to fill it")
+    df = df.copy()
+    for c in ("scene", "method", "stream", "eval_scene", "selection", "strategy"):
+        if c in df.columns:
+            df[c] = df[c].astype("string").str.strip()
+    for c in ("accuracy", "miou"):
+        df[c] = pd.to_numeric(df[c], errors="coerce")
+        bad = df[c].notna() & ~df[c].between(0.0, 1.0)
+        if bad.any():
+            raise UserError(
+                f"{source}: column {c} must be a fraction in [0, 1]; row {int(bad.idxmax()) + 2} "
+                f"has {df.loc[bad.idxmax(), c]}"
+            )
+    df["seed"] = pd.to_numeric(df["seed"], errors="coerce")
+    if df["seed"].isna().any():
+        raise UserError(f"{source}: column seed must be an integer in every row")
+    df["seed"] = df["seed"].astype(int)
+    return df
+
+
+@dataclass
+class ResultTable:
+    """Cells of the results table. ``values``: one value (%) per block, metric, method, row
+    (scene or AVG) and seed. ``cells``: their mean, std (NaN with one seed), n and mark."""
+
+    values: pd.DataFrame
+    scenes: list[str]
+    blocks: tuple[Block, ...]
+    frames: dict[str, tuple[float, float]] = field(default_factory=dict)
+    display: dict[str, str] = field(default_factory=dict)  # method → header text
+    notes: list[str] = field(default_factory=list)
+    title: str = "results"
+    cells: pd.DataFrame = field(init=False)
+
+    def __post_init__(self):
+        g = self.values.groupby(["block", "metric", "method", "row"], sort=False)["value"]
+        cells = g.agg(mean="mean", std="std", n="count").reset_index()
+        cells["mark"] = _marks(cells, self.blocks)
+        self.cells = cells.set_index(["metric", "block", "method", "row"]).sort_index()
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted(self.values["seed"].unique().tolist())
+
+    @property
+    def rows(self) -> list[str]:
+        return [*self.scenes, AVG]
+
+    def methods(self, block: Block) -> list[str]:
+        return method_order(self.values.loc[self.values["block"] == block.name, "method"])
+
+    @property
+    def columns(self) -> list[tuple[Block, str]]:
+        return [(b, m) for b in self.blocks for m in self.methods(b)]
+
+    def cell(self, metric: str, block: Block | str, method: str, row: str):
+        """(mean, std, mark) or None where there is no value."""
+        name = block.name if isinstance(block, Block) else block
+        key = (metric, name, method, row)
+        if key not in self.cells.index:
+            return None
+        c = self.cells.loc[key]
+        return float(c["mean"]), float(c["std"]), str(c["mark"])
+
+    def header(self, method: str) -> str:
+        return self.display.get(method, method)
+
+
+def _marks(cells: pd.DataFrame, blocks: tuple[Block, ...]) -> pd.Series:
+    excluded = {(b.name, m) for b in blocks for m in b.bold_excludes}
+    is_pse = pd.Series(pseudo_label_mask(cells["method"]), index=cells.index)
+    is_ref = pd.Series(
+        [(b, m) in excluded for b, m in zip(cells["block"], cells["method"], strict=True)],
+        index=cells.index,
+    )
+    shown = cells["mean"].map(lambda v: float(f"{v:.{DIGITS}f}"))  # compare what is displayed
+    mark = pd.Series("", index=cells.index, dtype=object)
+    for name, eligible in (
+        ("bold", ~is_pse & ~is_ref),
+        ("underline", is_pse & (cells["method"] != UPPER_BOUND)),
+    ):
+        ok = eligible & cells["mean"].notna()
+        v = shown[ok]
+        g = v.groupby([cells.loc[ok, "block"], cells.loc[ok, "metric"], cells.loc[ok, "row"]])
+        best = (v == g.transform("max")) & (g.transform("size") >= 2)
+        mark[best[best].index] = name
+    return mark
+
+
+def build_table(
+    df: pd.DataFrame,
+    blocks: tuple[Block, ...] = PAPER_BLOCKS,
+    scenes: list[str] | None = None,
+    title: str = "results",
+    source: str = "metrics.csv",
+) -> ResultTable:
+    """The table of ``metrics.csv`` rows (fractions) in ``blocks``; ``scenes`` fixes the row
+    order (default: order of appearance). In the sequential protocol, a scene's Adaptation
+    cell is its score right after it was trained on (rows with ``eval_scene == scene``)."""
+    df = check_metrics(df, source)
+    notes: list[str] = []
+    parts = []
+    for b in blocks:
+        s = df[df["stream"] == b.stream]
+        if b.stream == "test" and "eval_scene" in s.columns:
+            s = s[s["eval_scene"].isna() | (s["eval_scene"] == s["scene"])]
+        for metric in METRICS:
+            parts.append(
+                pd.DataFrame({
+                    "block": b.name, "metric": metric, "method": s["method"].astype(str),
+                    "row": s["scene"].astype(str), "seed": s["seed"], "value": 100.0 * s[metric],
+                })  # fmt: skip
+            )
+    values = pd.concat(parts, ignore_index=True).dropna(subset=["value"])
+    if values.empty:
+        streams = ", ".join(b.stream for b in blocks)
+        raise UserError(f"{source}: no rows with stream in ({streams}); nothing to tabulate")
+    keys = ["block", "metric", "method", "row", "seed"]
+    dup = values.duplicated(keys, keep=False)
+    if dup.any():
+        names = sorted(set(values.loc[dup, "method"]))
+        notes.append(f"several rows per scene and seed for {', '.join(names)}: averaged")
+        values = values.groupby(keys, as_index=False, sort=False)["value"].mean()
+
+    present = list(dict.fromkeys(values["row"]))
+    order = [s for s in (scenes or []) if s in present]
+    order += [s for s in present if s not in order]
+    values = values[values["row"].isin(order)]
+
+    per_seed = values.groupby(["block", "metric", "method", "seed"], sort=False)["value"]
+    avg = per_seed.agg(value="mean", n_scenes="count").reset_index()
+    partial = avg[avg["n_scenes"] < len(order)]
+    for m in sorted(set(partial["method"])):
+        notes.append(f"AVG of {m} is over fewer than the {len(order)} scenes (missing results)")
+    avg = avg.drop(columns="n_scenes").assign(row=AVG)
+    values = pd.concat([values, avg], ignore_index=True)
+
+    display = {}
+    if "selection" in df.columns:
+        oracle = df.loc[df["selection"].fillna("").str.startswith("oracle"), "method"]
+        for m in sorted(set(oracle.astype(str)) & set(values["method"])):
+            display[m] = f"{m} (oracle)"
+            notes.append(
+                f"{m} (oracle): the best of its epochs chosen on the test frames (as in the "
+                "paper), an advantage the other methods do not get"
+            )
+    return ResultTable(
+        values=values, scenes=order, blocks=blocks, frames=frame_counts(df), display=display,
+        notes=notes, title=title,
+    )  # fmt: skip
+
+
+def frame_counts(df: pd.DataFrame) -> dict[str, tuple[float, float]]:
+    """Train/test frame counts per scene, from the reference (1-Pred) rows where present."""
+    if "train_frames" not in df.columns or "test_frames" not in df.columns:
+        return {}
+    d = df[["scene", "method", "train_frames", "test_frames"]].copy()
+    for c in ("train_frames", "test_frames"):
+        d[c] = pd.to_numeric(d[c], errors="coerce")
+    d = d.dropna(subset=["train_frames", "test_frames"])
+    d["ref"] = d["method"] != "1-Pred"  # False sorts first
+    d = d.sort_values("ref", kind="stable").drop_duplicates("scene")
+    return {
+        str(s): (float(a), float(b))
+        for s, a, b in zip(d["scene"], d["train_frames"], d["test_frames"], strict=True)
+    }
+
+
+# -- formatting --------------------------------------------------------------------------------
+
+
+def format_number(v: float) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:.{DIGITS}f}"
+
+
+def format_cell(cell) -> str:
+    if cell is None or not np.isfinite(cell[0]):
+        return "–"
+    mean, std, _ = cell
+    return format_number(mean) + (f" ± {std:.{DIGITS}f}" if np.isfinite(std) else "")
+
+
+def _frames_text(table: ResultTable, row: str) -> tuple[str, str]:
+    f = table.frames.get(row)
+    return ("-", "-") if f is None else (f"{f[0]:.0f}", f"{f[1]:.0f}")
+
+
+def markdown_table(header: list[str], rows: list[list[str]], align: str | None = None) -> str:
+    """A GitHub Markdown table; ``align`` is one character per column, ``l`` or ``r``."""
+    align = align or "l" * len(header)
+    rule = ["---:" if a == "r" else ":---" for a in align]
+    lines = [header, rule, *rows]
+    return "\n".join("| " + " | ".join(cells) + " |" for cells in lines) + "\n"
+
+
+def legend(table: ResultTable) -> str:
+    seeds = table.seeds
+    spread = f"mean ± std over {len(seeds)} seeds" if len(seeds) > 1 else f"seed {seeds[0]}"
+    parts = [f"Percent; {spread}."]
+    names = {b.name for b in table.blocks}
+    if ADAPTATION.name in names:
+        parts.append("Adaptation: each scene's test frames.")
+    if GENERALIZATION.name in names:
+        parts.append("Gen.: the pre-training test split.")
+    pse = pseudo_label_mask(table.values["method"])
+    if (~pse).any():
+        parts.append("**Bold**: best network per row (Gen.: best adapted network).")
+    if pse.any():
+        parts.append("<u>Underlined</u>: best pseudo-label (GT-Pse, the upper bound, excluded).")
+    return " ".join(parts)
+
+
+def to_markdown(table: ResultTable, heading_level: int = 3) -> str:
+    out = []
+    h = "#" * heading_level
+    for metric, label in METRICS.items():
+        header = ["Scene", "Train", "Test"]
+        header += [f"{b.short} {table.header(m)}".strip() for b, m in table.columns]
+        rows = []
+        for row in table.rows:
+            cells = [f"**{row}**" if row == AVG else row, *_frames_text(table, row)]
+            for b, m in table.columns:
+                c = table.cell(metric, b, m, row)
+                text = format_cell(c)
+                if c and c[2] == "bold":
+                    text = f"**{text}**"
+                elif c and c[2] == "underline":
+                    text = f"<u>{text}</u>"
+                cells.append(text)
+            rows.append(cells)
+        align = "lrr" + "r" * len(table.columns)
+        out.append(f"{h} {label} (%)\n\n" + markdown_table(header, rows, align))
+    text = "\n".join(out) + "\n" + legend(table) + "\n"
+    if table.notes:
+        text += "\n" + "\n".join(f"- {n}" for n in table.notes) + "\n"
+    return text
+
+
+def to_csv(table: ResultTable, path: str | Path | None = None) -> pd.DataFrame:
+    """The table as plain numbers: one line per metric and row, a column per block:method
+    (``…:std`` columns too when there are several seeds)."""
+    several = len(table.seeds) > 1
+    recs = []
+    for metric in METRICS:
+        for row in table.rows:
+            f = table.frames.get(row, (np.nan, np.nan))
+            rec = {"metric": metric, "scene": row, "train_frames": f[0], "test_frames": f[1]}
+            for b, m in table.columns:
+                c = table.cell(metric, b, m, row)
+                rec[f"{b.name}:{m}"] = round(c[0], 4) if c else np.nan
+                if several:
+                    rec[f"{b.name}:{m}:std"] = round(c[1], 4) if c else np.nan
+            recs.append(rec)
+    out = pd.DataFrame(recs)
+    out[["train_frames", "test_frames"]] = out[["train_frames", "test_frames"]].astype("Int64")
+    if path is not None:
+        out.to_csv(path, index=False)
+    return out
+
+
+# -- LaTeX -------------------------------------------------------------------------------------
+
+_TEX_SPECIAL = {
+    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
+}  # fmt: skip
+
+
+def tex_escape(text: str) -> str:
+    return "".join(_TEX_SPECIAL.get(ch, ch) for ch in str(text))
+
+
+def _tex_cell(cell) -> str:
+    if cell is None or not np.isfinite(cell[0]):
+        return "--"
+    mean, std, mark = cell
+    text = format_number(mean)
+    if mark == "bold":
+        text = rf"\textbf{{{text}}}"
+    elif mark == "underline":
+        text = rf"\underline{{{text}}}"
+    if np.isfinite(std):
+        text += rf"{{\scriptsize$\pm${std:.{DIGITS}f}}}"
+    return text
+
+
+def _tex_layout(table: ResultTable) -> tuple[list[str], list[tuple]]:
+    """Column spec and slots, as in the paper: block label, Scene, Train, Test, then per block
+    a spacer column and the methods (Adaptation with a spacer between methods)."""
+    spec = ["c", "l", "r", "r"]
+    slots: list[tuple] = [("label",), ("scene",), ("train",), ("test",)]
+    for i, b in enumerate(table.blocks):
+        spec.append("c")
+        slots.append(("spacer",))
+        for j, m in enumerate(table.methods(b)):
+            if i == 0 and j > 0:
+                spec.append("c")
+                slots.append(("spacer",))
+            spec.append("r")
+            slots.append(("method", b, m))
+    return spec, slots
+
+
+def to_latex(table: ResultTable, caption: str | None = None, label: str | None = None) -> str:
+    """A ``table*`` fragment in the paper's layout. Needs booktabs, multirow, graphicx."""
+    spec, slots = _tex_layout(table)
+    ncol = len(spec)
+    groups = [("Frames", 3, 4)]  # (title, first, last), 1-based columns
+    for b in table.blocks:
+        idx = [k + 1 for k, s in enumerate(slots) if s[0] == "method" and s[1] == b]
+        if idx:
+            groups.append((b.name, idx[0], idx[-1]))
+
+    top = [""] * ncol
+    skip = set()
+    for title, a, z in groups:
+        top[a - 1] = rf"\multicolumn{{{z - a + 1}}}{{c}}{{{tex_escape(title)}}}"
+        skip.update(range(a, z))  # columns merged into the multicolumn
+    top = [c for k, c in enumerate(top) if k not in skip]
+    names = {"label": "", "scene": "Scene", "train": "Train", "test": "Test", "spacer": ""}
+    second = [tex_escape(table.header(s[2])) if s[0] == "method" else names[s[0]] for s in slots]
+
+    lines = [
+        "% generated by `scenecl report`; needs \\usepackage{booktabs,multirow,graphicx}",
+        r"\begin{table*}[t]",
+        r"\centering",
+        r"\setlength{\tabcolsep}{3pt}",
+        r"\renewcommand{\arraystretch}{1.2}",
+        r"\footnotesize",
+        rf"\begin{{tabular}}{{{''.join(spec)}}}\toprule",
+        " & ".join(top) + r" \\",
+        " ".join(rf"\cmidrule{{{a}-{z}}}" for _, a, z in groups),
+        " & ".join(second) + r" \\ \midrule",
+    ]
+    for k, (metric, name) in enumerate(METRICS.items()):
+        for r, row in enumerate(table.rows):
+            cells = []
+            for s in slots:
+                kind = s[0]
+                if kind == "label":
+                    cells.append(
+                        rf"\multirow{{{len(table.rows)}}}{{*}}{{\rotatebox{{90}}{{{name}}}}}"
+                        if r == 0 else ""
+                    )
+                elif kind == "scene":
+                    cells.append(r"\textbf{AVG}" if row == AVG else tex_escape(row))
+                elif kind in ("train", "test"):
+                    cells.append(_frames_text(table, row)[kind == "test"])
+                elif kind == "spacer":
+                    cells.append("")
+                else:
+                    cells.append(_tex_cell(table.cell(metric, s[1], s[2], row)))
+            end = r" \\"
+            if row == table.rows[-2]:
+                end += rf" \cmidrule{{2-{ncol}}}"
+            elif row == AVG:
+                end += r" \midrule" if k < len(METRICS) - 1 else r" \bottomrule"
+            lines.append(" & ".join(cells) + end)
+    caption = caption or (
+        f"Segmentation results of run {tex_escape(table.title)}: accuracy (top) and mIoU "
+        "(bottom) in percent, on each scene's test frames (Adaptation) and on the pre-training "
+        "test split (Generalization). In bold the best network, underlined the best generated "
+        "pseudo-label (GT-Pse is the upper bound)."
+        + (
+            f" Mean {{\\scriptsize$\\pm$std}} over {len(table.seeds)} seeds."
+            if len(table.seeds) > 1 else ""
+        )
+        + "".join(" " + tex_escape(n) + "." for n in table.notes if "oracle" in n)
+    )
+    label = label or "tab:" + re.sub(r"[^A-Za-z0-9-]", "-", table.title)
+    lines += [r"\end{tabular}", rf"\caption{{{caption}}}", rf"\label{{{label}}}", r"\end{table*}"]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,165 @@
+"""Confusion-matrix scores against hand-computed values, and the Avalanche plugin metric."""
+
+import numpy as np
+import pytest
+import torch
+
+from benchmark.datasets import IGNORE_INDEX, to_nyu40, to_target
+from benchmark.metrics import ConfusionMatrix
+
+# 9 pixels; target 0 = unlabeled (ignored), pred 0 = undefined (wrong unless ignored).
+# Class 5 is predicted but absent from the target; class 4 is absent from both.
+TARGET = np.array([1, 1, 1, 2, 2, 0, 3, 3, 0], np.uint8)
+PRED = np.array([1, 1, 2, 2, 0, 1, 3, 5, 0], np.uint8)
+
+
+def test_scores_by_hand():
+    s = ConfusionMatrix().update(PRED, TARGET).compute()
+    # 7 labelled pixels, 4 correct (pixels 0, 1, 3, 6); the undefined pixel 4 counts as wrong
+    assert s["pixels"] == 7
+    assert s["accuracy"] == pytest.approx(4 / 7)
+    # class 1: TP 2, FN 1, FP 0 (the pred-1 pixel on target 0 is ignored)
+    # class 2: TP 1, FN 1 (undefined), FP 1; class 3: TP 1, FN 1 (pred 5), FP 0
+    assert s["per_class_iou"] == pytest.approx({1: 2 / 3, 2: 1 / 3, 3: 1 / 2})
+    assert set(s["per_class_iou"]) == {1, 2, 3}  # absent classes 4 and 5 are not averaged
+    assert s["miou"] == pytest.approx((2 / 3 + 1 / 3 + 1 / 2) / 3)
+    assert s["mean_class_accuracy"] == pytest.approx((2 / 3 + 1 / 2 + 1 / 2) / 3)
+    assert s["coverage"] == pytest.approx(6 / 7)
+
+
+def test_ignore_undefined():
+    s = ConfusionMatrix().update(PRED, TARGET).compute(ignore_undefined=True)
+    assert s["pixels"] == 6
+    assert s["accuracy"] == pytest.approx(4 / 6)
+    # class 2 loses its undefined miss: TP 1, FN 0, FP 1
+    assert s["per_class_iou"] == pytest.approx({1: 2 / 3, 2: 1 / 2, 3: 1 / 2})
+    assert s["miou"] == pytest.approx((2 / 3 + 1 / 2 + 1 / 2) / 3)
+    assert s["coverage"] == pytest.approx(6 / 7)
+
+
+def test_torch_merge_and_reset():
+    whole = ConfusionMatrix().update(PRED.reshape(3, 3), TARGET.reshape(3, 3))
+    a = ConfusionMatrix().update(torch.from_numpy(PRED[:4]), torch.from_numpy(TARGET[:4]))
+    b = ConfusionMatrix().update(PRED[4:], torch.from_numpy(TARGET[4:]))
+    np.testing.assert_array_equal((a + b).mat, whole.mat)
+    a.merge(b)
+    np.testing.assert_array_equal(a.mat, whole.mat)
+    a.reset()
+    assert a.mat.sum() == 0
+    assert a.compute()["accuracy"] == 0.0 and a.compute()["miou"] == 0.0
+
+
+def test_rejects_bad_input():
+    with pytest.raises(ValueError, match="NYU40 ids"):
+        ConfusionMatrix().update(np.array([41]), np.array([1]))
+    with pytest.raises(ValueError, match="NYU40 ids"):
+        ConfusionMatrix().update(torch.tensor([-1]), torch.tensor([1]))
+    with pytest.raises(ValueError, match="shape"):
+        ConfusionMatrix().update(np.zeros(3, np.uint8), np.zeros(4, np.uint8))
+
+
+def test_target_encoding_round_trip():
+    ids = np.array([0, 1, 40], np.uint8)
+    t = to_target(ids)
+    assert t.dtype == torch.long and t.tolist() == [IGNORE_INDEX, 0, 39]
+    assert to_nyu40(t).tolist() == ids.tolist()
+
+
+@pytest.mark.filterwarnings("ignore:No loggers specified")
+def test_plugin_metric_in_evaluation_plugin():
+    from avalanche.benchmarks.scenarios.dataset_scenario import DatasetExperience
+    from avalanche.benchmarks.scenarios.generic_scenario import EagerCLStream
+    from avalanche.benchmarks.utils import AvalancheDataset
+    from avalanche.training import Naive
+    from avalanche.training.plugins import EvaluationPlugin
+    from torch.utils.data import TensorDataset
+
+    from benchmark.plugin_metrics import segmentation_metrics
+
+    class Oracle(torch.nn.Module):
+        """Logits that predict the NYU40 id stored in the image's first channel."""
+
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(()))
+
+        def forward(self, x):
+            ids = x[:, 0].long()
+            return torch.nn.functional.one_hot((ids - 1).clamp(min=0), 40).permute(0, 3, 1, 2)\
+                .float() + self.w
+
+    target_ids = torch.from_numpy(TARGET).view(1, 3, 3).repeat(2, 1, 1)
+    pred_ids = torch.from_numpy(PRED).view(1, 3, 3).repeat(2, 1, 1)
+    pred_ids[pred_ids == 0] = 4  # the network has no "undefined": predict a wrong class
+    images = pred_ids.float().unsqueeze(1).repeat(1, 3, 1, 1)
+    data = AvalancheDataset([TensorDataset(images, to_target(target_ids))])
+    exp = DatasetExperience(dataset=data, current_experience=0)
+    stream = EagerCLStream("test", [exp])
+    evaluator = EvaluationPlugin(*segmentation_metrics(experience=True, stream=True), loggers=[])
+    model = Oracle()
+    strategy = Naive(model=model, optimizer=torch.optim.SGD(model.parameters(), lr=0.0),
+                     criterion=torch.nn.CrossEntropyLoss(ignore_index=IGNORE_INDEX),
+                     eval_mb_size=1, evaluator=evaluator, device="cpu")
+    results = strategy.eval(stream)
+    expected = ConfusionMatrix().update(pred_ids, target_ids).compute()
+    exp_keys = {k.split("/")[0]: v for k, v in results.items() if "/Exp000" in k}
+    assert exp_keys["Acc_Exp"] == pytest.approx(4 / 7) == pytest.approx(expected["accuracy"])
+    assert exp_keys["mIoU_Exp"] == pytest.approx(expected["miou"])
+    stream_keys = {k.split("/")[0]: v for k, v in results.items() if "_Stream" in k}
+    assert stream_keys == pytest.approx({"Acc_Stream": 4 / 7, "mIoU_Stream": expected["miou"]})
+
+
+# -- scenecl evaluate -------------------------------------------------------------------------
+def _evaluate(capsys, **kw):
+    import argparse
+    import json
+
+    from benchmark.evaluate import cli
+
+    args = argparse.Namespace(pred=None, checkpoint=None, ignore_undefined=False, json=True,
+                              config=None, overrides=[])
+    vars(args).update(kw)
+    assert cli(args) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_evaluate_prediction_folder(smoke_cfg, tmp_path, capsys):
+    from PIL import Image
+
+    from benchmark.data.scannet import ScanNetScene
+    from benchmark.errors import BadFrameError
+
+    scene = ScanNetScene(f"{smoke_cfg.data.root}/scans/scene0000_00")
+    names = scene.frames[:3]
+    pred_dir = tmp_path / "pred"
+    pred_dir.mkdir()
+    undefined = 0
+    labelled = 0
+    for n in names:
+        gt = scene.label(n)
+        pred = gt.copy()
+        pred[:8] = 0  # a band the "map" left undefined
+        undefined += int((gt[:8] > 0).sum())
+        labelled += int((gt > 0).sum())
+        Image.fromarray(pred).save(pred_dir / f"{n}.png")
+    s = _evaluate(capsys, pred=str(pred_dir), scene=str(scene.dir))
+    assert s["frames"] == 3 and s["pixels"] == labelled
+    assert s["accuracy"] == pytest.approx(1 - undefined / labelled)
+    assert s["coverage"] == pytest.approx(1 - undefined / labelled)
+    s = _evaluate(capsys, pred=str(pred_dir), scene=str(scene.dir), ignore_undefined=True)
+    assert s["accuracy"] == 1.0 and s["miou"] == 1.0 and s["pixels"] == labelled - undefined
+    assert all(0 < int(k) <= 40 for k in s["per_class_iou"])
+
+    Image.fromarray(np.zeros((*scene.color_size, 3), np.uint8)).save(pred_dir / f"{names[0]}.png")
+    with pytest.raises(BadFrameError, match=f"{names[0]}.png.*colours"):
+        _evaluate(capsys, pred=str(pred_dir), scene=str(scene.dir))
+
+
+def test_evaluate_checkpoint(smoke_cfg, capsys):
+    from benchmark.data.scannet import ScanNetScene
+    from benchmark.pretrain import ensure_pretrained
+
+    scene = ScanNetScene(f"{smoke_cfg.data.root}/scans/scene0001_00")
+    s = _evaluate(capsys, checkpoint=str(ensure_pretrained(smoke_cfg)), scene=str(scene.dir))
+    assert s["frames"] == len(scene.frames) and s["coverage"] == 1.0
+    assert 0.0 < s["accuracy"] <= 1.0 and 0.0 < s["miou"] <= 1.0

@@ -1,0 +1,518 @@
+"""`scenecl report`: tables, marks, LaTeX structure, statistics, cost, sequential summaries,
+figures and the CLI, on small hand-made metrics tables whose numbers can be checked by hand."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from benchmark.cli import main
+from benchmark.errors import UserError
+from benchmark.report import cost, paper, plots, sequential, stats, tables, write_report
+from benchmark.report.sources import RunData, from_results
+
+PAPER_TEX = Path("/work/shared/paper/frey2022_continual_adaptation_2d3d.tex")
+
+# method → (strategy, round, selection, {(stream, scene): (acc seed 0, acc seed 1)}); mIoU = acc/2
+S = ("scene_a", "scene_b")
+SPEC = {
+    "1-Pred": ("pretrained", 0, "last", {
+        ("test", S[0]): (0.50, 0.52), ("test", S[1]): (0.40, 0.44),
+        ("pretrain_test", S[0]): (0.70, 0.70), ("pretrain_test", S[1]): (0.70, 0.70)}),
+    "1-Pse": ("pretrained", 0, "last", {
+        ("test", S[0]): (0.55, 0.57), ("test", S[1]): (0.41, 0.41),
+        ("adapt", S[0]): (0.60, 0.62), ("adapt", S[1]): (0.50, 0.50)}),
+    "GT-Pse": ("pretrained", 0, "last", {
+        ("test", S[0]): (0.90, 0.90), ("test", S[1]): (0.85, 0.85)}),
+    "2-FT": ("finetune", 1, "last", {
+        ("test", S[0]): (0.58, 0.60), ("test", S[1]): (0.44, 0.44),
+        ("pretrain_test", S[0]): (0.50, 0.52), ("pretrain_test", S[1]): (0.48, 0.48)}),
+    "2-Pred": ("replay", 1, "last", {
+        ("test", S[0]): (0.60, 0.62), ("test", S[1]): (0.46, 0.50),
+        ("pretrain_test", S[0]): (0.68, 0.66), ("pretrain_test", S[1]): (0.67, 0.67)}),
+    "2-Pse": ("replay", 2, "last", {
+        ("test", S[0]): (0.61, 0.61), ("test", S[1]): (0.41, 0.41)}),  # ties 1-Pse on scene_b
+    "URMA": ("urma", 1, "oracle-best-epoch", {
+        ("test", S[0]): (0.55, 0.55), ("test", S[1]): (0.47, 0.49),
+        ("pretrain_test", S[0]): (0.60, 0.60), ("pretrain_test", S[1]): (0.60, 0.60)}),
+    "2-LwF": ("avalanche:LwF", 1, "last", {
+        ("test", S[0]): (0.57, 0.57), ("test", S[1]): (0.45, 0.45),
+        ("pretrain_test", S[0]): (0.65, 0.65), ("pretrain_test", S[1]): (0.69, 0.69)}),
+    "2-Pse (finetune)": ("finetune", 2, "last", {
+        ("test", S[0]): (0.52, 0.52), ("test", S[1]): (0.40, 0.40)}),
+}  # fmt: skip
+COST = {  # strategy → (wall_s, grad_steps, samples_seen, peak_rss_mb, memory_bytes)
+    "finetune": (100.0, 50, 400, 900.0, 0),
+    "replay": (120.0, 50, 500, 950.0, 2**20),
+    "urma": (80.0, 40, 320, 800.0, 0),
+    "avalanche:LwF": (110.0, 50, 400, 910.0, 0),
+}
+
+
+def metrics_frame(seeds=(0, 1)) -> pd.DataFrame:
+    rows = []
+    for method, (strategy, rnd, selection, cells) in SPEC.items():
+        for (stream, scene), accs in cells.items():
+            for seed in seeds:
+                acc = accs[seed]
+                c = COST.get(strategy) if rnd == 1 else None
+                rows.append({
+                    "run": "hand", "protocol": "independent", "seed": seed,
+                    "strategy": strategy, "scene": scene, "round": rnd, "step": 0,
+                    "method": method, "selection": selection, "stream": stream,
+                    "eval_scene": "pretrain" if stream == "pretrain_test" else scene,
+                    "accuracy": acc, "miou": acc / 2, "mean_class_accuracy": acc,
+                    "coverage": 1.0, "pixels": 1000,
+                    "train_frames": 40 if scene == S[0] else 20,
+                    "test_frames": 10 if scene == S[0] else 5,
+                    "wall_s": c[0] if c else 5.0, "grad_steps": c[1] if c else np.nan,
+                    "samples_seen": c[2] if c else np.nan, "peak_rss_mb": c[3] if c else 700.0,
+                    "memory_bytes": c[4] if c else np.nan,
+                })  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+@pytest.fixture(scope="module")
+def table():
+    return tables.build_table(metrics_frame(), scenes=list(S), title="hand")
+
+
+# -- table values ------------------------------------------------------------------------------
+
+
+def test_cells_are_percent_means_and_sample_stds_over_seeds(table):
+    mean, std, _ = table.cell("accuracy", tables.ADAPTATION, "2-Pred", S[0])
+    assert mean == pytest.approx(61.0) and std == pytest.approx(np.sqrt(2))  # 60, 62
+    mean, std, _ = table.cell("miou", tables.ADAPTATION, "2-Pred", S[1])
+    assert mean == pytest.approx(24.0) and std == pytest.approx(np.std([23, 25], ddof=1))
+    # AVG: mean over scenes per seed (53, 56), then mean ± std over seeds
+    mean, std, _ = table.cell("accuracy", tables.ADAPTATION, "2-Pred", tables.AVG)
+    assert mean == pytest.approx(54.5) and std == pytest.approx(np.std([53, 56], ddof=1))
+    assert table.cell("accuracy", tables.GENERALIZATION, "1-Pred", tables.AVG)[0] == 70.0
+    assert table.frames[S[0]] == (40, 10) and table.frames[S[1]] == (20, 5)
+    assert table.rows == [*S, "AVG"]
+
+
+def test_columns_follow_the_paper_with_extras_in_their_blocks(table):
+    adapt = table.methods(tables.ADAPTATION)
+    assert adapt == [
+        "1-Pred", "1-Pse", "URMA", "2-FT", "2-Pred", "2-Pse", "2-LwF", "2-Pse (finetune)",
+        "GT-Pse",
+    ]  # fmt: skip
+    # pseudo-labels and GT-Pse have no generalization score
+    assert table.methods(tables.GENERALIZATION) == ["1-Pred", "URMA", "2-FT", "2-Pred", "2-LwF"]
+    assert table.header("URMA") == "URMA (oracle)"
+
+
+def test_bold_best_network_and_underlined_best_pseudo_label(table):
+    def mark(metric, block, method, row):
+        return table.cell(metric, block, method, row)[2]
+
+    A, G = tables.ADAPTATION, tables.GENERALIZATION
+    assert mark("accuracy", A, "2-Pred", S[0]) == "bold"
+    assert mark("accuracy", A, "2-Pse", S[0]) == "underline"  # GT-Pse (90) is not a competitor
+    assert mark("accuracy", A, "GT-Pse", S[0]) == ""
+    # scene_b: 2-Pred 48.0 beats URMA 48.0? no: a tie at one decimal marks both
+    assert mark("accuracy", A, "2-Pred", S[1]) == "bold"
+    assert mark("accuracy", A, "URMA", S[1]) == "bold"
+    assert mark("accuracy", A, "1-Pse", S[1]) == "underline"  # 41.0 = 41.0: both
+    assert mark("accuracy", A, "2-Pse", S[1]) == "underline"
+    assert mark("accuracy", A, "2-Pse (finetune)", S[1]) == ""
+    # generalization: the un-adapted 1-Pred (70) does not compete; 2-LwF wins on scene_b
+    assert mark("accuracy", G, "1-Pred", S[1]) == ""
+    assert mark("accuracy", G, "2-LwF", S[1]) == "bold"
+    assert mark("accuracy", G, "2-Pred", S[0]) == "bold"
+    marks = table.cells["mark"]
+    assert set(marks) <= {"", "bold", "underline"}
+
+
+def test_markdown_formatting(table):
+    md = tables.to_markdown(table)
+    assert "| **61.0 ± 1.4** |" in md  # 2-Pred, scene_a: bold mean ± std
+    assert "<u>61.0 ± 0.0</u>" in md  # 2-Pse, scene_a
+    assert "**54.5 ± 2.1**" in md  # 2-Pred AVG
+    assert "URMA (oracle)" in md and "Gen. 2-LwF" in md and "2-Pse (finetune)" in md
+    assert "mean ± std over 2 seeds" in md
+    header = next(line for line in md.splitlines() if line.startswith("| Scene"))
+    assert header.count("|") - 1 == 3 + len(table.columns)
+    for line in md.splitlines():
+        if line.startswith("| scene_a"):
+            assert line.count("|") == header.count("|")
+
+
+def test_one_seed_has_no_spread():
+    t = tables.build_table(metrics_frame(seeds=(0,)), scenes=list(S))
+    md = tables.to_markdown(t)
+    assert "±" not in md.split("Percent;")[0]
+    assert "| **60.0** |" in md and "seed 0" in md
+
+
+def test_missing_method_cells_are_dashes_and_partial_avg_is_noted():
+    df = metrics_frame()
+    df = df[~((df["method"] == "2-LwF") & (df["scene"] == S[1]))]
+    t = tables.build_table(df, scenes=list(S))
+    assert t.cell("accuracy", tables.ADAPTATION, "2-LwF", S[1]) is None
+    assert "| – |" in tables.to_markdown(t)
+    assert any("2-LwF" in n and "fewer" in n for n in t.notes)
+
+
+def test_csv_is_plain_numbers(table, tmp_path):
+    out = tables.to_csv(table, tmp_path / "t.csv")
+    back = pd.read_csv(tmp_path / "t.csv")
+    assert len(back) == 2 * 3 and list(back["scene"][:3]) == [*S, "AVG"]
+    row = back[(back["metric"] == "accuracy") & (back["scene"] == "AVG")].iloc[0]
+    assert row["Adaptation:2-Pred"] == pytest.approx(54.5)
+    assert row["Adaptation:2-Pred:std"] == pytest.approx(2.1213, abs=1e-4)
+    assert row["Generalization:2-LwF"] == pytest.approx(67.0)
+    assert back["train_frames"].iloc[0] == 40 and np.isnan(row["train_frames"])
+    assert list(out.columns) == list(back.columns)
+    numeric = back.drop(columns=["metric", "scene"])
+    assert all(np.issubdtype(t, np.number) for t in numeric.dtypes)
+
+
+def test_bad_metrics_are_user_errors():
+    with pytest.raises(UserError, match="missing column.*miou"):
+        tables.build_table(metrics_frame().drop(columns="miou"))
+    bad = metrics_frame()
+    bad.loc[0, "accuracy"] = 61.0  # a percentage where a fraction belongs
+    with pytest.raises(UserError, match=r"fraction in \[0, 1\]"):
+        tables.build_table(bad)
+
+
+# -- LaTeX -------------------------------------------------------------------------------------
+
+
+def _brace_balance_ok(tex: str) -> bool:
+    depth = 0
+    for ch in re.sub(r"\\[{}]", "", tex):
+        depth += {"{": 1, "}": -1}.get(ch, 0)
+        if depth < 0:
+            return False
+    return depth == 0
+
+
+def _split_cells(row: str) -> list[str]:
+    """Split a tabular row on unescaped & (outside braces)."""
+    cells, depth, cur, prev = [], 0, "", ""
+    for ch in row:
+        if ch == "{" and prev != "\\":
+            depth += 1
+        elif ch == "}" and prev != "\\":
+            depth -= 1
+        if ch == "&" and prev != "\\" and depth == 0:
+            cells.append(cur)
+            cur = ""
+        else:
+            cur += ch
+        prev = ch
+    return [*cells, cur]
+
+
+def check_latex_structure(tex: str) -> int:
+    """Asserts the fragment is well formed; returns the number of columns."""
+    assert _brace_balance_ok(tex)
+    spec = re.search(r"\\begin\{tabular\}\{([a-z]+)\}", tex).group(1)
+    ncol = len(spec)
+    body = tex.split(r"\toprule", 1)[1].split(r"\end{tabular}", 1)[0]
+    rows = [r for r in body.split(r"\\")[:-1] if r.strip()]
+    assert len(rows) >= 4
+    for row in rows:
+        row = re.sub(r"\\(cmidrule|midrule)(\{[^}]*\})?", "", row)
+        spans = [
+            int(m.group(1)) if (m := re.search(r"\\multicolumn\{(\d+)\}", c)) else 1
+            for c in _split_cells(row)
+        ]
+        assert sum(spans) == ncol, (sum(spans), ncol, row[:80])
+    for a, z in re.findall(r"\\cmidrule\{(\d+)-(\d+)\}", tex):
+        assert 1 <= int(a) <= int(z) <= ncol
+    assert tex.count(r"\toprule") == 1 and tex.count(r"\bottomrule") == 1
+    assert tex.count(r"\begin{table*}") == tex.count(r"\end{table*}") == 1
+    return ncol
+
+
+def test_latex_has_balanced_braces_and_the_right_column_count(table):
+    tex = tables.to_latex(table)
+    ncol = check_latex_structure(tex)
+    n_adapt = len(table.methods(tables.ADAPTATION))
+    n_gen = len(table.methods(tables.GENERALIZATION))
+    assert ncol == 4 + 1 + (2 * n_adapt - 1) + 1 + n_gen  # the paper's spacer columns
+    assert r"\multirow{3}{*}{\rotatebox{90}{accuracy}}" in tex
+    assert r"\multirow{3}{*}{\rotatebox{90}{mIoU}}" in tex
+    assert r"\textbf{61.0}{\scriptsize$\pm$1.4}" in tex
+    assert r"\underline{61.0}" in tex
+    assert r"scene\_a" in tex and "scene_a" not in tex.replace(r"scene\_a", "")
+    assert rf"\multicolumn{{{2 * n_adapt - 1}}}{{c}}{{Adaptation}}" in tex
+    assert rf"\cmidrule{{2-{ncol}}}" in tex
+
+
+def test_latex_of_the_published_table_matches_the_paper_layout():
+    tex = tables.to_latex(paper.paper_table())
+    assert check_latex_structure(tex) == 28  # as the paper's \begin{tabular}{cllllcrc...}
+    assert r"\cmidrule{3-4} \cmidrule{6-22} \cmidrule{24-28}" in tex
+    assert r"\multirow{6}{*}{\rotatebox{90}{accuracy}}" in tex
+
+
+# -- the paper's numbers -----------------------------------------------------------------------
+
+
+def test_published_numbers_have_the_papers_averages():
+    v = paper.published_values()
+    assert len(v) == 2 * 6 * (9 + 5)
+    scenes = v[v["row"] != "AVG"].groupby(["block", "metric", "method"])["value"].mean()
+    avg = v[v["row"] == "AVG"].set_index(["block", "metric", "method"])["value"]
+    # the published AVG is the mean of the published cells up to rounding
+    assert (scenes - avg).abs().max() < 0.16
+    t = paper.paper_table()
+    mean, std, mark = t.cell("accuracy", "Adaptation", "2-Pred", "AVG")
+    assert mean == 56.6 and np.isnan(std) and mark == "bold"
+
+
+@pytest.mark.skipif(not PAPER_TEX.is_file(), reason="the paper's LaTeX source is not here")
+def test_transcription_and_marks_against_the_papers_latex():
+    tex = PAPER_TEX.read_text()
+    body = tex.split(r"\label{tab:verify}")[0].rsplit(r"\begin{tabular}", 1)[1]
+    lines = [ln for ln in body.split(r"\\") if re.search(r"\d+\.\d", ln)]
+    assert len(lines) == 12
+    t = paper.paper_table()
+    differ = []
+    for k, line in enumerate(lines):
+        metric = "accuracy" if k < 6 else "miou"
+        line = re.sub(r"\\(cmidrule|midrule|bottomrule)(\{[^}]*\})?", "", line)
+        cells = [c.strip() for c in _split_cells(line) if c.strip() and "multirow" not in c]
+        row = "AVG" if "AVG" in cells[0] else cells[0]
+        nums = cells[-14:]
+        methods = [("Adaptation", m) for m in paper.ADAPTATION_METHODS] + [
+            ("Generalization", m) for m in paper.GENERALIZATION_METHODS
+        ]
+        for (block, m), c in zip(methods, nums, strict=True):
+            value = float(re.search(r"\d+\.\d", c).group())
+            theirs = "bold" if "textbf" in c else "underline" if "underline" in c else ""
+            mean, _, ours = t.cell(metric, block, m, row)
+            assert mean == value, (metric, row, block, m)
+            if ours != theirs:
+                differ.append((metric, row, block, m, theirs, ours))
+    # our rules reproduce every mark of the paper but these, where its marks are not the
+    # row's best (or missing): documented in benchmark/report/paper.py
+    assert sorted(differ) == sorted([
+        ("miou", "1", "Adaptation", "2-Pse", "", "underline"),
+        ("miou", "4", "Adaptation", "1-Pse", "", "underline"),
+        ("miou", "4", "Adaptation", "2-Pse", "underline", ""),
+        ("miou", "4", "Generalization", "URMA", "", "bold"),
+        ("miou", "4", "Generalization", "2-Pred", "bold", ""),
+    ])  # fmt: skip
+
+
+def test_comparison_with_the_paper():
+    ours = paper.paper_table()
+    md = paper.comparison_markdown(ours)
+    assert "| 1 | 61.7 / 61.7 (+0.0) |" in md
+    assert md.count("### ") == 4
+
+
+# -- statistics --------------------------------------------------------------------------------
+
+
+def test_wilcoxon_and_bootstrap_on_a_hand_checkable_case():
+    d = np.array([1.0, 2, 3, 4, 5, 6])
+    p, note = stats.wilcoxon_p(d)
+    assert p == pytest.approx(2 / 2**6) and note == ""  # all positive: exact p = 2/64
+    lo, hi = stats.bootstrap_ci(d)
+    assert 1.0 <= lo < 3.5 < hi <= 6.0
+    assert stats.bootstrap_ci(d) == (lo, hi)  # seeded
+    assert stats.bootstrap_ci(np.full(5, 2.0)) == (2.0, 2.0)
+    p, note = stats.wilcoxon_p(np.array([1.0, 2, -3, 4]))
+    assert "too few" in note and "0.125" in note  # smallest attainable p = 2/2^4
+    assert p == pytest.approx(0.625)  # ranks: W- = 3 ⇒ P(W ≤ 3) two-sided = 10/16
+    assert stats.wilcoxon_p(np.zeros(4)) == (1.0, "all differences are zero")
+
+
+def test_paired_comparisons_of_the_table(table):
+    got = {(c.a, c.b, c.block, c.metric): c for c in stats.compare_all(table)}
+    c = got[("2-Pred", "1-Pred", "Adaptation", "accuracy")]
+    # units (scene, seed): 60-50, 62-52, 46-40, 50-44 → 10, 10, 6, 6
+    assert c.n == 4 and c.diff == pytest.approx(8.0)
+    assert (c.wins, c.ties, c.losses) == (4, 0, 0)
+    assert 6.0 <= c.ci_low <= c.ci_high <= 10.0
+    assert "too few" in c.note
+    g = got[("2-Pred", "2-FT", "Generalization", "accuracy")]
+    assert g.diff == pytest.approx(np.mean([18, 14, 19, 19]))
+    assert ("1-Pse", "1-Pred", "Adaptation", "miou") in got
+    assert ("2-LwF", "2-Pred", "Generalization", "accuracy") in got  # extras vs 2-Pred
+    assert ("3-Pred", "2-Pred", "Adaptation", "accuracy") not in got  # absent: skipped
+    md = stats.to_markdown(list(got.values()))
+    assert "| 2-Pred − 1-Pred | Adaptation | accuracy | 4 | 54.5 | 46.5 | +8.00 |" in md
+
+
+# -- cost --------------------------------------------------------------------------------------
+
+
+def test_cost_table_per_strategy_and_round():
+    c = cost.cost_table(metrics_frame()).set_index(["strategy", "round"])
+    r = c.loc[("replay", 1)]
+    assert r["jobs"] == 4 and r["methods"] == "2-Pred"  # 2 scenes × 2 seeds
+    assert r["wall_s_mean"] == 120.0 and r["wall_s_total"] == 480.0
+    assert r["grad_steps_total"] == 200 and r["samples_seen_mean"] == 500
+    assert r["memory_bytes_mean"] == 2**20 and r["peak_rss_mb_max"] == 950.0
+    assert c.loc[("urma", 1), "methods"] == "URMA"
+    assert np.isnan(c.loc[("pretrained", 0), "grad_steps_mean"])
+    md = cost.to_markdown(c.reset_index())
+    assert "| replay | 1 | 2-Pred | 4 | 120.0 | 8.0 | 50 | 200 | 500 | 2,000 | 950 | 1.0 |" in md
+
+
+# -- sequential --------------------------------------------------------------------------------
+
+
+def sequential_frame() -> pd.DataFrame:
+    """R[t, i] for 3 steps: 70 on the scene just trained, 50 before, and `decay` per step after
+    (finetune forgets 15 points a step, replay 3). Seed 1 adds 1 point everywhere."""
+    rows, scenes = [], ["s0", "s1", "s2"]
+    for strategy, decay in (("finetune", 0.15), ("replay", 0.03)):
+        for seed in (0, 1):
+            for t, trained in enumerate(scenes):
+                for i, ev in enumerate(scenes):
+                    acc = 0.7 if i == t else (0.7 - decay * (t - i) if i < t else 0.5)
+                    rows.append({
+                        "strategy": strategy, "seed": seed, "kind": "matrix", "step": t,
+                        "trained_scene": trained, "eval_scene": ev, "accuracy": acc + 0.01 * seed,
+                        "miou": acc / 2,
+                    })  # fmt: skip
+            rows.append({"strategy": strategy, "seed": seed, "kind": "bwt", "accuracy": -1.0})
+    return pd.DataFrame(rows)
+
+
+def test_sequential_matrix_and_transfer():
+    rows = sequential.matrix_rows(sequential_frame())
+    R = sequential.matrix(rows, "finetune", seed=0)
+    assert list(R.index) == ["0: s0", "1: s1", "2: s2"] and list(R.columns) == ["s0", "s1", "s2"]
+    assert R.loc["2: s2", "s0"] == pytest.approx(40.0)
+    s = sequential.transfer_summary(rows).set_index(["strategy", "metric"])
+    # BWT = mean(R[2,0] - R[0,0], R[2,1] - R[1,1]) = mean(-30, -15); forgetting is its negative
+    assert s.loc[("finetune", "accuracy"), "bwt"] == pytest.approx(-22.5)
+    assert s.loc[("finetune", "accuracy"), "forgetting"] == pytest.approx(22.5)
+    assert s.loc[("replay", "accuracy"), "bwt"] == pytest.approx(-4.5)
+    # after the last step: (64 + 67 + 70) / 3 = 67 with seed 0, 68 with seed 1
+    assert s.loc[("replay", "accuracy"), "final_avg"] == pytest.approx(67.5)
+    assert s.loc[("replay", "accuracy"), "bwt_std"] == pytest.approx(0.0, abs=1e-9)
+    md = sequential.to_markdown(rows)
+    assert "| finetune | accuracy | 2 | 3 | -22.5 ± 0.0 | +22.5 ± 0.0 |" in md
+
+
+def test_sequential_rows_from_metrics_csv():
+    rows = []
+    for t, trained in enumerate(["s0", "s1"]):
+        for ev in ["s0", "s1"]:
+            rows.append({"protocol": "sequential", "stream": "test", "method": "2-FT",
+                         "strategy": "finetune", "round": 1, "seed": 0, "step": t,
+                         "scene": trained, "eval_scene": ev,
+                         "accuracy": 0.5 + 0.1 * (ev == trained),
+                         "miou": 0.2})  # fmt: skip
+    got = sequential.rows_from_metrics(pd.DataFrame(rows))
+    R = sequential.matrix(got, "finetune")
+    assert R.loc["0: s0", "s0"] == pytest.approx(60.0) and R.loc["1: s1", "s0"] == pytest.approx(50)
+    assert sequential.rows_from_metrics(metrics_frame()) is None  # independent protocol
+
+
+# -- figures and the CLI -----------------------------------------------------------------------
+
+
+def _is_png(path: Path) -> bool:
+    png = path.is_file() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    return png and path.stat().st_size > 5000
+
+
+def test_figures_are_written(table, tmp_path):
+    assert _is_png(plots.bar_chart(table, "accuracy", tmp_path / "bars.png"))
+    rows = sequential.matrix_rows(sequential_frame())
+    m = {s: sequential.matrix(rows, s) for s in ("finetune", "replay")}
+    assert _is_png(plots.sequential_heatmap(m, tmp_path / "heat.png", "accuracy (%)"))
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 255, (3, 24, 32, 3), dtype=np.uint8)
+    labels = rng.integers(0, 41, (3, 24, 32)).astype(np.uint8)
+    out = plots.qualitative_figure(images, {"1-Pred": labels, "GT": labels}, tmp_path / "q.png")
+    assert _is_png(out)
+    with pytest.raises(ValueError, match="label row"):
+        plots.qualitative_figure(images, {"1-Pred": labels[:2]}, tmp_path / "bad.png")
+    c1, c2 = rng.beta(3, 2, 2000), rng.beta(8, 1.5, 2000)
+    assert _is_png(plots.consistency_figure(c1, c2, tmp_path / "c.png"))
+    with pytest.raises(ValueError, match="in \\[0, 1\\]"):
+        plots.consistency_figure(c1 * 2, c2, tmp_path / "bad.png")
+
+
+def write_run(root: Path, name: str, source: str = "synthetic") -> Path:
+    folder = root / "results" / name
+    folder.mkdir(parents=True)
+    metrics_frame().to_csv(folder / "metrics.csv", index=False)
+    cfg = {"name": name, "runs_dir": str(root / "runs"),
+           "data": {"source": source, "scenes": list(S)}}  # fmt: skip
+    (folder / "config.yaml").write_text(yaml.safe_dump(cfg))
+    return folder
+
+
+def test_cli_writes_every_output(tmp_path, capsys):
+    folder = write_run(tmp_path, "hand", source="scannet")
+    sequential_frame().to_csv(folder / "sequential.csv", index=False)
+    data = tmp_path / "runs" / "hand" / "figures_data"
+    data.mkdir(parents=True)
+    rng = np.random.default_rng(1)
+    np.savez(data / "qualitative_scene_a.npz", images=rng.integers(0, 255, (2, 16, 16, 3),
+             dtype=np.uint8), **{"1-Pred": np.ones((2, 16, 16), np.uint8)})  # fmt: skip
+    np.savez(data / "consistency_scene_a.npz", conf_1pred=rng.random(500),
+             conf_2pred=rng.random(500))  # fmt: skip
+    assert main(["report", "--run", "hand", "--results-dir", str(tmp_path / "results")]) == 0
+    printed = capsys.readouterr().out
+    assert "| **61.0 ± 1.4** |" in printed
+    for name in ["table.md", "table.tex", "table.csv", "stats.md", "stats.csv", "cost.md",
+                 "sequential.md", "paper.md", "bars_accuracy.png", "bars_miou.png",
+                 "sequential_accuracy.png", "qualitative_scene_a.png",
+                 "consistency_scene_a.png"]:  # fmt: skip
+        assert (folder / name).is_file(), name
+    assert "Pseudo-labels on the adaptation frames" in (folder / "table.md").read_text()
+    assert "61.0 ± 1.4 / 66.9 (-5.9)" in (folder / "paper.md").read_text()
+    check_latex_structure((folder / "table.tex").read_text())
+
+
+def test_cli_errors_name_what_to_do(tmp_path, capsys):
+    assert main(["report", "--run", "nope", "--results-dir", str(tmp_path)]) == 2
+    assert "no " in capsys.readouterr().err
+    assert main(["report"]) == 2
+    assert "--run NAME" in capsys.readouterr().err
+    assert main(["report", "--experiment", "x"]) == 2
+    assert "--tracking-uri" in capsys.readouterr().err
+    folder = write_run(tmp_path, "broken")
+    (folder / "metrics.csv").write_text("seed,scene\n0,a\n")
+    assert main(["report", "--run", "broken", "--results-dir", str(tmp_path / "results")]) == 2
+    assert "missing column" in capsys.readouterr().err
+
+
+def test_write_report_without_config(tmp_path):
+    run = RunData(name="bare", metrics=metrics_frame(seeds=(0,)), source="memory")
+    report = write_report(run, tmp_path)
+    assert not (tmp_path / "paper.md").exists() and not (tmp_path / "sequential.md").exists()
+    assert all(f.is_file() for f in report.files)
+
+
+def test_report_from_mlflow(tmp_path, capsys, monkeypatch):
+    from benchmark.tracking import Tracker, client
+
+    monkeypatch.chdir(tmp_path)  # a sqlite store keeps artifacts in ./mlruns
+
+    folder = write_run(tmp_path, "tracked")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    tracker = Tracker(uri, "exp", "tracked")
+    tracker.log_config({"data": {"source": "synthetic", "scenes": list(S)}})
+    tracker.log_artifact(tracker.parent_id, folder / "metrics.csv")
+    tracker.end()
+    out = tmp_path / "from-mlflow"
+    argv = ["report", "--tracking-uri", uri, "--experiment", "exp", "--out", str(out)]
+    assert main(argv) == 0
+    assert "| **61.0 ± 1.4** |" in (out / "table.md").read_text()
+    logged = {a.path for a in client(uri).list_artifacts(tracker.parent_id, "report")}
+    assert "report/table.tex" in logged and "report/bars_accuracy.png" in logged
+    assert main(["report", "--tracking-uri", uri, "--experiment", "missing"]) == 2
+    assert "no MLflow experiment 'missing'" in capsys.readouterr().err
+    # the same report as from the results folder
+    local = write_report(from_results(tmp_path / "results", "tracked"), tmp_path / "local")
+    assert (local.out / "table.md").read_text() == (out / "table.md").read_text()

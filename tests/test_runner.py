@@ -45,7 +45,8 @@ def test_run_produces_every_table_column(full_run):
     assert min(gt) > 0.8
     # cost columns are present and plausible for adaptation jobs
     for r in rows:
-        if r["strategy"] in ("finetune", "replay") and r["stream"] == "test" and "Pred" in r["method"]:
+        network = "Pse" not in r["method"]
+        if r["strategy"] in ("finetune", "replay", "urma") and r["stream"] == "test" and network:
             assert int(r["grad_steps"]) >= 1 and float(r["wall_s"]) > 0
             assert int(r["samples_seen"]) >= int(r["grad_steps"])
             assert float(r["peak_rss_mb"]) > 50

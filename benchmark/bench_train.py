@@ -6,16 +6,18 @@ Training, same model, batches and metric work, measured side by side (interleave
   ``AvalancheDataset`` with the segmentation plugin metrics (no loggers);
 - ``plain``: a PyTorch loop over a ``DataLoader`` of the same dataset, updating the same metrics.
 
-Throughput counts steady-state iterations (after warm-up). Inference: :func:`predict` at the
-config's resolution and at 240×320, next to the variants it improves on (NCHW, ``no_grad``,
-unfolded batch norm) so that the gain of each setting is visible.
+Throughput counts steady-state iterations (after warm-up); each figure is the best of interleaved
+repeats (background load only ever slows a run down; all runs are kept in the JSON).
+
+Inference: :func:`predict` at the config's resolution and at 240×320 (padded to 256×320), next to
+the variants it improves on (NCHW, ``no_grad``, unfolded batch norm; one thread) so that the gain
+of each setting is visible.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import statistics
 import time
 import warnings
 from pathlib import Path
@@ -35,8 +37,8 @@ from benchmark.models.inference import inference_copy
 log = logging.getLogger(__name__)
 
 WARMUP = 3  # iterations excluded from timing (oneDNN primitive creation, allocator growth)
-ITERATIONS = 24
-REPEATS = 3
+ITERATIONS = 16
+REPEATS = 5
 INFER_SIZES = [None, (240, 320)]  # None = the config's data.image_size
 
 
@@ -181,7 +183,7 @@ def run(args) -> int:
         for name, fn in (("plain", time_plain), ("avalanche", time_avalanche)):
             runs[name].append(fn(cfg, images, labels, batch, device))
             print(f"  train repeat {r + 1}: {name:9s} {runs[name][-1]:7.1f} img/s", flush=True)
-    plain, aval = (statistics.median(runs[k]) for k in ("plain", "avalanche"))
+    plain, aval = (max(runs[k]) for k in ("plain", "avalanche"))
     results["train"] = {
         "plain_img_s": round(plain, 2), "avalanche_img_s": round(aval, 2),
         "avalanche_overhead": round(plain / aval - 1, 4), "runs": runs,
@@ -189,28 +191,30 @@ def run(args) -> int:
 
     model = _model(cfg, device)
     variants = ["nchw+no_grad+bn", "+inference_mode", "+channels_last", "predict"]
+    if device.type == "cpu" and threads > 1:
+        variants.append("predict_1_thread")
     results["inference"] = {}
     for s in INFER_SIZES:
         s = tuple(s or size)
-        imgs, _ = random_frames(16 * (WARMUP + 8), s, seed=1)
-        row = {}
-        for v in variants:
-            row[v] = round(statistics.median(time_inference(model, imgs, 16, device, v)
-                                             for _ in range(REPEATS)), 2)
-        if device.type == "cpu" and threads > 1:
-            torch.set_num_threads(1)
-            row["predict_1_thread"] = round(time_inference(model, imgs, 16, device, "predict"), 2)
-            torch.set_num_threads(threads)
-        results["inference"][f"{s[0]}x{s[1]}"] = row
+        imgs, _ = random_frames(16 * (WARMUP + 6), s, seed=1)
+        row: dict[str, list[float]] = {v: [] for v in variants}
+        for _ in range(REPEATS):  # interleaved variants
+            for v in variants:
+                torch.set_num_threads(1 if v.endswith("1_thread") else threads)
+                row[v].append(time_inference(model, imgs, 16, device, v.split("_1_")[0]))
+        torch.set_num_threads(threads)
+        results["inference"][f"{s[0]}x{s[1]}"] = {v: round(max(r), 2) for v, r in row.items()}
+        results["inference"][f"{s[0]}x{s[1]}_runs"] = row
 
     t = results["train"]
-    print(f"\ntraining at {size[0]}x{size[1]}, batch {batch} (median of {REPEATS}):")
+    print(f"\ntraining at {size[0]}x{size[1]}, batch {batch} (best of {REPEATS}):")
     print(f"  plain PyTorch loop   {t['plain_img_s']:7.1f} img/s")
     print(f"  Avalanche Naive      {t['avalanche_img_s']:7.1f} img/s   "
           f"overhead {100 * t['avalanche_overhead']:+.1f}%")
-    print("inference, batch 16 (img/s):")
+    print(f"inference, batch 16 (img/s, best of {REPEATS}):")
     for res, row in results["inference"].items():
-        print(f"  {res:>8s}  " + "  ".join(f"{k} {v:.1f}" for k, v in row.items()))
+        if not res.endswith("_runs"):
+            print(f"  {res:>8s}  " + "  ".join(f"{k} {v:.1f}" for k, v in row.items()))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(results, indent=1))

@@ -180,6 +180,7 @@ class Runner:
         from benchmark.device import seed_everything
 
         t0 = time.perf_counter()
+        self._labelled_by = None  # weights hash of the network that labelled the experience
         seed_everything(job_seed(job))
         run_id = self.tracker.start_job(job.id, {**job.tags, "protocol": self.cfg.protocol,
                                                   "run": self.run_name}, self.cfg.to_dict())
@@ -196,7 +197,8 @@ class Runner:
             r.setdefault("wall_s", round(wall, 2))
             r.setdefault("peak_rss_mb", round(peak_rss_mb(), 1))
         self.tracker.log_metrics(run_id, {"cost/wall_s": wall})
-        write_json_atomic(record_path(self.run_dir, job), {"job": job.tags, "rows": rows})
+        record = {"job": job.tags, "rows": rows, "pseudo_labels_from": self._labelled_by}
+        write_json_atomic(record_path(self.run_dir, job), record)
         self.tracker.end_job(run_id)
 
     def _row(self, job: Job, method: str, stream: str, eval_scene: str, m: dict, **extra):
@@ -306,6 +308,7 @@ class Runner:
         self.model = self.load_model(start)
         k = self.cfg.data.scenes.index(job.scene)
         exp = self.scenario.train_stream[k]  # pseudo-labelled now, by the current network
+        self._labelled_by = exp.pseudo_labels.source
         rows = []
         if prev is not None and prev.scene == job.scene:  # r-Pse of a later round
             method = method_label(job.strategy, job.round - 1, "pse")
@@ -500,8 +503,8 @@ def write_sequential(cfg: Config, rows: list[dict], path: Path) -> None:
             last = rounds_of(cfg, s)
             R = {m: np.full((len(scenes), len(scenes)), np.nan) for m in ("accuracy", "miou")}
             for r in rows:
-                key = (r["strategy"], r["seed"], r["round"], r["stream"])
-                if key != (s, seed, last, "test") or r["method"] == "URMA (last)":
+                key = (r["strategy"], r["seed"], r["round"], r["stream"], r["method"])
+                if key != (s, seed, last, "test", method_label(s, last, "pred")):
                     continue
                 t, i = scenes.index(r["scene"]), scenes.index(r["eval_scene"])
                 for m in R:

@@ -47,7 +47,7 @@ from mapping.nyu40 import NAMES, NUM_CLASSES
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 2  # bump when output changes for the same settings (old output is redone)
+GENERATOR_VERSION = 3  # bump when output changes for the same settings (old output is redone)
 FIRST_PRETRAIN_SCENE = 10
 KINDS = ("adaptation", "pretrain")
 _NAME = re.compile(r"^scene(\d{4})_(\d{2})$")

@@ -9,11 +9,14 @@ informative and a pre-trained network is worse on the target style, not clueless
 
 ``domain_shift`` s ∈ [0, 1]: an adaptation material comes from the target variants with
 probability ``TARGET_SHARE`` · s (else from the source ones), and lighting parameters are
-interpolated by s. s = 0 draws adaptation scenes from the pre-training distribution. With
-s = 1 about half the materials of an adaptation room are in the target style: measured with
-Fast-SCNN trained on 32 pool rooms (128×160), an all-target shift (share 1) left it below the
-majority-class pixel accuracy on the adaptation scenes; the half share is the "clearly worse,
-better than chance" middle ground (figures in the generator's report).
+interpolated by s. s = 0 draws adaptation scenes from the pre-training distribution.
+
+The share was calibrated with Fast-SCNN trained (128×160, ~11 epochs) on 32 pool rooms and
+tested on five new rooms (pixel accuracy / mIoU; predicting "wall" everywhere scores 0.48):
+no shift 0.69 / 0.27; lighting alone 0.71 / 0.28 (auto exposure and white balance absorb
+it); share 0.3 + lighting 0.61 / 0.22; share 0.5 without lighting 0.52 / 0.16; share 1 +
+lighting 0.47 / 0.10 (all 13 adaptation sequences), no better than chance in accuracy.
+0.3 makes the adaptation scenes clearly harder while shape and context still carry over.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import numpy as np
 from benchmark.data.synthetic.rooms import Room
 from benchmark.data.synthetic.textures import Material, srgb_to_linear
 
-TARGET_SHARE = 0.5  # share of target-style materials at domain_shift = 1
+TARGET_SHARE = 0.3  # share of target-style materials at domain_shift = 1
 
 
 @dataclass(frozen=True)

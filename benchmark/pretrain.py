@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from benchmark import tracking
 from benchmark.augment import augment
 from benchmark.checkpoint import (
     check_compatible,
@@ -84,16 +85,11 @@ class Tracker:
     """A thin MLflow client wrapper (explicit client: no global active-run state)."""
 
     def __init__(self, cfg: Config, key: str, run_id: str | None):
-        from mlflow.tracking import MlflowClient
-
         cache = Path(cfg.data.cache_dir).resolve()
         cache.mkdir(parents=True, exist_ok=True)
         uri = cfg.tracking.uri or f"sqlite:///{cache / 'mlflow.db'}"
-        self.client = MlflowClient(tracking_uri=uri)
-        exp = self.client.get_experiment_by_name("pretrain")
-        exp_id = exp.experiment_id if exp else self.client.create_experiment(
-            "pretrain", artifact_location=(cache / "mlartifacts").as_uri()
-        )
+        self.client = tracking.client(uri)
+        exp_id = tracking.experiment_id(self.client, "pretrain", cache / "mlartifacts")
         if run_id is not None:  # resuming: continue the interrupted run if it still exists
             from mlflow.exceptions import MlflowException
 
@@ -107,22 +103,16 @@ class Tracker:
             run = self.client.create_run(exp_id, run_name=f"pretrain-{key}",
                                          tags={"pretrain_key": key, "config": cfg.name})
             run_id = run.info.run_id
-            params = _flatten({"data": cfg.data.model_dump(mode="json"),
-                               "model": cfg.model.model_dump(mode="json"),
-                               "pretrain": cfg.pretrain.model_dump(mode="json")})
-            items = list(params.items())
-            for s in range(0, len(items), 100):  # MLflow caps a batch at 100 params
-                self.client.log_batch(run_id, params=[_param(k, v) for k, v in items[s:s + 100]])
+            tracking.log_params(self.client, run_id, {
+                "data": cfg.data.model_dump(mode="json"),
+                "model": cfg.model.model_dump(mode="json"),
+                "pretrain": cfg.pretrain.model_dump(mode="json"),
+            })  # fmt: skip
         self.run_id = run_id
         log.info("MLflow: %s run %s", uri, run_id)
 
     def log(self, metrics: dict, step: int) -> None:
-        from mlflow.entities import Metric
-
-        now = int(time.time() * 1000)
-        self.client.log_batch(
-            self.run_id, metrics=[Metric(k, float(v), now, step) for k, v in metrics.items()]
-        )
+        tracking.log_metrics(self.client, self.run_id, metrics, step)
 
     def finish(self, checkpoint: Path) -> None:
         self.client.set_tag(self.run_id, "checkpoint", str(checkpoint))
@@ -132,23 +122,6 @@ class Tracker:
         self.client.set_terminated(self.run_id, status="KILLED")
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict) and v:
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def _param(k: str, v):
-    from mlflow.entities import Param
-
-    return Param(k, json.dumps(v) if not isinstance(v, str) else v)
-
-
-# -- training ---------------------------------------------------------------------------------
 def load_pool(cfg: Config) -> tuple[FrameArrays, FrameArrays]:
     """(train, test) frames of the pre-training pool at the training resolution."""
     train_refs, test_refs = pretrain_split(cfg)

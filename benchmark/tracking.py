@@ -52,15 +52,44 @@ def client(uri: str):
     return MlflowClient(tracking_uri=uri)
 
 
-def _flatten(d: dict, prefix: str = "") -> dict[str, str]:
+def flatten_params(d: dict, prefix: str = "") -> dict[str, str]:
+    """Nested config → MLflow params ``{"adapt.epochs": "10", ...}`` (values cut to 500 chars)."""
     out: dict[str, str] = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
+        if isinstance(v, dict) and v:
+            out.update(flatten_params(v, key + "."))
         else:
             out[key] = str(v)[:500]
     return out
+
+
+def experiment_id(client, name: str, artifacts: str | Path | None = None) -> str:
+    """The experiment's id, created if missing. ``artifacts``: where a new experiment stores
+    artifacts (default: MLflow's, which for a sqlite store is ./mlruns of the working dir)."""
+    exp = client.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    location = Path(artifacts).resolve().as_uri() if artifacts else None
+    return client.create_experiment(name, location)
+
+
+def log_params(client, run_id: str, params: dict, skip: set | frozenset = frozenset()) -> None:
+    """Log a nested config as params, in batches of 100 (MLflow's cap)."""
+    from mlflow.entities import Param
+
+    items = [Param(k, v) for k, v in flatten_params(params).items() if k not in skip]
+    for i in range(0, len(items), 100):
+        client.log_batch(run_id, params=items[i : i + 100])
+
+
+def log_metrics(client, run_id: str, metrics: dict[str, float], step: int = 0) -> None:
+    from mlflow.entities import Metric
+
+    ts = int(time.time() * 1000)
+    batch = [Metric(_metric_key(k), float(v), ts, step) for k, v in metrics.items()]
+    if batch:
+        client.log_batch(run_id, metrics=batch)
 
 
 class Tracker:
@@ -69,16 +98,9 @@ class Tracker:
     def __init__(
         self, uri: str, experiment: str, run_name: str, artifacts: str | Path | None = None
     ):
-        """``artifacts``: where a new experiment stores artifacts (default: MLflow's, which for
-        a sqlite store is ./mlruns of the working directory)."""
         self.uri = uri
         self.client = client(uri)
-        exp = self.client.get_experiment_by_name(experiment)
-        if exp is None:
-            location = Path(artifacts).resolve().as_uri() if artifacts else None
-            self.experiment_id = self.client.create_experiment(experiment, location)
-        else:
-            self.experiment_id = exp.experiment_id
+        self.experiment_id = experiment_id(self.client, experiment, artifacts)
         self.run_name = run_name
         self.parent_id = self._parent()
 
@@ -101,13 +123,8 @@ class Tracker:
         return run.info.run_id
 
     def log_config(self, config: dict) -> None:
-        from mlflow.entities import Param
-
-        params = [Param(k, v) for k, v in _flatten(config).items()]
-        existing = self.client.get_run(self.parent_id).data.params
-        new = [p for p in params if p.key not in existing]
-        for i in range(0, len(new), 100):
-            self.client.log_batch(self.parent_id, params=new[i : i + 100])
+        existing = set(self.client.get_run(self.parent_id).data.params)  # resumed: logged
+        log_params(self.client, self.parent_id, config, skip=existing)
 
     def start_job(self, job_id: str, tags: dict[str, str], config: dict) -> str:
         """A nested run for a job. A run left RUNNING by a killed process is marked KILLED."""
@@ -125,20 +142,11 @@ class Tracker:
                 **tags,
             },
         )
-        from mlflow.entities import Param
-
-        params = [Param(k, v) for k, v in _flatten(config).items()]
-        for i in range(0, len(params), 100):
-            self.client.log_batch(run.info.run_id, params=params[i : i + 100])
+        log_params(self.client, run.info.run_id, config)
         return run.info.run_id
 
     def log_metrics(self, run_id: str, metrics: dict[str, float], step: int = 0) -> None:
-        from mlflow.entities import Metric
-
-        ts = int(time.time() * 1000)
-        batch = [Metric(_metric_key(k), float(v), ts, step) for k, v in metrics.items()]
-        if batch:
-            self.client.log_batch(run_id, metrics=batch)
+        log_metrics(self.client, run_id, metrics, step)
 
     def log_artifact(self, run_id: str, path: str | Path, subdir: str | None = None) -> None:
         self.client.log_artifact(run_id, str(path), subdir)

@@ -77,8 +77,9 @@ def score_model(model, images: np.ndarray, labels: np.ndarray, batch_size: int =
 
 
 # -- scoring a scene folder -------------------------------------------------------------------
-def read_prediction(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    """A uint8 NYU40 id PNG of ``shape``; anything else is a :class:`BadFrameError`."""
+def read_prediction(path: Path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """A uint8 NYU40 id PNG (of ``shape``, when given); anything else is a
+    :class:`BadFrameError`."""
     try:
         with Image.open(path) as im:
             mode = im.mode
@@ -90,7 +91,7 @@ def read_prediction(path: Path, shape: tuple[int, int]) -> np.ndarray:
             f"{path}: expected a single-channel uint8 PNG of NYU40 ids, got mode {mode} "
             f"{arr.dtype} {arr.shape}; write class ids (0..40), not colours"
         )
-    if arr.shape != shape:
+    if shape is not None and arr.shape != shape:
         raise BadFrameError(f"{path}: prediction is {arr.shape}, labels are {shape} (h, w)")
     if arr.max(initial=0) > 40:
         raise BadFrameError(f"{path}: values up to {arr.max()}; NYU40 ids are 0..40")

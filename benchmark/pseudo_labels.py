@@ -30,6 +30,7 @@ from tqdm import tqdm
 from benchmark.config import MappingConfig, load_config
 from benchmark.data.scannet import ScanNetScene
 from benchmark.errors import BadFrameError, ConfigError, UserError
+from benchmark.evaluate import read_prediction
 from benchmark.figures import label_grid
 from mapping import PseudoLabelRenderer, SemanticVolume, apply_fallback, scale_intrinsics
 
@@ -66,17 +67,7 @@ class LabelSource:
             raise BadFrameError(
                 f"{path}: prediction is missing. Predict every frame, or set data.on_bad_frame=skip"
             )
-        try:
-            with Image.open(path) as im:
-                pred = np.asarray(im)
-        except OSError as e:
-            raise BadFrameError(f"{path}: cannot read prediction ({e})") from None
-        if pred.ndim != 2 or pred.dtype != np.uint8:
-            raise BadFrameError(
-                f"{path}: expected a single-channel uint8 PNG of NYU40 ids, got "
-                f"{pred.dtype} shape {pred.shape}"
-            )
-        return pred
+        return read_prediction(path)  # any resolution: fused with scaled colour intrinsics
 
 
 def mapping_section(cfg_mapping: MappingConfig, **flags) -> MappingConfig:

@@ -4,7 +4,9 @@ Training, same model, batches and metric work, measured side by side (interleave
 
 - ``avalanche``: ``avalanche.training.Naive`` on an experience of the benchmark's
   ``AvalancheDataset`` with the segmentation plugin metrics (no loggers);
-- ``plain``: a PyTorch loop over a ``DataLoader`` of the same dataset, updating the same metrics.
+- ``plain``: a PyTorch loop over a ``DataLoader`` of the same dataset, updating the same metrics;
+- ``plain_interpolate``: the same loop with the network's bilinear resizes done by
+  ``F.interpolate`` instead of :mod:`benchmark.models.resize` (what the matmul backward gains).
 
 Throughput counts steady-state iterations (after warm-up); each figure is the best of interleaved
 repeats (background load only ever slows a run down; all runs are kept in the JSON).
@@ -20,6 +22,7 @@ import json
 import logging
 import time
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +92,27 @@ def time_plain(cfg, images, labels, batch, device) -> float:
         _sync(device)
         stamps.append(time.perf_counter())
     return _throughput(stamps, batch)
+
+
+@contextmanager
+def interpolate_resizes():
+    """Fast-SCNN with ``F.interpolate`` for every bilinear resize (the reference kernel)."""
+    from benchmark.models import fast_scnn
+
+    def interpolate(x, size):
+        return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
+
+    saved = fast_scnn.resize_bilinear, fast_scnn.upsample_logits
+    fast_scnn.resize_bilinear = fast_scnn.upsample_logits = interpolate
+    try:
+        yield
+    finally:
+        fast_scnn.resize_bilinear, fast_scnn.upsample_logits = saved
+
+
+def time_plain_interpolate(cfg, images, labels, batch, device) -> float:
+    with interpolate_resizes():
+        return time_plain(cfg, images, labels, batch, device)
 
 
 def time_avalanche(cfg, images, labels, batch, device) -> float:
@@ -178,15 +202,20 @@ def run(args) -> int:
     results: dict = {"config": cfg.name, "device": str(device), "threads": threads,
                      "image_size": list(size), "batch_size": batch,
                      "avalanche_import_s": round(time.perf_counter() - t0, 2)}
-    runs: dict[str, list[float]] = {"plain": [], "avalanche": []}
-    for r in range(REPEATS):  # interleaved, so that background load hits both alike
-        for name, fn in (("plain", time_plain), ("avalanche", time_avalanche)):
+    loops = {"plain": time_plain, "avalanche": time_avalanche,
+             "plain_interpolate": time_plain_interpolate}
+    runs: dict[str, list[float]] = {name: [] for name in loops}
+    for r in range(REPEATS):  # interleaved, so that background load hits all alike
+        for name, fn in loops.items():
             runs[name].append(fn(cfg, images, labels, batch, device))
             print(f"  train repeat {r + 1}: {name:9s} {runs[name][-1]:7.1f} img/s", flush=True)
-    plain, aval = (max(runs[k]) for k in ("plain", "avalanche"))
+    plain, aval, interp = (max(runs[k]) for k in loops)
     results["train"] = {
         "plain_img_s": round(plain, 2), "avalanche_img_s": round(aval, 2),
-        "avalanche_overhead": round(plain / aval - 1, 4), "runs": runs,
+        "avalanche_overhead": round(plain / aval - 1, 4),
+        "plain_interpolate_img_s": round(interp, 2),
+        "matmul_resize_speedup": round(plain / interp, 4),
+        "runs": runs,
     }
 
     model = _model(cfg, device)
@@ -211,6 +240,8 @@ def run(args) -> int:
     print(f"  plain PyTorch loop   {t['plain_img_s']:7.1f} img/s")
     print(f"  Avalanche Naive      {t['avalanche_img_s']:7.1f} img/s   "
           f"overhead {100 * t['avalanche_overhead']:+.1f}%")
+    print(f"  plain, F.interpolate {t['plain_interpolate_img_s']:7.1f} img/s   "
+          f"matmul resizes: {t['matmul_resize_speedup']:.2f}x")
     print(f"inference, batch 16 (img/s, best of {REPEATS}):")
     for res, row in results["inference"].items():
         if not res.endswith("_runs"):

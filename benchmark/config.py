@@ -160,7 +160,11 @@ class UrmaConfig(Section):
 
 class AdaptConfig(Section):
     strategies: list[str] = ["finetune", "replay", "urma"]
-    rounds: int = Field(2, ge=1)
+    rounds: int | dict[str, int] = Field(
+        default_factory=lambda: {"replay": 2},
+        description="map-labelling rounds: one number for every strategy, or per strategy name "
+        "(others: 1). Default: 2-Pred → 3-Pred for replay, one round of 2-FT, as in the paper",
+    )
     epochs: int = Field(10, ge=1)
     batch_size: int = Field(8, ge=1)
     lr_start: float = 1e-6
@@ -173,6 +177,17 @@ class AdaptConfig(Section):
     replay: ReplayConfig = ReplayConfig()
     urma: UrmaConfig = UrmaConfig()
     plugin_args: dict[str, dict[str, Any]] = {}
+
+    @field_validator("rounds")
+    @classmethod
+    def _positive_rounds(cls, v):
+        values = v.values() if isinstance(v, dict) else [v]
+        if any(n < 1 for n in values):
+            raise ValueError(f"rounds must be at least 1, got {v}")
+        return v
+
+    def rounds_of(self, strategy: str) -> int:
+        return self.rounds if isinstance(self.rounds, int) else self.rounds.get(strategy, 1)
 
 
 class TrackingConfig(Section):

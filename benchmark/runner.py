@@ -41,6 +41,8 @@ def cli(args) -> int:
     from strategies import check_names
 
     check_names(cfg.adapt.strategies)
+    if isinstance(cfg.adapt.rounds, dict):
+        check_names(cfg.adapt.rounds, key="adapt.rounds")
     run_name = args.run_name or cfg.name
     run_dir = Path(cfg.runs_dir) / run_name
     uri = args.tracking_uri or cfg.tracking.uri or default_tracking_uri(run_dir)
@@ -52,7 +54,7 @@ def cli(args) -> int:
 def rounds_of(cfg: Config, strategy: str) -> int:
     from strategies import SINGLE_ROUND
 
-    return 1 if strategy in SINGLE_ROUND else cfg.adapt.rounds
+    return 1 if strategy in SINGLE_ROUND else cfg.adapt.rounds_of(strategy)
 
 
 def plan(cfg: Config) -> list[Job]:

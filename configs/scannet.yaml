@@ -33,7 +33,7 @@ pretrain:
 
 adapt:
   strategies: [finetune, replay, urma]
-  rounds: 2
+  rounds: {replay: 2}    # 2-Pred → 3-Pred; fine-tuning one round (2-FT), as in the paper
   epochs: 50
   batch_size: 8
   lr_start: 1.0e-6

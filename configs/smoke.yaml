@@ -29,7 +29,7 @@ pretrain:
 
 adapt:
   strategies: [finetune, replay, urma]
-  rounds: 2
+  rounds: 2              # every map-labelled strategy: also 3-FT, 3-Pse (finetune)
   epochs: 1
   batch_size: 8
   urma:

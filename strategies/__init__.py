@@ -25,11 +25,11 @@ AVALANCHE_PREFIX = "avalanche:"
 SINGLE_ROUND = {"urma"}
 
 
-def check_names(names: list[str]) -> None:
+def check_names(names, key: str = "adapt.strategies") -> None:
     for n in names:
         if n not in STRATEGIES and not n.startswith(AVALANCHE_PREFIX):
             raise ConfigError(
-                f"adapt.strategies: unknown strategy {n!r}; valid: {', '.join(STRATEGIES)} "
+                f"{key}: unknown strategy {n!r}; valid: {', '.join(STRATEGIES)} "
                 f"or {AVALANCHE_PREFIX}<Name> (e.g. avalanche:LwF)"
             )
 

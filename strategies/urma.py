@@ -10,7 +10,8 @@ experience's targets are never read), with three terms:
 - entropy minimisation of the main softmax (mean pixel entropy, weight ``lambda_ent``);
 - uncertainty reduction: K auxiliary decoders — copies of the pre-trained classifier head —
   decode Dropout2d-corrupted encoder features, and each is pulled towards the clean main
-  prediction, Σ_k MSE(softmax(aux_k), softmax(main).detach()) (weight ``lambda_unc``). The
+  prediction, Σ_k MSE(softmax(aux_k), softmax(main).detach()) (weight ``lambda_unc``), both at
+  the decoders' output resolution (1/8; upsampling first would only interpolate them). The
   gradient reaches the encoder through the corrupted path, which makes features robust to
   dropout; the auxiliary decoders train at ``aux_lr_mult`` × the learning rate.
 
@@ -39,6 +40,7 @@ from torch import nn
 from benchmark.config import UrmaConfig
 from benchmark.datasets import IGNORE_INDEX, SegmentationDataset
 from benchmark.evaluate import score_model
+from benchmark.models.resize import upsample_logits
 from strategies.base import OneCycleSchedule, StrategyContext, criterion, recipe_plugins, sgd
 
 
@@ -48,12 +50,12 @@ def confident_pseudo_labels(prob: torch.Tensor, top: float) -> torch.Tensor:
 
     Each pixel gets its argmax class; per class, only the ``round(top × n_c)`` (at least one)
     most confident of that class's n_c pixels in the batch are kept, the others become
-    ``IGNORE_INDEX``. One stable sort by confidence and one by class rank every pixel within its
-    class: no loop over pixels or classes."""
+    ``IGNORE_INDEX``. One sort by (class, confidence) ranks every pixel within its class: no
+    loop over pixels or classes."""
     conf, label = prob.max(1)
     cls, score = label.reshape(-1), conf.reshape(-1)
-    by_conf = torch.argsort(score, stable=True)
-    order = by_conf[torch.argsort(cls[by_conf], stable=True)]  # by class, then confidence
+    # one sort by class, then confidence: 2·class + confidence (≤ 1) in float64 is exact
+    order = torch.argsort(cls.double() * 2 + score.double(), stable=True)
     counts = torch.bincount(cls, minlength=prob.shape[1])
     first = torch.cumsum(counts, 0) - counts  # position of each class's block in `order`
     cls_sorted = cls[order]
@@ -64,14 +66,20 @@ def confident_pseudo_labels(prob: torch.Tensor, top: float) -> torch.Tensor:
     return torch.where(keep.view_as(label), label, torch.full_like(label, IGNORE_INDEX))
 
 
-def urma_loss_terms(main: torch.Tensor, aux: list[torch.Tensor], top: float) -> dict:
-    """The three URMA terms (unweighted) from main and auxiliary logits (B, C, H, W)."""
+def urma_loss_terms(main: torch.Tensor, main_low: torch.Tensor, aux: list[torch.Tensor],
+                    top: float) -> dict:
+    """The three URMA terms (unweighted): self-training and entropy on the main logits ``main``
+    (B, C, H, W); uncertainty between the auxiliary logits ``aux`` and ``main_low``, the main
+    logits at the decoders' own resolution (before upsampling; 1/8 for Fast-SCNN).
+
+    Comparing before upsampling compares what the decoders predict; upsampling K + 1 maps to
+    full resolution first only interpolates them, and took most of an URMA step."""
     log_p = F.log_softmax(main, 1)
     p = log_p.exp()
-    target = p.detach()
-    pseudo = confident_pseudo_labels(target, top)
+    pseudo = confident_pseudo_labels(p.detach(), top)
+    target = F.softmax(main_low, 1).detach()
     return {
-        "ce": F.cross_entropy(main, pseudo, ignore_index=IGNORE_INDEX),
+        "ce": F.nll_loss(log_p, pseudo, ignore_index=IGNORE_INDEX),  # = cross-entropy of main
         "entropy": -(p * log_p).sum(1).mean(),
         "uncertainty": sum(F.mse_loss(F.softmax(a, 1), target) for a in aux),
     }
@@ -193,6 +201,7 @@ class Urma(SupervisedTemplate):
         self.urma = urma
         self.tracker = BestEpochTracker(eval_streams, self.eval_mb_size)
         self.mb_aux: list[torch.Tensor] = []
+        self.mb_main_low: torch.Tensor | None = None
         self.loss_terms: dict[str, torch.Tensor] = {}  # of the last mini-batch, detached
         self._sums: dict[str, torch.Tensor] = {}  # loss terms summed over the epoch, on device
         self._batches = 0
@@ -232,20 +241,20 @@ class Urma(SupervisedTemplate):
         if not self.is_training:
             return self.model(self.mb_x)
         x = self.mb_x
-        size = x.shape[-2:]
         features = self.model.encode(x)
         p = self.urma.dropout
         self.mb_aux = [
-            self.model.decode(F.dropout2d(features, p, training=True), size, head=head)
+            self.model.decode(F.dropout2d(features, p, training=True), None, head=head)
             for head in self.aux_decoders
         ]
-        return self.model.decode(features, size)
+        self.mb_main_low = self.model.decode(features, None)
+        return upsample_logits(self.mb_main_low, x.shape[-2:])
 
     def criterion(self):
         if not self.is_training:  # evaluation experiences carry ground truth
             return self._criterion(self.mb_output, self.mb_y)
         u = self.urma
-        terms = urma_loss_terms(self.mb_output, self.mb_aux, u.confident_top)
+        terms = urma_loss_terms(self.mb_output, self.mb_main_low, self.mb_aux, u.confident_top)
         self.loss_terms = {k: v.detach() for k, v in terms.items()}
         loss = terms["ce"] + u.lambda_ent * terms["entropy"] + u.lambda_unc * terms["uncertainty"]
         self.loss_terms["loss"] = loss.detach()

@@ -22,6 +22,16 @@ def test_scannet_preset_is_the_papers_protocol():
     assert (cfg.adapt.momentum, cfg.adapt.weight_decay, cfg.adapt.batch_size) == (0.9, 4e-5, 8)
     assert cfg.adapt.epochs == 50 and cfg.adapt.replay.ratio == (4, 1)
     assert cfg.mapping.voxel_size == 0.03
+    # 2-Pred → 3-Pred, and 2-FT in one round: the paper's columns
+    assert [cfg.adapt.rounds_of(s) for s in ("replay", "finetune")] == [2, 1]
+
+
+def test_rounds_per_strategy_or_for_all():
+    cfg = load_config("configs/smoke.yaml", ["adapt.rounds={replay: 3}"])
+    assert (cfg.adapt.rounds_of("replay"), cfg.adapt.rounds_of("avalanche:LwF")) == (3, 1)
+    assert load_config("configs/smoke.yaml", ["adapt.rounds=2"]).adapt.rounds_of("finetune") == 2
+    with pytest.raises(ConfigError, match="rounds"):
+        load_config("configs/smoke.yaml", ["adapt.rounds={replay: 0}"])
 
 
 def test_overrides_are_parsed_as_yaml_and_nested():

@@ -5,6 +5,7 @@ import copy
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from benchmark.augment import augment
 from benchmark.checkpoint import (
@@ -174,3 +175,20 @@ def test_dataset_items():
     assert y.dtype == torch.long and y[0].eq(IGNORE_INDEX).all() and y[1].eq(4).all()
     with pytest.raises(ValueError, match="matching"):
         SegmentationDataset(images, labels[:2])
+
+
+@pytest.mark.parametrize("shape,size", [((2, 5, 16, 20), (128, 160)), ((1, 3, 3, 3), (16, 20)),
+                                        ((1, 2, 6, 4), (5, 9))])
+def test_resize_bilinear_matches_interpolate(shape, size):
+    from benchmark.models.resize import resize_bilinear
+
+    with torch.inference_mode():  # the cached weights must serve autograd afterwards
+        resize_bilinear(torch.randn(*shape), size)
+    x = torch.randn(*shape, requires_grad=True)
+    ref = F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+    out = resize_bilinear(x.contiguous(memory_format=torch.channels_last), size)
+    torch.testing.assert_close(out, ref)
+    g = torch.randn_like(ref)
+    (grad_ref,) = torch.autograd.grad(ref, x, g)
+    (grad,) = torch.autograd.grad(out, x, g)
+    torch.testing.assert_close(grad, grad_ref)

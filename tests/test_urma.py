@@ -58,10 +58,11 @@ def test_loss_terms_are_finite_and_reach_every_decoder():
     heads = torch.nn.ModuleList(copy.deepcopy(model.classifier) for _ in range(2))
     x = torch.rand(2, 3, *tiny.SIZE)
     feats = model.encode(x)
+    main_low = model.decode(feats, None)
     main = model.decode(feats, x.shape[-2:])
-    aux = [model.decode(F.dropout2d(feats, 0.5, training=True), x.shape[-2:], head=h)
-           for h in heads]
-    terms = urma_loss_terms(main, aux, 0.2)
+    aux = [model.decode(F.dropout2d(feats, 0.5, training=True), None, head=h) for h in heads]
+    assert aux[0].shape == main_low.shape and main_low.shape[-1] == x.shape[-1] // 8
+    terms = urma_loss_terms(main, main_low, aux, 0.2)
     assert set(terms) == {"ce", "entropy", "uncertainty"}
     for name, v in terms.items():
         assert torch.isfinite(v) and v > 0, name

@@ -6,8 +6,8 @@ contract, which the adaptation strategies rely on:
 - ``model(x)`` → logits (B, num_classes, H, W), equal to
   ``model.decode(model.encode(x), x.shape[-2:])``;
 - ``model.encode(x)`` → a feature map; ``model.decode(features, out_size, head=None)`` → logits
-  at ``out_size``, through ``model.classifier`` or through ``head`` (e.g. a deep copy of
-  ``model.classifier`` used as an auxiliary decoder);
+  at ``out_size`` (``None``: at the feature map's resolution), through ``model.classifier`` or
+  through ``head`` (e.g. a deep copy of ``model.classifier`` used as an auxiliary decoder);
 - ``model.forward_with_aux(x)`` → (logits, [auxiliary logits]) for deep supervision (empty list
   when the network has no auxiliary heads).
 

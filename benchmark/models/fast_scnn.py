@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from benchmark.models import register_model
+from benchmark.models.resize import resize_bilinear, upsample_logits
 
 # ImageNet statistics: the network normalises its [0, 1] input itself, so every caller agrees.
 MEAN = (0.485, 0.456, 0.406)
@@ -73,8 +74,7 @@ class PyramidPooling(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         size = x.shape[-2:]
         pooled = [
-            F.interpolate(red(F.adaptive_avg_pool2d(x, b)), size=size, mode="bilinear",
-                          align_corners=False)
+            resize_bilinear(red(F.adaptive_avg_pool2d(x, b)), size)
             for b, red in zip(self.bins, self.reduce, strict=True)
         ]
         return self.project(torch.cat([x, *pooled], dim=1))
@@ -119,7 +119,7 @@ class FeatureFusion(nn.Module):
         self.relu = nn.ReLU(inplace=True)
 
     def forward(self, high: torch.Tensor, low: torch.Tensor) -> torch.Tensor:
-        low = F.interpolate(low, size=high.shape[-2:], mode="bilinear", align_corners=False)
+        low = resize_bilinear(low, high.shape[-2:])
         return self.relu(self.high(high) + self.low(low))
 
 
@@ -195,9 +195,10 @@ class FastSCNN(nn.Module):
         return self._stages(x)[2]
 
     def decode(self, features: torch.Tensor, out_size, head: nn.Module | None = None):
-        """Logits at ``out_size`` (h, w) from features, through ``head`` or the classifier."""
+        """Logits at ``out_size`` (h, w) from features, through ``head`` or the classifier;
+        ``out_size=None``: at the features' resolution (1/8)."""
         logits = (self.classifier if head is None else head)(features)
-        return F.interpolate(logits, size=tuple(out_size), mode="bilinear", align_corners=False)
+        return logits if out_size is None else upsample_logits(logits, out_size)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.decode(self.encode(x), x.shape[-2:])

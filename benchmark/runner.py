@@ -134,7 +134,9 @@ class Runner:
         log.info("run %s: %d jobs, %d to do", self.run_name, len(jobs), len(todo))
         if not todo:
             print(f"run {self.run_name}: all {len(jobs)} jobs finished earlier (--force redoes)")
-            return self.write_metrics(jobs)
+            path = self.write_metrics(jobs)
+            self.write_report()
+            return path
         self._setup()
         self.tracker.log_config(self.cfg.to_dict())
         try:
@@ -144,10 +146,27 @@ class Runner:
             self.tracker.end("KILLED")
             raise
         path = self.write_metrics(jobs)
-        for f in sorted(self.results_dir.glob("*.csv")) + [self.results_dir / "config.yaml"]:
-            self.tracker.log_artifact(self.tracker.parent_id, f)
+        parent = self.tracker.parent_id
+        for name in ("metrics.csv", "sequential.csv", "config.yaml"):
+            if (self.results_dir / name).is_file():
+                self.tracker.log_artifact(parent, self.results_dir / name)
+        if (self.run_dir / "figures_data").is_dir():  # lets `scenecl report --tracking-uri` draw
+            self.tracker.client.log_artifacts(parent, str(self.run_dir / "figures_data"),
+                                              "figures_data")
+        for f in self.write_report():
+            self.tracker.log_artifact(parent, f, "report")
         self.tracker.end()
         return path
+
+    def write_report(self) -> list[Path]:
+        """Tables, statistics and figures of the run into results/<run> (``scenecl report``)."""
+        from benchmark.report import write_report
+        from benchmark.report.sources import from_results
+
+        report = write_report(from_results(self.results_dir.parent, self.run_name),
+                              self.results_dir)
+        print(f"report: {len(report.files)} files in {report.out}")
+        return report.files
 
     def _setup(self) -> None:
         import torch
@@ -260,15 +279,13 @@ class Runner:
         from benchmark.metrics import ConfusionMatrix
 
         scenes = self.cfg.data.scenes
-        if self.cfg.protocol == "sequential" and job.strategy != PRETRAINED:
-            targets = [("test", s, self.scenario.test_stream[i]) for i, s in enumerate(scenes)]
-        else:
-            targets = [("test", job.scene, self.scenario.test_stream[scenes.index(job.scene)])]
-        targets.append(("pretrain_test", "pretrain", self.scenario.pretrain_test_stream[0]))
+        evaluated = scenes if self.cfg.protocol == "sequential" and job.strategy != PRETRAINED \
+            else [job.scene]  # fmt: skip
+        targets = [("test", s, self.scenario.scene_frames(s).test) for s in evaluated]
+        targets.append(("pretrain_test", "pretrain", self.scenario.pretrain_test()))
         step = scenes.index(job.scene) if self.cfg.protocol == "sequential" else 0
         rows = []
-        for stream, eval_scene, exp in targets:
-            frames = exp.dataset._datasets[0]
+        for stream, eval_scene, frames in targets:
             cm = ConfusionMatrix()
             cm.update(self.scenario.predict(frames.images, model), frames.labels)
             m = cm.compute()
@@ -406,13 +423,13 @@ class Runner:
         slots = self.cfg.adapt.replay.scene_memory_size
         if not slots or job.round != rounds_of(self.cfg, job.strategy):
             return
-        frames = exp.dataset._datasets[0]
+        images, labels = self.scenario.scene_frames(job.scene).adapt.images, exp.pseudo_labels.adapt
         rng = np.random.default_rng(job_seed(job))
-        idx = rng.permutation(len(frames))[:slots]  # random order: any prefix is a random subset
+        idx = rng.permutation(len(images))[:slots]  # random order: any prefix is a random subset
         path = self._scene_memory_path(job)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, images=frames.images[idx], labels=frames.labels[idx])
+        np.savez(tmp, images=images[idx], labels=labels[idx])
         os.replace(tmp, path)
 
     def _urma_rows(self, job: Job, strategy, run_id: str, cost: dict) -> list[dict]:

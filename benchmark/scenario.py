@@ -256,6 +256,8 @@ class AdaptationScenario(CLScenario):
         self.on_pseudo_labels = on_pseudo_labels
         self.labeller = PseudoLabeller(cfg)
         self._frames: dict[str, SceneFrames] = {}
+        self._pretrain_test: FrameArrays | None = None
+        pretrain = self.pretrain_test()
         streams = [
             PseudoLabelStream(self),
             EagerCLStream(
@@ -267,7 +269,7 @@ class AdaptationScenario(CLScenario):
             ),
             EagerCLStream(
                 "pretrain_test",
-                [scene_experience(*self._pretrain_test(), "pretrain")],
+                [scene_experience(pretrain.images, pretrain.labels, "pretrain")],
             ),
         ]
         super().__init__(streams)
@@ -285,10 +287,11 @@ class AdaptationScenario(CLScenario):
             )
         return self._frames[scene]
 
-    def _pretrain_test(self):
-        _, test = pretrain_split(self.cfg)
-        arrays = self._load(test, "pre-training test")
-        return arrays.images, arrays.labels
+    def pretrain_test(self) -> FrameArrays:
+        if self._pretrain_test is None:
+            _, test = pretrain_split(self.cfg)
+            self._pretrain_test = self._load(test, "pre-training test")
+        return self._pretrain_test
 
     def pretrain_train(self) -> FrameArrays:
         train, _ = pretrain_split(self.cfg)

@@ -58,6 +58,10 @@ def test_run_produces_every_table_column(full_run):
     b = cfg.adapt.batch_size
     for r in replay:
         assert int(r["samples_seen"]) == int(r["grad_steps"]) * (b + b // 4)
+    # the run ends with its report next to metrics.csv
+    for name in ("table.md", "table.tex", "table.csv", "stats.md", "cost.md", "bars_accuracy.png"):
+        assert (path.parent / name).stat().st_size > 0, name
+    assert list(path.parent.glob("qualitative_*.png")), "qualitative grid missing"
 
 
 def test_mlflow_has_parent_and_nested_runs(full_run):
@@ -81,7 +85,9 @@ def test_mlflow_has_parent_and_nested_runs(full_run):
     assert "2-Pred/test/accuracy" in keys or "3-Pred/test/accuracy" in keys
     assert "cost/grad_steps" in keys
     artifacts = {a.path for a in client.list_artifacts(pid)}
-    assert "metrics.csv" in artifacts
+    assert {"metrics.csv", "config.yaml", "figures_data", "report"} <= artifacts
+    report = {a.path for a in client.list_artifacts(pid, "report")}
+    assert "report/table.md" in report and "report/bars_accuracy.png" in report
 
 
 def test_rerun_skips_finished_jobs_and_refuses_another_config(full_run, capsys):
@@ -135,3 +141,11 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path):
     resumed = read_rows(tmp_path / "results" / "killed" / "metrics.csv")
     keys = ["method", "stream", "eval_scene", "accuracy", "miou", "grad_steps", "samples_seen"]
     assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in reference]
+
+
+def test_rounds_for_an_unknown_strategy_is_a_config_error(smoke_cfg, tmp_path, capsys):
+    cfg_path = tmp_path / "cfg.yaml"
+    save_config(smoke_cfg, cfg_path)
+    assert main(["run", "--config", str(cfg_path), "adapt.rounds={replya: 2}"]) == 2
+    assert "adapt.rounds: unknown strategy 'replya'" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()

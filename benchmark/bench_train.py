@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from benchmark.config import Config, load_config
-from benchmark.datasets import IGNORE_INDEX, SegmentationDataset, to_image_tensor
+from benchmark.datasets import IGNORE_INDEX, SegmentationDataset, predicted_nyu40, to_image_tensor
 from benchmark.device import configure_threads, resolve_device
 from benchmark.evaluate import predict
 from benchmark.models import build_model
@@ -176,7 +176,7 @@ def time_inference(model, images, batch, device, variant: str) -> float:
                 x = F.pad(x, pad, mode="replicate") if any(pad) else x
                 if not nhwc:
                     x = x.contiguous()
-                net(x)[..., :h, :w].argmax(1).to(torch.uint8).cpu()
+                predicted_nyu40(net(x)[..., :h, :w]).cpu()
                 _sync(device)
                 stamps.append(time.perf_counter())
         return _throughput(stamps, batch)

@@ -31,6 +31,13 @@ def to_nyu40(classes: torch.Tensor) -> torch.Tensor:
     return (classes + 1).clamp_(min=0).to(torch.uint8)
 
 
+def predicted_nyu40(logits: torch.Tensor) -> torch.Tensor:
+    """NYU40 ids (uint8) of the most likely class of logits (B, C, H, W). ``max(1)``, not
+    ``argmax(1)``: on CPU, argmax over the class dim of NCHW logits is 3× slower (35 vs 11 ms for
+    8×40×128×160), while max is fast in either memory format."""
+    return to_nyu40(logits.max(1).indices)
+
+
 def to_image_tensor(images) -> torch.Tensor:
     """uint8 H×W×3 (or N×H×W×3) → float C×H×W (N×C×H×W) in [0, 1]."""
     return as_tensor(images).movedim(-1, -3).float().div_(255.0)

@@ -40,7 +40,7 @@ def predict(model, images: np.ndarray, batch_size: int = 16, device=None,
     import torch
     import torch.nn.functional as F
 
-    from benchmark.datasets import as_tensor, to_image_tensor, to_nyu40
+    from benchmark.datasets import as_tensor, predicted_nyu40, to_image_tensor
     from benchmark.models.inference import as_inference
 
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
@@ -58,7 +58,7 @@ def predict(model, images: np.ndarray, batch_size: int = 16, device=None,
             if pad_h or pad_w:
                 x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
             logits = net(x)[..., :h, :w]
-            out[s : s + batch_size] = to_nyu40(logits.argmax(1)).cpu().numpy()
+            out[s : s + batch_size] = predicted_nyu40(logits).cpu().numpy()
     return out
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from avalanche.evaluation import GenericPluginMetric
 
-from benchmark.datasets import to_nyu40
+from benchmark.datasets import predicted_nyu40, to_nyu40
 from benchmark.metrics import ConfusionMatrix
 
 SCORES = {"accuracy": "Acc", "miou": "mIoU", "mean_class_accuracy": "mAcc"}
@@ -36,7 +36,7 @@ class ConfusionMetric:
         self.cm = ConfusionMatrix(num_classes)
 
     def update(self, logits, targets) -> None:
-        self.cm.update(to_nyu40(logits.detach().argmax(1)), to_nyu40(targets))
+        self.cm.update(predicted_nyu40(logits.detach()), to_nyu40(targets))
 
     def result(self) -> float:
         return self.cm.compute()[self.score]

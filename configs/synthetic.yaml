@@ -26,7 +26,7 @@ mapping:
   fallback: prediction
 
 pretrain:
-  epochs: 10             # ~7 min on 2 CPU cores (~40 s per epoch of 236 steps)
+  epochs: 10             # ~8 min on 2 CPU cores (~45 s per epoch of 236 steps)
   batch_size: 8
   lr: 1.0e-3
 

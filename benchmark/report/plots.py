@@ -64,8 +64,9 @@ def bar_chart(table: ResultTable, metric: str, path: str | Path) -> Path:
             cells = [table.cell(metric, b, m, r) for r in table.rows]
             mean = np.array([c[0] if c else np.nan for c in cells])
             std = np.array([c[1] if c else np.nan for c in cells])
-            ax.bar(
-                x - 0.4 + (k + 0.5) * w, mean, w, yerr=np.nan_to_num(std), capsize=1.5,
+            ax.bar(  # error bars only where several seeds give a std
+                x - 0.4 + (k + 0.5) * w, mean, w,
+                yerr=np.nan_to_num(std) if np.isfinite(std).any() else None, capsize=1.5,
                 color=colors[m], label=table.header(m), edgecolor="white", linewidth=0.3,
                 hatch="///" if is_pseudo_label(m) else None, error_kw={"linewidth": 0.6},
             )  # fmt: skip
@@ -165,11 +166,17 @@ def consistency_figure(
     if views:
         fig = plt.figure(figsize=(7.5, 6.2), layout="constrained")
         grid = fig.add_gridspec(2, len(views), height_ratios=[1.2, 1])
+        view_axes = []
         for k, (name, img) in enumerate(views):
             ax = fig.add_subplot(grid[0, k])
-            ax.imshow(np.asarray(img))
+            img = np.asarray(img)
+            img = img.astype(float) if img.ndim == 2 else img  # 2D: rendered confidence
+            im = ax.imshow(img, cmap="viridis", vmin=0.0, vmax=1.0)
             ax.set_title(name, fontsize=9)
             ax.axis("off")
+            view_axes.append(ax)
+        if img.ndim == 2:
+            fig.colorbar(im, ax=view_axes, shrink=0.8, label="rendered confidence\n(0: not mapped)")
         ax = fig.add_subplot(grid[1, :])
     else:
         fig, ax = plt.subplots(figsize=(6.5, 3.4), layout="constrained")

@@ -11,7 +11,7 @@ experience's targets are never read), with three terms:
 - uncertainty reduction: K auxiliary decoders — copies of the pre-trained classifier head —
   decode Dropout2d-corrupted encoder features, and each is pulled towards the clean main
   prediction, Σ_k MSE(softmax(aux_k), softmax(main).detach()) (weight ``lambda_unc``), both at
-  the decoders' output resolution (1/8; upsampling first would only interpolate them). The
+  the decoders' output resolution (1/8; upsampled maps would add no information). The
   gradient reaches the encoder through the corrupted path, which makes features robust to
   dropout; the auxiliary decoders train at ``aux_lr_mult`` × the learning rate.
 
@@ -72,8 +72,8 @@ def urma_loss_terms(main: torch.Tensor, main_low: torch.Tensor, aux: list[torch.
     (B, C, H, W); uncertainty between the auxiliary logits ``aux`` and ``main_low``, the main
     logits at the decoders' own resolution (before upsampling; 1/8 for Fast-SCNN).
 
-    Comparing before upsampling compares what the decoders predict; upsampling K + 1 maps to
-    full resolution first only interpolates them, and took most of an URMA step."""
+    Comparing before upsampling compares what the decoders predict: bilinear upsampling of the
+    K + 1 maps adds no information, and took most of an URMA step."""
     log_p = F.log_softmax(main, 1)
     p = log_p.exp()
     pseudo = confident_pseudo_labels(p.detach(), top)

@@ -3,8 +3,8 @@
 ``F.interpolate(..., mode="bilinear", align_corners=False)`` is linear and separable:
 ``out = A_h @ x @ A_wᵀ`` with interpolation matrices of two taps per row. PyTorch's CPU kernel for
 the *backward* of bilinear upsampling took 17% of a Fast-SCNN training step; as matmuls on BLAS
-the step is ~12% faster (``scenecl bench train`` compares both). Without autograd the forward
-kernel is already fast and is used as is.
+a step is 5–13% faster (``scenecl bench train`` compares both; its loop also updates metrics).
+Without autograd the forward kernel is already fast and is used as is.
 """
 
 from __future__ import annotations
@@ -54,8 +54,8 @@ def resize_bilinear(x: torch.Tensor, size) -> torch.Tensor:
 
 def upsample_logits(logits: torch.Tensor, size) -> torch.Tensor:
     """Class logits resized to the image ``size``: NCHW when they will be differentiated
-    (cross-entropy is faster on it), else in their own format (channels last makes the argmax
-    over classes fast)."""
+    (cross-entropy is faster on it), else in their own format (channels last, which the maximum
+    over classes reads fastest)."""
     if torch.is_grad_enabled() and logits.requires_grad:
         logits = logits.contiguous()
     return resize_bilinear(logits, size)

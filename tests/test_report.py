@@ -346,6 +346,20 @@ def test_paired_comparisons_of_the_table(table):
     assert "| 2-Pred − 1-Pred | Adaptation | accuracy | 4 | 54.5 | 46.5 | +8.00 |" in md
 
 
+def test_seed_free_comparisons_count_each_scene_once():
+    """1-Pred and 1-Pse do not depend on the adaptation seed: copies are not extra evidence."""
+    df = metrics_frame()
+    ref = df["method"].isin(["1-Pred", "1-Pse"])
+    seed0 = df[ref & (df["seed"] == 0)].set_index(["method", "stream", "scene"])["accuracy"]
+    for i in df.index[ref & (df["seed"] == 1)]:
+        df.loc[i, "accuracy"] = seed0[(df.at[i, "method"], df.at[i, "stream"], df.at[i, "scene"])]
+    t = tables.build_table(df, scenes=list(S), title="hand")
+    pse = stats.compare(t, "1-Pse", "1-Pred", tables.ADAPTATION, "accuracy")
+    assert pse.n == 2 and pse.diff == pytest.approx(np.mean([5.0, 1.0]))
+    assert "one unit per scene" in pse.note
+    assert stats.compare(t, "2-Pred", "1-Pred", tables.ADAPTATION, "accuracy").n == 4
+
+
 # -- cost --------------------------------------------------------------------------------------
 
 

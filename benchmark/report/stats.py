@@ -104,8 +104,19 @@ def paired_values(table: ResultTable, a: str, b: str, block, metric: str) -> pd.
     )
     if a not in wide.columns or b not in wide.columns:
         return pd.DataFrame(columns=["row", "seed", "a", "b"])
-    wide = wide[[a, b]].dropna().reset_index()
-    return wide.rename(columns={a: "a", b: "b"})
+    wide = wide[[a, b]].dropna().reset_index().rename(columns={a: "a", b: "b"})
+    if is_seed_free(wide):  # repeated seeds would only copy each scene's pair
+        wide = wide.drop_duplicates("row")
+    return wide
+
+
+def is_seed_free(pairs: pd.DataFrame) -> bool:
+    """Both methods give the same value for every seed of every scene (e.g. 1-Pred vs 1-Pse:
+    neither depends on an adaptation seed), and there is more than one seed."""
+    if pairs.empty or pairs["seed"].nunique() < 2:
+        return False
+    per_row = pairs.groupby("row")[["a", "b"]].nunique()
+    return bool((per_row <= 1).all().all())
 
 
 def compare(table: ResultTable, a: str, b: str, block, metric: str) -> Comparison | None:
@@ -116,6 +127,9 @@ def compare(table: ResultTable, a: str, b: str, block, metric: str) -> Compariso
     shown = np.round(d, 1)  # a tie is a difference that vanishes at the displayed precision
     lo, hi = bootstrap_ci(d)
     p, note = wilcoxon_p(d)
+    if pairs["seed"].nunique() == 1 and table.values["seed"].nunique() > 1:
+        note = "; ".join(x for x in ("one unit per scene: neither method depends on the seed",
+                                     note) if x)  # fmt: skip
     return Comparison(
         a=a, b=b, block=block.name, metric=metric, n=len(d), mean_a=float(pairs["a"].mean()),
         mean_b=float(pairs["b"].mean()), diff=float(d.mean()), ci_low=lo, ci_high=hi,

@@ -279,8 +279,10 @@ class Runner:
         from benchmark.metrics import ConfusionMatrix
 
         scenes = self.cfg.data.scenes
-        evaluated = scenes if self.cfg.protocol == "sequential" and job.strategy != PRETRAINED \
-            else [job.scene]  # fmt: skip
+        if self.cfg.protocol == "sequential" and job.strategy != PRETRAINED:
+            evaluated = scenes  # a row of the accuracy matrix
+        else:
+            evaluated = [job.scene]
         targets = [("test", s, self.scenario.scene_frames(s).test) for s in evaluated]
         targets.append(("pretrain_test", "pretrain", self.scenario.pretrain_test()))
         step = scenes.index(job.scene) if self.cfg.protocol == "sequential" else 0

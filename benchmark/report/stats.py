@@ -104,10 +104,7 @@ def paired_values(table: ResultTable, a: str, b: str, block, metric: str) -> pd.
     )
     if a not in wide.columns or b not in wide.columns:
         return pd.DataFrame(columns=["row", "seed", "a", "b"])
-    wide = wide[[a, b]].dropna().reset_index().rename(columns={a: "a", b: "b"})
-    if is_seed_free(wide):  # repeated seeds would only copy each scene's pair
-        wide = wide.drop_duplicates("row")
-    return wide
+    return wide[[a, b]].dropna().reset_index().rename(columns={a: "a", b: "b"})
 
 
 def is_seed_free(pairs: pd.DataFrame) -> bool:
@@ -123,11 +120,14 @@ def compare(table: ResultTable, a: str, b: str, block, metric: str) -> Compariso
     pairs = paired_values(table, a, b, block, metric)
     if pairs.empty:
         return None
+    seed_free = is_seed_free(pairs)
+    if seed_free:  # repeated seeds would only copy each scene's pair
+        pairs = pairs.drop_duplicates("row")
     d = (pairs["a"] - pairs["b"]).to_numpy(float)
     shown = np.round(d, 1)  # a tie is a difference that vanishes at the displayed precision
     lo, hi = bootstrap_ci(d)
     p, note = wilcoxon_p(d)
-    if pairs["seed"].nunique() == 1 and table.values["seed"].nunique() > 1:
+    if seed_free:
         note = "; ".join(x for x in ("one unit per scene: neither method depends on the seed",
                                      note) if x)  # fmt: skip
     return Comparison(

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from benchmark.datasets import IGNORE_INDEX
+from scenecl.benchmark.data.datasets import IGNORE_INDEX
 
 
 def _uniform(n: int, lo: float, hi: float, generator) -> torch.Tensor:
@@ -73,8 +73,8 @@ def geometric(images: torch.Tensor, labels: torch.Tensor, theta: torch.Tensor):
 
 def augment(images: torch.Tensor, labels: torch.Tensor, cfg, generator=None):
     """Augment a batch: images float (B, 3, H, W) in [0, 1], labels long (B, H, W) class indices
-    with ``IGNORE_INDEX``; ``cfg`` is an :class:`benchmark.config.AugmentConfig`. Returns new
-    tensors of the same shapes on the same device. ``generator`` is a CPU ``torch.Generator``."""
+    with ``IGNORE_INDEX``; ``cfg`` is an :class:`scenecl.benchmark.config.AugmentConfig`. Returns
+    new tensors of the same shapes on the same device. ``generator``: a CPU ``torch.Generator``."""
     if images.ndim != 4 or labels.shape != (images.shape[0], *images.shape[2:]):
         raise ValueError(f"expected images B×3×H×W and labels B×H×W, got "
                          f"{tuple(images.shape)} and {tuple(labels.shape)}")

@@ -7,12 +7,12 @@ A checkpoint is a dict of tensors and plain containers only, so it loads with
     image_size (training h, w), state_dict, config (resolved config dict), metrics, epoch,
     optimizer (state dict, for resume), extra (e.g. RNG state, MLflow run id)
 
-Writes are atomic (temp file + ``os.replace``): a killed process never leaves a torn file.
+Writes are atomic (:func:`scenecl.benchmark.files.atomic_path`): a killed process never leaves a
+torn file.
 """
 
 from __future__ import annotations
 
-import os
 import pickle
 from pathlib import Path
 from typing import Any
@@ -20,10 +20,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from benchmark.config import ModelConfig
-from benchmark.errors import UserError
-from benchmark.models import build_model
-from mapping.nyu40 import NAMES
+from scenecl.benchmark.config import ModelConfig
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.files import atomic_path
+from scenecl.benchmark.models import build_model
+from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
 
 FORMAT = 1
 REQUIRED = ("format", "model", "num_classes", "classes", "state_dict", "image_size")
@@ -61,10 +62,8 @@ def save_checkpoint(
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "extra": extra or {},
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
     return path
 
 
@@ -89,6 +88,11 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if ckpt["format"] != FORMAT:
         raise UserError(
             f"checkpoint {path} has format {ckpt['format']}; this version reads format {FORMAT}"
+        )
+    if ckpt["num_classes"] != NUM_CLASSES:  # would fail in ModelConfig with a less clear message
+        raise UserError(
+            f"checkpoint {path} has num_classes {ckpt['num_classes']!r}; the label space is NYU40 "
+            f"({NUM_CLASSES} classes)"
         )
     return ckpt
 

@@ -4,26 +4,38 @@ slow to import and most commands need only part of the stack."""
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import logging
 import sys
 
-from benchmark.errors import UserError
+from scenecl import __version__
+from scenecl.benchmark.config import preset_names
+from scenecl.benchmark.errors import UserError
 
 # subcommand → "module:function"; each function takes the parsed args and returns an exit code.
 COMMANDS = {
-    "generate": "benchmark.data.synthetic.generate:cli",
-    "pretrain": "benchmark.pretrain:cli",
-    "pseudo-label": "benchmark.pseudo_labels:cli",
-    "evaluate": "benchmark.evaluate:cli",
-    "run": "benchmark.runner:cli",
-    "report": "benchmark.report:cli",
-    "bench": "benchmark.bench:cli",
+    "generate": "scenecl.benchmark.data.synthetic.generate:cli",
+    "pretrain": "scenecl.benchmark.pretrain:cli",
+    "pseudo-label": "scenecl.benchmark.pseudo_labels:cli",
+    "evaluate": "scenecl.benchmark.evaluate:cli",
+    "run": "scenecl.benchmark.runner:cli",
+    "report": "scenecl.benchmark.report:cli",
+    "bench": "scenecl.benchmark.bench:cli",
 }
 
 
+def _common(default) -> argparse.ArgumentParser:
+    """Options accepted before and after the subcommand (a parent parser). The top level and the
+    subcommands need their own instances: a parent's actions, defaults included, are shared."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("-v", "--verbose", action="store_true", default=default, help="debug logging")
+    return p
+
+
 def _config_args(p: argparse.ArgumentParser, required: bool = False) -> None:
-    p.add_argument("--config", required=required, help="YAML preset, e.g. configs/synthetic.yaml")
+    presets = "|".join(preset_names())
+    p.add_argument("--config", required=required, help=f"preset ({presets}) or a YAML file")
     p.add_argument("overrides", nargs="*", metavar="key.sub=value", help="config overrides")
 
 
@@ -31,19 +43,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="scenecl",
         description="Continual adaptation of semantic segmentation from posed RGB-D sequences.",
+        parents=[_common(default=False)],
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    parser.add_argument("--version", action="version", version=f"scenecl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # SUPPRESS: a subcommand without -v must not reset a -v given before it to False
+    add = functools.partial(sub.add_parser, parents=[_common(default=argparse.SUPPRESS)])
 
-    p = sub.add_parser("generate", help="write the synthetic benchmark in ScanNet's layout")
+    p = add("generate", help="write the synthetic benchmark in ScanNet's layout")
     _config_args(p)
     p.add_argument("--out", help="output root (default: the config's data.root)")
 
-    p = sub.add_parser("pretrain", help="pre-train the network on the pre-training pool")
+    p = add("pretrain", help="pre-train the network on the pre-training pool")
     _config_args(p)
     p.add_argument("--force", action="store_true", help="retrain even if a cached result exists")
 
-    p = sub.add_parser("pseudo-label", help="fuse labels of one scene in 3D and render them back")
+    p = add("pseudo-label", help="fuse labels of one scene in 3D and render them back")
     p.add_argument("--scene", required=True, help="ScanNet scene folder <root>/scans/<scene>")
     p.add_argument("--labels", required=True, help="'gt' or 'pred:DIR' (PNGs named like frames)")
     p.add_argument("--out", required=True, help="output folder")
@@ -52,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-confidence", type=float, help="undefined below this voxel confidence")
     _config_args(p)
 
-    p = sub.add_parser("evaluate", help="score predictions against a scene's ground truth")
+    p = add("evaluate", help="score predictions against a scene's ground truth")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--pred", help="folder of uint8 NYU40 PNGs named like the frames")
     src.add_argument("--checkpoint", help="network checkpoint to run on the scene")
@@ -61,20 +76,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="write the scores as JSON to stdout")
     _config_args(p)
 
-    p = sub.add_parser("run", help="run the benchmark grid (strategies x scenes x rounds x seeds)")
+    p = add("run", help="run the benchmark grid (strategies x scenes x rounds x seeds)")
     _config_args(p, required=True)
     p.add_argument("--run-name", help="results go to results/<run name> (default: config name)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default: sqlite in the run dir)")
     p.add_argument("--force", action="store_true", help="redo finished jobs")
 
-    p = sub.add_parser("report", help="tables and figures from a run")
+    p = add("report", help="tables and figures from a run")
     p.add_argument("--run", help="run name under results/")
     p.add_argument("--tracking-uri", help="read runs from this MLflow server")
     p.add_argument("--experiment", help="MLflow experiment name (with --tracking-uri)")
     p.add_argument("--out", help="output folder (default: results/<run>)")
     p.add_argument("--results-dir", default="results", help="where runs' metrics.csv live")
 
-    p = sub.add_parser("bench", help="reproducible speed benchmarks, ratios against a baseline")
+    p = add("bench", help="reproducible speed benchmarks, ratios against a baseline")
     p.add_argument("target", choices=["mapping", "train"])
     p.add_argument("--json", help="also write the figures to this JSON file")
     _config_args(p)

@@ -8,19 +8,18 @@ from __future__ import annotations
 
 import hashlib
 import json
+from importlib.resources import files
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator
 
-from benchmark.errors import ConfigError
-
-Size = tuple[int, int]  # (height, width)
-
-
-class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+from scenecl.benchmark.errors import ConfigError
+from scenecl.benchmark.section import Section
+from scenecl.mapping.camera import Size
+from scenecl.mapping.nyu40 import NUM_CLASSES
+from scenecl.strategies.settings import ReplayConfig, UrmaConfig
 
 
 class SyntheticConfig(Section):
@@ -97,13 +96,26 @@ class MappingConfig(Section):
 
 class ModelConfig(Section):
     name: str = Field("fast_scnn", description="registered network, or 'package.module:name'")
-    num_classes: int = Field(40, ge=1, description="network outputs: NYU40 ids 1..40 = class 0..39")
+    num_classes: int = Field(
+        NUM_CLASSES, description="network outputs: NYU40 ids 1..40 = class 0..39 (fixed)"
+    )
     aux: bool = Field(False, description="auxiliary deep-supervision heads during pre-training")
     aux_weight: float = Field(0.4, ge=0.0, description="weight of each auxiliary loss")
     options: dict[str, Any] = Field({}, description="extra keyword arguments of the network")
     pretrained_checkpoint: str | None = Field(
         None, description="use this checkpoint instead of pre-training (scenecl run)"
     )
+
+    @field_validator("num_classes")
+    @classmethod
+    def _nyu40(cls, v: int) -> int:
+        # Kept so that saved configs still load; data, mapping and metrics are NYU40 throughout.
+        if v != NUM_CLASSES:
+            raise ValueError(
+                f"the label space is NYU40 ({NUM_CLASSES} classes); other label spaces are not "
+                "supported"
+            )
+        return v
 
 
 class AugmentConfig(Section):
@@ -135,29 +147,6 @@ class PretrainConfig(Section):
     log_mlflow: bool = Field(True, description="log params/metrics (tracking.uri or the cache)")
 
 
-class ReplayConfig(Section):
-    memory_size: int | None = Field(None, ge=1, description="N_M; None = memory_fraction of pool")
-    memory_fraction: float = Field(0.1, gt=0.0, le=1.0)
-    ratio: tuple[int, int] = (4, 1)
-    scene_memory_size: int = Field(0, ge=0, description="sequential: pseudo-labelled slots")
-
-
-class UrmaConfig(Section):
-    """The URMA baseline (strategies/urma.py): K auxiliary decoders on Dropout2d features, loss
-    CE(confident self pseudo-labels) + lambda_ent·entropy + lambda_unc·Σ MSE(aux, main); SGD at
-    ``lr`` (auxiliary decoders × ``aux_lr_mult``) with poly decay; best and last of ``epochs``."""
-
-    epochs: int = Field(10, ge=1)
-    aux_decoders: int = Field(4, ge=1)
-    dropout: float = Field(0.5, ge=0.0, lt=1.0)
-    lambda_ent: float = 1.0
-    lambda_unc: float = 0.1
-    aux_lr_mult: float = 10.0
-    confident_top: float = Field(0.2, gt=0.0, le=1.0, description="kept fraction per class")
-    lr: float = Field(1e-3, gt=0.0)
-    poly_power: float = Field(0.9, ge=0.0, description="lr = lr·(1 − step/steps)^power")
-
-
 class AdaptConfig(Section):
     strategies: list[str] = ["finetune", "replay", "urma"]
     rounds: int | dict[str, int] = Field(
@@ -167,13 +156,14 @@ class AdaptConfig(Section):
     )
     epochs: int = Field(10, ge=1)
     batch_size: int = Field(8, ge=1)
-    lr_start: float = 1e-6
-    lr_max: float = 0.05
-    lr_end: float = 1e-3
+    lr_start: float = Field(1e-6, ge=0.0)
+    lr_max: float = Field(0.05, gt=0.0, description="the 1cycle peak; lr_start, lr_end ≤ it")
+    lr_end: float = Field(1e-3, ge=0.0)
     warmup_fraction: float = Field(0.1, gt=0.0, lt=1.0)
     momentum: float = 0.9
     weight_decay: float = 4e-5
     augment: AugmentConfig = AugmentConfig()
+    # the sections of the strategies that have one (StrategySpec.settings)
     replay: ReplayConfig = ReplayConfig()
     urma: UrmaConfig = UrmaConfig()
     plugin_args: dict[str, dict[str, Any]] = {}
@@ -193,7 +183,6 @@ class AdaptConfig(Section):
 class TrackingConfig(Section):
     uri: str | None = Field(None, description="None = sqlite file in the run directory")
     experiment: str | None = None
-    log_meshes: bool = False
 
 
 class Config(Section):
@@ -278,14 +267,34 @@ def _format_error(err: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
+def preset_names() -> list[str]:
+    """The presets shipped in the package (``configs/<name>.yaml``), by name."""
+    folder = files("scenecl") / "configs"
+    return sorted(f.name[: -len(".yaml")] for f in folder.iterdir() if f.name.endswith(".yaml"))
+
+
+def _preset(name: str):
+    if name not in preset_names():
+        raise ConfigError(
+            f"config {name!r}: no such file and no preset of that name; give a YAML file or a "
+            f"preset: {', '.join(preset_names())}"
+        )
+    return files("scenecl") / "configs" / f"{name}.yaml"
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
-    """Load a YAML preset (or the defaults when ``path`` is None) and apply CLI overrides."""
+    """Load a YAML file or a preset by name (``smoke``; the defaults when ``path`` is None)
+    and apply CLI overrides."""
     raw: dict[str, Any] = {}
     source = "<defaults>"
     if path is not None:
         source = str(path)
+        file = Path(path)
+        if not file.is_file():  # not a file: a preset name (``--config smoke``)
+            file = _preset(source)
+            source = f"{source} ({file})"
         try:
-            text = Path(path).read_text()
+            text = file.read_text()
         except OSError as e:
             raise ConfigError(f"cannot read config {path}: {e.strerror}") from None
         try:

@@ -9,7 +9,7 @@ import random
 import numpy as np
 import torch
 
-from benchmark.errors import ConfigError
+from scenecl.benchmark.errors import ConfigError
 
 log = logging.getLogger(__name__)
 

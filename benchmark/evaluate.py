@@ -17,11 +17,12 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from benchmark.data.cache import resize_image, resize_labels
-from benchmark.data.scannet import ScanNetScene
-from benchmark.errors import BadFrameError, UserError
-from benchmark.metrics import ConfusionMatrix
-from mapping.nyu40 import NAMES
+from scenecl.benchmark.data.cache import resize_image
+from scenecl.benchmark.data.scannet import ScanNetScene
+from scenecl.benchmark.errors import BadFrameError, UserError
+from scenecl.benchmark.metrics import ConfusionMatrix
+from scenecl.mapping.camera import resize_labels
+from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
 
 log = logging.getLogger(__name__)
 
@@ -33,15 +34,15 @@ def predict(model, images: np.ndarray, batch_size: int = 16, device=None,
     """NYU40 ids (N, H, W) uint8 for uint8 images (N, H, W, 3) (arrays or memmaps).
 
     Runs an inference copy of ``model`` (eval mode, batch norms folded; the model itself is not
-    changed; pass one from :func:`benchmark.models.inference.inference_copy` to reuse it) under
-    ``torch.inference_mode`` on ``device`` (default: the model's). Sides that are not multiples
-    of 32 are padded (edge-replicated) and the logits cropped back.
+    changed; pass one from :func:`scenecl.benchmark.models.inference.inference_copy` to reuse it)
+    under ``torch.inference_mode`` on ``device`` (default: the model's). Sides that are not
+    multiples of 32 are padded (edge-replicated) and the logits cropped back.
     """
     import torch
     import torch.nn.functional as F
 
-    from benchmark.datasets import as_tensor, predicted_nyu40, to_image_tensor
-    from benchmark.models.inference import as_inference
+    from scenecl.benchmark.data.datasets import as_tensor, predicted_nyu40, to_image_tensor
+    from scenecl.benchmark.models.inference import as_inference
 
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
         raise ValueError(f"expected uint8 images (N, H, W, 3), got {images.dtype} {images.shape}")
@@ -65,7 +66,7 @@ def predict(model, images: np.ndarray, batch_size: int = 16, device=None,
 def score_model(model, images: np.ndarray, labels: np.ndarray, batch_size: int = 16,
                 device=None, progress: str | None = None) -> ConfusionMatrix:
     """Confusion matrix of ``model`` on frames with NYU40 ``labels`` (N, H, W)."""
-    from benchmark.models.inference import as_inference
+    from scenecl.benchmark.models.inference import as_inference
 
     net = as_inference(model)
     cm = ConfusionMatrix()
@@ -93,7 +94,7 @@ def read_prediction(path: Path, shape: tuple[int, int] | None = None) -> np.ndar
         )
     if shape is not None and arr.shape != shape:
         raise BadFrameError(f"{path}: prediction is {arr.shape}, labels are {shape} (h, w)")
-    if arr.max(initial=0) > 40:
+    if arr.max(initial=0) > NUM_CLASSES:
         raise BadFrameError(f"{path}: values up to {arr.max()}; NYU40 ids are 0..40")
     return arr
 
@@ -133,9 +134,9 @@ def score_prediction_dir(pred_dir: str | Path, scene_dir: str | Path):
 def score_checkpoint(ckpt_path: str | Path, scene_dir: str | Path, device="auto",
                      batch_size: int = 16) -> tuple[ConfusionMatrix, int]:
     """(confusion matrix, frames scored) of a checkpoint's network on every frame of the scene."""
-    from benchmark.checkpoint import model_from_checkpoint
-    from benchmark.device import configure_threads, resolve_device
-    from benchmark.models.inference import inference_copy
+    from scenecl.benchmark.checkpoint import model_from_checkpoint
+    from scenecl.benchmark.device import configure_threads, resolve_device
+    from scenecl.benchmark.models.inference import inference_copy
 
     configure_threads()
     scene = _labelled_scene(scene_dir)
@@ -179,7 +180,7 @@ def cli(args) -> int:
     else:
         device = "auto"
         if args.config or args.overrides:
-            from benchmark.config import load_config
+            from scenecl.benchmark.config import load_config
 
             device = load_config(args.config, args.overrides).device
         cm, n = score_checkpoint(args.checkpoint, args.scene, device)

@@ -4,8 +4,8 @@ Adam, polynomial learning-rate decay per step (``pretrain.lr`` → ``lr_end`` wi
 over ``schedule_epochs`` or ``epochs``), the shared augmentation, and a test of the pool's held-out
 scenes after every epoch. The result is cached by a hash of everything that changes it, at
 ``<cache_dir>/pretrain/<hash>/model.pt``; ``last.pt`` is written after each epoch, and a killed
-run continues from it. Metrics go to MLflow (experiment ``pretrain``; by default a SQLite file in
-the cache folder).
+run continues from it. Metrics go to the project's MLflow store (a run tagged
+``scenecl.kind = pretrain``, linked from the benchmark runs that use the network).
 """
 
 from __future__ import annotations
@@ -24,23 +24,23 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from benchmark import tracking
-from benchmark.augment import augment
-from benchmark.checkpoint import (
+from scenecl.benchmark import tracking
+from scenecl.benchmark.augment import augment
+from scenecl.benchmark.checkpoint import (
     check_compatible,
     load_checkpoint,
     load_weights,
     save_checkpoint,
 )
-from benchmark.config import Config, load_config
-from benchmark.data.cache import FrameArrays, load_frames
-from benchmark.data.splits import adaptation_split, pretrain_split
-from benchmark.datasets import IGNORE_INDEX, SegmentationDataset
-from benchmark.device import configure_threads, resolve_device, seed_everything
-from benchmark.errors import UserError
-from benchmark.evaluate import score_model
-from benchmark.models import build_model
-from benchmark.models.inference import inference_copy
+from scenecl.benchmark.config import Config, load_config
+from scenecl.benchmark.data.cache import FrameArrays, load_frames
+from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
+from scenecl.benchmark.data.splits import adaptation_split, pretrain_split
+from scenecl.benchmark.device import configure_threads, resolve_device, seed_everything
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.evaluate import score_model
+from scenecl.benchmark.models import build_model
+from scenecl.benchmark.models.inference import inference_copy
 
 log = logging.getLogger(__name__)
 
@@ -81,15 +81,16 @@ def poly_lr(step: int, total: int, lr: float, lr_end: float, power: float) -> fl
 
 
 # -- MLflow -----------------------------------------------------------------------------------
-class Tracker:
-    """A thin MLflow client wrapper (explicit client: no global active-run state)."""
+class PretrainRun:
+    """The MLflow run of a pre-training, in the project's store (``tracking.uri``, default
+    ``<runs_dir>/mlflow.db``), tagged ``scenecl.kind = pretrain``; the runs that use the network
+    link to it (tag ``scenecl.pretrain_run_id``)."""
 
     def __init__(self, cfg: Config, key: str, run_id: str | None):
-        cache = Path(cfg.data.cache_dir).resolve()
-        cache.mkdir(parents=True, exist_ok=True)
-        uri = cfg.tracking.uri or f"sqlite:///{cache / 'mlflow.db'}"
+        uri = tracking.tracking_uri(cfg)
         self.client = tracking.client(uri)
-        exp_id = tracking.experiment_id(self.client, "pretrain", cache / "mlartifacts")
+        exp_id = tracking.experiment_id(self.client, cfg.tracking.experiment or tracking.EXPERIMENT,
+                                        tracking.local_artifacts(uri, cfg.runs_dir))
         if run_id is not None:  # resuming: continue the interrupted run if it still exists
             from mlflow.exceptions import MlflowException
 
@@ -100,8 +101,9 @@ class Tracker:
                             "starting a new one", run_id)
                 run_id = None
         if run_id is None:
-            run = self.client.create_run(exp_id, run_name=f"pretrain-{key}",
-                                         tags={"pretrain_key": key, "config": cfg.name})
+            run = self.client.create_run(exp_id, run_name=f"pretrain-{key}", tags={
+                "pretrain_key": key, "config": cfg.name, tracking.KIND_TAG: "pretrain",
+                **tracking.source_tags("scenecl pretrain")})  # fmt: skip
             run_id = run.info.run_id
             tracking.log_params(self.client, run_id, {
                 "data": cfg.data.model_dump(mode="json"),
@@ -206,7 +208,7 @@ def train(cfg: Config, out: Path) -> Path:
         start, history = ckpt["epoch"], list(ckpt["extra"]["history"])
         run_id = ckpt["extra"].get("mlflow_run_id")
         log.info("resuming pre-training from %s (epoch %d of %d)", last, start, pc.epochs)
-    tracker = Tracker(cfg, key, run_id) if pc.log_mlflow else None
+    tracker = PretrainRun(cfg, key, run_id) if pc.log_mlflow else None
 
     log.info("pre-training %s on %d frames (%d test), %d epochs x %d steps, device %s",
              cfg.model.name, len(train_set), len(test_set), pc.epochs, steps_per_epoch, device)
@@ -240,7 +242,7 @@ def train(cfg: Config, out: Path) -> Path:
     path = save_checkpoint(
         out / "model.pt", model, cfg.model, size, config=cfg.to_dict(),
         metrics={"source_test": final, "history": history}, epoch=pc.epochs,
-        extra={"pretrain_key": key},
+        extra={"pretrain_key": key, "mlflow_run_id": tracker.run_id if tracker else None},
     )
     last.unlink(missing_ok=True)
     if tracker:
@@ -285,7 +287,7 @@ def ensure_pretrained(cfg: Config, force: bool = False) -> Path:
 
 def _gap_rows(cfg: Config, path: Path, device) -> list[tuple[str, dict]]:
     """Scores on the adaptation scenes' test frames (the domain gap)."""
-    from benchmark.checkpoint import model_from_checkpoint
+    from scenecl.benchmark.checkpoint import model_from_checkpoint
 
     model, _ = model_from_checkpoint(path, device)
     net = inference_copy(model)

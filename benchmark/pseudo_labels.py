@@ -27,12 +27,13 @@ from PIL import Image
 from pydantic import ValidationError
 from tqdm import tqdm
 
-from benchmark.config import MappingConfig, load_config
-from benchmark.data.scannet import ScanNetScene
-from benchmark.errors import BadFrameError, ConfigError, UserError
-from benchmark.evaluate import read_prediction
-from benchmark.figures import label_grid
-from mapping import PseudoLabelRenderer, SemanticVolume, apply_fallback, scale_intrinsics
+from scenecl.benchmark.config import MappingConfig, load_config
+from scenecl.benchmark.data.scannet import ScanNetScene
+from scenecl.benchmark.errors import BadFrameError, ConfigError, UserError
+from scenecl.benchmark.evaluate import read_prediction
+from scenecl.benchmark.pipeline.labelling import Observation, fuse
+from scenecl.benchmark.report.figures import label_grid
+from scenecl.mapping import PseudoLabelRenderer, apply_fallback, scale_intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -116,26 +117,26 @@ def pseudo_label_scene(
 
     if not poses:
         raise UserError(f"{scene.dir}: no frame has a valid pose; nothing to map")
-    volume = SemanticVolume.from_config(mapping)
-    integrate_ms: list[float] = []
     predicted: set[str] = set()  # frames whose prediction could be read: the fallback
-    for name in tqdm(poses, desc=f"fusing {scene.name}", disable=not progress):
-        try:
-            labels = source.read(scene, name)
-            if not source.is_gt:
-                predicted.add(name)
-            depth = scene.depth(name)
-        except BadFrameError as e:
-            bad(name, e)
-            continue
-        K_label = scale_intrinsics(K_color, color_size, labels.shape)
-        t0 = time.perf_counter()
-        ok = volume.integrate(depth, K_depth, poses[name], labels, K_label)
-        integrate_ms.append((time.perf_counter() - t0) * 1e3)
-        if not ok:
-            skipped[name] = "no valid depth"
 
-    if volume.frames_integrated == 0:
+    def observations():
+        for name, pose in poses.items():
+            try:
+                labels = source.read(scene, name)
+                if not source.is_gt:
+                    predicted.add(name)
+                depth = scene.depth(name)
+            except BadFrameError as e:
+                bad(name, e)
+                continue
+            K_label = scale_intrinsics(K_color, color_size, labels.shape)
+            yield Observation(name, depth, K_depth, pose, labels, K_label)
+
+    fusion = fuse(observations(), mapping, desc=f"fusing {scene.name}", progress=progress,
+                  total=len(poses))
+    volume = fusion.volume
+    skipped.update({name: "no valid depth" for name in fusion.empty})
+    if not fusion.fused:
         raise UserError(f"{scene.dir}: no frame could be fused (see the skipped frames above)")
     t0 = time.perf_counter()
     renderer = PseudoLabelRenderer(volume, min_confidence=mapping.min_confidence)
@@ -169,16 +170,15 @@ def pseudo_label_scene(
                    title=f"{scene.name}: {what} fused in 3D and rendered back")
     renderer.mesh.save(out / "mesh.ply", colors="labels")
     renderer.mesh.save(out / "confidence.ply", colors="confidence")
-    frames_integrated = volume.frames_integrated
     summary = {
         "scene": scene.name,
         "labels": "gt" if source.is_gt else f"pred:{source.pred_dir}",
         "frames": len(scene.frames),
-        "frames_integrated": frames_integrated,
+        "frames_integrated": len(fusion.fused),
         "frames_rendered": len(render_ms),
         "frames_skipped": sorted(skipped, key=int),
         "skip_reasons": {k: skipped[k] for k in sorted(skipped, key=int)},
-        "integrate_ms_median": _median(integrate_ms),
+        "integrate_ms_median": _median(fusion.integrate_ms),
         "render_ms_median": _median(render_ms),
         "mesh_seconds": round(mesh_s, 3),
         "render_size": list(color_size),

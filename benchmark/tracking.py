@@ -1,8 +1,14 @@
-"""MLflow tracking: one parent run per ``scenecl run``, a nested run per job, and an Avalanche
-logger that writes the evaluator's metrics into the job's run.
+"""MLflow tracking: one store per project, a parent run per ``scenecl run``, a nested run per
+adapted network, and an Avalanche logger that writes the evaluator's metrics into it.
 
-Runs are addressed by id through ``MlflowClient`` (no global active-run state), so a resumed
-``scenecl run`` reattaches to its parent run and its nested runs stay together.
+Metric keys are ``<stream>/<metric>`` (``test/accuracy``, ``pretrain_test/miou``,
+``adapt/pseudo_label_accuracy``): one column per quantity, sortable across strategies in the UI.
+What was measured is in tags: ``strategy``, ``round``, ``kind``, ``selection``, ``scene``,
+``seed``. Runs are addressed by id through ``MlflowClient`` (no global active-run state), so a
+resumed ``scenecl run`` reattaches to its parent run.
+
+The default store is ``sqlite:///<runs_dir>/mlflow.db``; open it with
+``mlflow ui --backend-store-uri sqlite:///runs/mlflow.db``.
 """
 
 from __future__ import annotations
@@ -14,14 +20,24 @@ import urllib.request
 from pathlib import Path
 from urllib.parse import urlparse
 
-from benchmark.errors import UserError
+from scenecl.benchmark.errors import UserError
 
 RUN_NAME_TAG = "scenecl.run_name"
 JOB_TAG = "scenecl.job"
+KIND_TAG = "scenecl.kind"  # parent | job | pretrain
+PRETRAIN_RUN_TAG = "scenecl.pretrain_run_id"
+EXPERIMENT = "scenecl"
+# MLflow 3 opens an experiment of this kind in the classic runs view, not the GenAI onboarding
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
 
 
-def default_tracking_uri(run_dir: str | Path) -> str:
-    return f"sqlite:///{Path(run_dir).resolve() / 'mlflow.db'}"
+def default_tracking_uri(runs_dir: str | Path) -> str:
+    """The project's one store: a SQLite file next to the runs."""
+    return f"sqlite:///{Path(runs_dir).resolve() / 'mlflow.db'}"
+
+
+def tracking_uri(cfg, override: str | None = None) -> str:
+    return override or cfg.tracking.uri or default_tracking_uri(cfg.runs_dir)
 
 
 def check_reachable(uri: str, timeout: float = 5.0) -> None:
@@ -39,7 +55,7 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
         raise UserError(
             f"cannot reach the MLflow tracking server at {uri} ({reason}). Start it "
             "(e.g. `mlflow server --port 5000`), fix --tracking-uri, or leave it out to log "
-            "to a local sqlite file in the run directory"
+            "to the project's SQLite store (runs/mlflow.db)"
         ) from None
 
 
@@ -64,14 +80,32 @@ def flatten_params(d: dict, prefix: str = "") -> dict[str, str]:
     return out
 
 
+def local_artifacts(uri: str, runs_dir: str | Path) -> Path | None:
+    """Where a local store keeps artifacts (beside it, not in the working directory)."""
+    return None if uri.startswith(("http://", "https://")) else Path(runs_dir) / "mlartifacts"
+
+
 def experiment_id(client, name: str, artifacts: str | Path | None = None) -> str:
-    """The experiment's id, created if missing. ``artifacts``: where a new experiment stores
-    artifacts (default: MLflow's, which for a sqlite store is ./mlruns of the working dir)."""
+    """The experiment's id, created if missing (in the classic ML view). ``artifacts``: where a
+    new experiment stores artifacts (default: MLflow's)."""
     exp = client.get_experiment_by_name(name)
     if exp is not None:
         return exp.experiment_id
     location = Path(artifacts).resolve().as_uri() if artifacts else None
-    return client.create_experiment(name, location)
+    return client.create_experiment(name, location, tags=EXPERIMENT_KIND)
+
+
+def source_tags(entry_point: str) -> dict[str, str]:
+    """``mlflow.source.*`` tags and the code version of this process."""
+    import scenecl
+    from scenecl.benchmark.provenance import git_commit
+
+    commit, dirty = git_commit()
+    tags = {"mlflow.source.name": entry_point, "mlflow.source.type": "LOCAL",
+            "scenecl.version": scenecl.__version__}
+    if commit:
+        tags |= {"mlflow.source.git.commit": commit, "scenecl.git_dirty": str(dirty).lower()}
+    return tags
 
 
 def log_params(client, run_id: str, params: dict, skip: set | frozenset = frozenset()) -> None:
@@ -92,15 +126,33 @@ def log_metrics(client, run_id: str, metrics: dict[str, float], step: int = 0) -
         client.log_batch(run_id, metrics=batch)
 
 
-class Tracker:
-    """The MLflow side of one ``scenecl run``."""
+def _metric_key(name: str) -> str:
+    # MLflow keys: alphanumerics, _ - . space : and /
+    return "".join(c if c.isalnum() or c in "_-. :/" else "_" for c in name)
 
-    def __init__(
-        self, uri: str, experiment: str, run_name: str, artifacts: str | Path | None = None
-    ):
+
+def measurement_metrics(measurements, job_scene: str) -> list[tuple[dict[str, float], int]]:
+    """(metrics, step) batches of measurements: ``<stream>/<prefix><metric>``, with the scene
+    in the key when it is not the job's (``test/scene0001/accuracy``: the sequential matrix).
+    Pseudo-labels are logged at the step of their labelling round, networks at their step in
+    the sequential protocol (0 otherwise)."""
+    out = []
+    for m in measurements:
+        stream = m.stream if m.eval_scene in (job_scene, "pretrain") else \
+            f"{m.stream}/{m.eval_scene}"
+        scores = {f"{stream}/{m.metric_prefix}{k}": m.scores[k] for k in ("accuracy", "miou")}
+        out.append((scores, m.round if m.kind == "pse" else m.step))
+    return out
+
+
+class Tracker:
+    """The MLflow side of one ``scenecl run``: its parent run and the nested runs of its jobs."""
+
+    def __init__(self, uri: str, run_name: str, experiment: str | None = None,
+                 artifacts: str | Path | None = None):
         self.uri = uri
         self.client = client(uri)
-        self.experiment_id = experiment_id(self.client, experiment, artifacts)
+        self.experiment_id = experiment_id(self.client, experiment or EXPERIMENT, artifacts)
         self.run_name = run_name
         self.parent_id = self._parent()
 
@@ -109,40 +161,40 @@ class Tracker:
 
     def _parent(self) -> str:
         found = self._search(
-            f"tags.`{RUN_NAME_TAG}` = '{self.run_name}' and tags.`scenecl.kind` = 'parent'"
+            f"tags.`{RUN_NAME_TAG}` = '{self.run_name}' and tags.`{KIND_TAG}` = 'parent'"
         )
         if found:
             run_id = found[0].info.run_id
             self.client.update_run(run_id, status="RUNNING")
             return run_id
         run = self.client.create_run(
-            self.experiment_id,
-            run_name=self.run_name,
-            tags={RUN_NAME_TAG: self.run_name, "scenecl.kind": "parent"},
-        )
+            self.experiment_id, run_name=self.run_name,
+            tags={RUN_NAME_TAG: self.run_name, KIND_TAG: "parent", **source_tags("scenecl run")},
+        )  # fmt: skip
         return run.info.run_id
 
     def log_config(self, config: dict) -> None:
         existing = set(self.client.get_run(self.parent_id).data.params)  # resumed: logged
         log_params(self.client, self.parent_id, config, skip=existing)
 
-    def start_job(self, job_id: str, tags: dict[str, str], config: dict) -> str:
-        """A nested run for a job. A run left RUNNING by a killed process is marked KILLED."""
-        for old in self._search(f"tags.`{JOB_TAG}` = '{job_id}'"):
+    def link_pretraining(self, pretrain_run_id: str | None) -> None:
+        if pretrain_run_id:
+            self.client.set_tag(self.parent_id, PRETRAIN_RUN_TAG, pretrain_run_id)
+
+    def start_run(self, name: str, tags: dict[str, str], parent: str | None = None,
+                  params: dict | None = None) -> str:
+        """A nested run (under ``parent``, default the run's parent). A run of the same name left
+        RUNNING by a killed process is marked KILLED."""
+        for old in self._search(f"tags.`{JOB_TAG}` = '{name}'"):
             if old.info.status == "RUNNING":
                 self.client.set_terminated(old.info.run_id, status="KILLED")
         run = self.client.create_run(
-            self.experiment_id,
-            run_name=job_id,
-            tags={
-                "mlflow.parentRunId": self.parent_id,
-                RUN_NAME_TAG: self.run_name,
-                JOB_TAG: job_id,
-                "scenecl.kind": "job",
-                **tags,
-            },
-        )
-        log_params(self.client, run.info.run_id, config)
+            self.experiment_id, run_name=name,
+            tags={"mlflow.parentRunId": parent or self.parent_id, RUN_NAME_TAG: self.run_name,
+                  JOB_TAG: name, KIND_TAG: "job", **source_tags("scenecl run"), **tags},
+        )  # fmt: skip
+        if params:
+            log_params(self.client, run.info.run_id, params)
         return run.info.run_id
 
     def log_metrics(self, run_id: str, metrics: dict[str, float], step: int = 0) -> None:
@@ -151,16 +203,11 @@ class Tracker:
     def log_artifact(self, run_id: str, path: str | Path, subdir: str | None = None) -> None:
         self.client.log_artifact(run_id, str(path), subdir)
 
-    def end_job(self, run_id: str, status: str = "FINISHED") -> None:
+    def end_run(self, run_id: str, status: str = "FINISHED") -> None:
         self.client.set_terminated(run_id, status=status)
 
     def end(self, status: str = "FINISHED") -> None:
         self.client.set_terminated(self.parent_id, status=status)
-
-
-def _metric_key(name: str) -> str:
-    # MLflow keys: alphanumerics, _ - . space : and /
-    return "".join(c if c.isalnum() or c in "_-. :/" else "_" for c in name)
 
 
 def make_avalanche_logger(tracker: Tracker, run_id: str):

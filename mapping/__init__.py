@@ -2,7 +2,7 @@
 
 No torch in here. Public API::
 
-    from mapping import SemanticVolume, PseudoLabelRenderer, apply_fallback, fuse_frames
+    from scenecl.mapping import SemanticVolume, PseudoLabelRenderer, apply_fallback, fuse_frames
 
     vol = SemanticVolume.from_config(cfg.mapping)            # or SemanticVolume(voxel_size=0.03)
     vol.integrate(depth, K_depth, pose_c2w, labels, K_label)  # per frame; False = skipped
@@ -13,18 +13,26 @@ No torch in here. Public API::
     renderer.mesh.save("mesh.ply"); renderer.mesh.save("confidence.ply", colors="confidence")
 """
 
-from mapping.camera import scale_intrinsics
-from mapping.mesh import SemanticMesh, extract_mesh
-from mapping.render import PseudoLabelRenderer, apply_fallback, resize_labels
-from mapping.volume import SemanticVolume, fuse_frames
+from __future__ import annotations
 
-__all__ = [
-    "PseudoLabelRenderer",
-    "SemanticMesh",
-    "SemanticVolume",
-    "apply_fallback",
-    "extract_mesh",
-    "fuse_frames",
-    "resize_labels",
-    "scale_intrinsics",
-]
+import importlib
+
+# Exports load on first use: ``scenecl.mapping.camera`` and ``.nyu40`` are plain numpy, and the
+# config (hence every CLI command) imports them without paying for Open3D.
+_EXPORTS = {
+    "PseudoLabelRenderer": "render",
+    "SemanticMesh": "mesh",
+    "SemanticVolume": "volume",
+    "apply_fallback": "render",
+    "extract_mesh": "volume",
+    "fuse_frames": "volume",
+    "resize_labels": "camera",
+    "scale_intrinsics": "camera",
+}
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)

@@ -39,6 +39,25 @@ def scale_intrinsics(K: np.ndarray, from_size: Size, to_size: Size) -> np.ndarra
     return K
 
 
+def _nearest_source(n_src: int, n_dst: int) -> np.ndarray:
+    # Pillow's NEAREST resize, reproduced exactly (the frame cache and every reference number
+    # were made with it): pixel centres stepped by n_src / n_dst, accumulated in float64, then
+    # truncated. A centre that falls exactly on a pixel edge may land on either side of it.
+    pos = np.full(n_dst, n_src / n_dst)
+    pos[0] *= 0.5
+    return np.minimum(np.cumsum(pos).astype(np.intp), n_src - 1)
+
+
+def resize_labels(labels: np.ndarray, size: Size) -> np.ndarray:
+    """Nearest-neighbour resampling of a label image ``(H, W, ...)`` to ``size`` (h, w): each
+    pixel takes the source pixel under its centre, as Pillow's ``Image.NEAREST`` does."""
+    h, w = int(size[0]), int(size[1])
+    H, W = labels.shape[:2]
+    if (H, W) == (h, w):
+        return labels
+    return labels[_nearest_source(H, h)[:, None], _nearest_source(W, w)[None, :]]
+
+
 def subsample_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:
     """Intrinsics of the image ``img[::stride, ::stride]``: its pixel ``(i, j)`` is the original
     pixel ``(stride i, stride j)`` and has the same ray through its centre."""

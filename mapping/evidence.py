@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import open3d.core as o3c
 
-from mapping.nyu40 import NUM_CLASSES
+from scenecl.mapping.nyu40 import NUM_CLASSES
 
 BLOCK = 8  # voxels per block side
 BLOCK_SHIFT = 3

@@ -1,7 +1,7 @@
-"""Triangle mesh of a :class:`~mapping.volume.SemanticVolume` with per-vertex classes.
+"""Triangle mesh of a semantic TSDF volume (:mod:`scenecl.mapping.volume`) with per-vertex classes.
 
 Marching cubes is Open3D's ``extract_triangle_mesh``; it does not carry the class counts, so
-each vertex, and each triangle's centroid (what a ray hit reads, see :mod:`mapping.render`),
+each vertex, and each triangle's centroid (what a ray hit reads, see :mod:`scenecl.mapping.render`),
 looks up the voxel nearest to it (``round(point / voxel_size)``), falling back to the
 neighbouring voxels when that one never received a label.
 """
@@ -14,9 +14,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from mapping import evidence
-from mapping.nyu40 import colorize
-from mapping.volume import SemanticVolume
+from scenecl.mapping import evidence
+from scenecl.mapping.nyu40 import NUM_CLASSES, colorize
 
 NO_EVIDENCE_GREY = 0.5
 
@@ -110,7 +109,7 @@ def confidence_colors(conf: np.ndarray, defined: np.ndarray | None = None) -> np
     ``defined``."""
     from matplotlib import colormaps  # imported here: only figures need it
 
-    lo = 1.0 / evidence.NUM_CLASSES
+    lo = 1.0 / NUM_CLASSES
     scaled = np.clip((np.asarray(conf, np.float64) - lo) / (1.0 - lo), 0.0, 1.0)
     rgb = colormaps["viridis"](scaled)[..., :3]
     if defined is not None:
@@ -128,42 +127,45 @@ def _rings() -> list[np.ndarray]:
 RINGS = _rings()
 
 
-def nearest_counts(volume: SemanticVolume, points: np.ndarray) -> np.ndarray:
+def nearest_counts(counts: evidence.ClassCounts, points: np.ndarray) -> np.ndarray:
     """``(N, 40)`` class counts of the voxel nearest to each point; where that voxel has no
     evidence, of the best-observed voxel among its face, then edge, then corner neighbours
     (oblique, distant surfaces get fewer depth samples than voxels)."""
-    near = evidence.voxel_indices(points, volume.voxel_size)
-    counts = volume.counts.lookup(near)
-    missing = np.flatnonzero(counts.max(axis=1) == 0)
+    near = evidence.voxel_indices(points, counts.voxel_size)
+    found = counts.lookup(near)
+    missing = np.flatnonzero(found.max(axis=1) == 0)
     for ring in RINGS:
         if len(missing) == 0:
             break
-        cand = np.stack([volume.counts.lookup(near[:, missing] + o[:, None]) for o in ring])
+        cand = np.stack([counts.lookup(near[:, missing] + o[:, None]) for o in ring])
         best = cand.sum(axis=2, dtype=np.int64).argmax(axis=0)
-        counts[missing] = cand[best, np.arange(len(missing))]
-        missing = missing[counts[missing].max(axis=1) == 0]
-    return counts
+        found[missing] = cand[best, np.arange(len(missing))]
+        missing = missing[found[missing].max(axis=1) == 0]
+    return found
 
 
-def extract_mesh(volume: SemanticVolume, weight_threshold: float | None = None) -> SemanticMesh:
-    """Marching-cubes mesh of the volume with per-vertex and per-triangle class evidence.
-
-    ``weight_threshold``: voxels observed fewer times are not meshed (default: the volume's).
-    """
-    w = volume.weight_threshold if weight_threshold is None else float(weight_threshold)
-    if volume.tsdf_block_count > 0:
+def mesh_from_grid(
+    grid: o3d.t.geometry.VoxelBlockGrid,
+    counts: evidence.ClassCounts,
+    measurement_prob: float,
+    weight_threshold: float,
+) -> SemanticMesh:
+    """Marching-cubes mesh of a TSDF ``grid`` with per-vertex and per-triangle class evidence
+    from ``counts`` (same voxel size); voxels observed fewer than ``weight_threshold`` times
+    are not meshed. :meth:`SemanticVolume.extract_mesh` is the usual entry point."""
+    if grid.hashmap().size() > 0:
         # Open3D meshes voxels with weight > threshold; weights count observations (integers).
-        mesh = volume.grid.extract_triangle_mesh(weight_threshold=w - 0.5).cpu()
+        mesh = grid.extract_triangle_mesh(weight_threshold=weight_threshold - 0.5).cpu()
         vertices = mesh.vertex.positions.numpy().astype(np.float32)
         triangles = mesh.triangle.indices.numpy().astype(np.int32)
     else:
         vertices, triangles = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
     centroids = vertices[triangles].mean(axis=1) if len(triangles) else vertices
-    p = volume.measurement_prob
+    p = measurement_prob
     return SemanticMesh(
         vertices,
         triangles,
-        SemanticEvidence.from_counts(nearest_counts(volume, vertices), p),
-        SemanticEvidence.from_counts(nearest_counts(volume, centroids), p),
-        volume.voxel_size,
+        SemanticEvidence.from_counts(nearest_counts(counts, vertices), p),
+        SemanticEvidence.from_counts(nearest_counts(counts, centroids), p),
+        counts.voxel_size,
     )

@@ -3,7 +3,7 @@
 The ray caster is Open3D's ``RaycastingScene`` (Embree on all cores), built once per map and
 reused for every pose. A hit reports its triangle; the pixel takes the class and confidence of
 the voxel nearest to that triangle's centroid (looked up once per map by
-:func:`mapping.mesh.extract_mesh`; marching-cubes triangles are smaller than a voxel), so
+:func:`scenecl.mapping.mesh.mesh_from_grid`; marching-cubes triangles are smaller than a voxel), so
 rendering costs one gather per pixel on top of the ray cast. Pixels without a hit, or whose
 confidence is below ``min_confidence``, are undefined (0).
 
@@ -21,12 +21,11 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from mapping.camera import as_intrinsic, is_valid_pose, world_to_camera
-from mapping.mesh import SemanticMesh, extract_mesh
-from mapping.nyu40 import NUM_CLASSES
-from mapping.volume import SemanticVolume
+from scenecl.mapping.camera import Size, as_intrinsic, is_valid_pose, resize_labels, world_to_camera
+from scenecl.mapping.mesh import SemanticMesh
+from scenecl.mapping.nyu40 import NUM_CLASSES
+from scenecl.mapping.volume import SemanticVolume
 
-Size = tuple[int, int]
 Fallback = Literal["ignore", "prediction"]
 
 
@@ -38,7 +37,7 @@ class PseudoLabelRenderer:
     """
 
     def __init__(self, source: SemanticVolume | SemanticMesh, min_confidence: float = 0.0):
-        self.mesh = extract_mesh(source) if isinstance(source, SemanticVolume) else source
+        self.mesh = source.extract_mesh() if isinstance(source, SemanticVolume) else source
         if not 0.0 <= min_confidence <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
         self.min_confidence = float(min_confidence)
@@ -98,18 +97,6 @@ class PseudoLabelRenderer:
         hit = self._defined[tri]
         soft[hit] = post[tri[hit]]
         return soft
-
-
-def resize_labels(labels: np.ndarray, size: Size) -> np.ndarray:
-    """Nearest-neighbour resampling of a label image to ``size`` (h, w), pixel centre to
-    pixel centre (the convention of :mod:`mapping.camera`)."""
-    h, w = size
-    H, W = labels.shape[:2]
-    if (H, W) == (h, w):
-        return labels
-    rows = np.minimum(((np.arange(h) + 0.5) * H / h).astype(np.int64), H - 1)
-    cols = np.minimum(((np.arange(w) + 0.5) * W / w).astype(np.int64), W - 1)
-    return labels[rows[:, None], cols[None, :]]
 
 
 def apply_fallback(

@@ -3,7 +3,7 @@
 Geometry (``tsdf``, ``weight``) lives in an Open3D ``VoxelBlockGrid`` and is fused by Open3D's own
 ``integrate``. Semantics are a custom vectorised pass: every depth pixel with a label is
 back-projected, the voxel nearest to its surface point (``round(p / voxel_size)``) counts one
-vote for the label (Kimera's per-point Bayesian update, see :mod:`mapping.evidence`). Only
+vote for the label (Kimera's per-point Bayesian update, see :mod:`scenecl.mapping.evidence`). Only
 surface voxels carry evidence, which is what the mesh vertices and ray hits look up. The label
 of a depth pixel is read in the label image (own resolution and intrinsics, same pose) under
 the pixel's centre. With ``label_stride`` n only every n-th pixel per direction votes: at 3 cm
@@ -27,8 +27,8 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from mapping import evidence
-from mapping.camera import (
+from scenecl.mapping import evidence
+from scenecl.mapping.camera import (
     as_intrinsic,
     is_valid_pose,
     pixel_correspondence,
@@ -36,7 +36,8 @@ from mapping.camera import (
     subsample_intrinsics,
     world_to_camera,
 )
-from mapping.nyu40 import NUM_CLASSES
+from scenecl.mapping.mesh import SemanticMesh, mesh_from_grid
+from scenecl.mapping.nyu40 import NUM_CLASSES
 
 BLOCK_RESOLUTION = 8  # voxels per TSDF block side: fastest Open3D integration at 3 cm here
 OPTIONS = (
@@ -46,7 +47,7 @@ OPTIONS = (
 LABEL_SAMPLES_AT_DEPTH_MAX = 1.5  # auto label stride: depth samples per voxel side at depth_max
 
 
-def resolve_device(device: str = "auto") -> o3c.Device:
+def open3d_device(device: str = "auto") -> o3c.Device:
     """``cpu``, ``cuda`` / ``cuda:N`` or ``auto`` (CUDA when Open3D was built with it and a GPU
     is visible) → an Open3D device."""
     name = str(device).lower()
@@ -105,7 +106,7 @@ class SemanticVolume:
         if int(label_stride) < 0:
             raise ValueError(f"label_stride must be >= 0 (0 = auto), got {label_stride}")
         self.label_stride = int(label_stride)
-        self.device = resolve_device(device)
+        self.device = open3d_device(device)
         self._grid = o3d.t.geometry.VoxelBlockGrid(
             ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1,), (1,)),
             self.voxel_size, BLOCK_RESOLUTION, int(block_count), self.device,
@@ -245,14 +246,6 @@ class SemanticVolume:
         """``(N, 40)`` float32 posterior over NYU40 ids 1..40 (uniform where no evidence)."""
         return evidence.posterior(self.class_counts(points), self.measurement_prob)
 
-    def labels_and_confidence(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Most likely NYU40 id (uint8, 0 = no evidence) and its probability (0 there)."""
-        counts = self.class_counts(points)
-        label = evidence.argmax_label(counts)
-        conf = evidence.confidence(counts, self.measurement_prob).astype(np.float32)
-        conf[label == 0] = 0.0
-        return label, conf
-
     def entropy(self, points: np.ndarray) -> np.ndarray:
         """Posterior entropy (nats) at world points; log(40) where no evidence."""
         return evidence.entropy(self.class_counts(points), self.measurement_prob)
@@ -266,18 +259,32 @@ class SemanticVolume:
         """Stored TSDF (normalised to [-1, 1]) and weight of the voxels nearest to world points
         (NaN / 0 where the voxel is not allocated)."""
         vox = evidence.voxel_indices(points, self.voxel_size).T
-        block = np.ascontiguousarray(np.floor_divide(vox, BLOCK_RESOLUTION))
-        local = vox - block * BLOCK_RESOLUTION
-        hashmap = self._grid.hashmap()
-        buf, found = hashmap.find(o3c.Tensor.from_numpy(block).to(self.device))
-        buf, found = buf.cpu().numpy().astype(np.int64), found.cpu().numpy()
         r = BLOCK_RESOLUTION
-        # Open3D's voxel layout inside a block is (z, y, x).
-        idx = buf * r**3 + local[:, 2] * r * r + local[:, 1] * r + local[:, 0]
-        tsdf = self._grid.attribute("tsdf").cpu().numpy().reshape(-1)
-        weight = self._grid.attribute("weight").cpu().numpy().reshape(-1)
-        idx = np.where(found, idx, 0)
-        return np.where(found, tsdf[idx], np.nan), np.where(found, weight[idx], 0.0)
+        hashmap = self._grid.hashmap()
+        block = np.ascontiguousarray(np.floor_divide(vox, r))
+        buf, found = hashmap.find(o3c.Tensor.from_numpy(block).to(self.device))
+        buf, found = buf.cpu().numpy(), found.cpu().numpy().astype(bool)
+        tsdf = np.full(len(vox), np.nan, np.float32)
+        weight = np.zeros(len(vox), np.float32)
+        if not found.any():
+            return tsdf, weight
+        buf = buf[found]
+        used = np.zeros(hashmap.capacity(), bool)
+        used[buf] = True
+        blocks = np.flatnonzero(used).astype(np.int32)
+        which = np.cumsum(used, dtype=np.intp) - 1  # buffer index → row of ``blocks``
+        # Open3D lists the r³ voxels of each block asked for (block by block) with their
+        # coordinates: find the queried voxels by coordinate, not by Open3D's memory layout.
+        coords, flat = self._grid.voxel_coordinates_and_flattened_indices(
+            o3c.Tensor.from_numpy(blocks).to(self.device)
+        )
+        coords = np.rint(coords.cpu().numpy() * np.float32(1.0 / self.voxel_size)).astype(np.int32)
+        table = np.empty((len(blocks), r**3), np.int64)
+        table[np.arange(len(coords)) // r**3, _local_index(coords, r)] = flat.cpu().numpy().ravel()
+        idx = table[which[buf], _local_index(vox[found], r)]
+        tsdf[found] = self._grid.attribute("tsdf").cpu().numpy().reshape(-1)[idx]
+        weight[found] = self._grid.attribute("weight").cpu().numpy().reshape(-1)[idx]
+        return tsdf, weight
 
     @property
     def num_voxels(self) -> int:
@@ -291,11 +298,13 @@ class SemanticVolume:
             return 0.0
         return float(evidence.confidence(counts, self.measurement_prob).mean())
 
-    def extract_mesh(self, weight_threshold: float | None = None):
-        """Marching-cubes :class:`~mapping.mesh.SemanticMesh` (see :func:`mapping.extract_mesh`)."""
-        from mapping.mesh import extract_mesh  # mesh builds on this module
+    def extract_mesh(self, weight_threshold: float | None = None) -> SemanticMesh:
+        """Marching-cubes mesh with per-vertex and per-triangle class evidence.
 
-        return extract_mesh(self, weight_threshold)
+        ``weight_threshold``: voxels observed fewer times are not meshed (default: the volume's).
+        """
+        w = self.weight_threshold if weight_threshold is None else float(weight_threshold)
+        return mesh_from_grid(self._grid, self.counts, self.measurement_prob, w)
 
     @property
     def tsdf_block_count(self) -> int:
@@ -312,6 +321,16 @@ class SemanticVolume:
     def grid(self) -> o3d.t.geometry.VoxelBlockGrid:
         """The underlying Open3D grid (TSDF and weight only)."""
         return self._grid
+
+
+extract_mesh = SemanticVolume.extract_mesh  # function form: extract_mesh(volume)
+
+
+def _local_index(vox: np.ndarray, r: int) -> np.ndarray:
+    """Position of ``(N, 3)`` integer voxels inside their block (side ``r``, a power of two),
+    in an order of our own."""
+    m = r - 1
+    return ((vox[:, 2] & m) * r + (vox[:, 1] & m)) * r + (vox[:, 0] & m)
 
 
 def fuse_frames(frames: Iterable[tuple], **options: Any) -> SemanticVolume:

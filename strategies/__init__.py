@@ -4,41 +4,23 @@
 - ``replay``: experience replay with a fixed pre-training memory (2-Pred, the paper's method);
 - ``urma``: source-free UDA by uncertainty reduction with auxiliary decoders (URMA);
 - ``avalanche:<Name>``: any Avalanche plugin or strategy on the same recipe (e.g.
-  ``avalanche:LwF``, ``avalanche:EWC``), with keyword arguments from ``adapt.plugin_args``.
+  ``avalanche:LwF``, ``avalanche:EWC``), with keyword arguments from ``adapt.plugin_args``;
+- ``package.module:factory``: your own (a :class:`StrategySpec` or a factory function).
 
-A factory takes ``(model, ctx: StrategyContext)`` and returns an Avalanche template.
+A factory takes ``(model, ctx: StrategyContext)`` and returns an Avalanche template; what the
+benchmark needs to know about it is its :class:`StrategySpec` (:mod:`scenecl.strategies.spec`).
+Importing this package does not import Avalanche.
 """
 
-from __future__ import annotations
+from scenecl.strategies.spec import (
+    AVALANCHE_PREFIX,
+    BUILTIN,
+    LAST,
+    ORACLE_BEST_EPOCH,
+    StrategySpec,
+    resolve,
+    resolve_all,
+)
 
-import importlib
-
-from benchmark.errors import ConfigError
-
-STRATEGIES = {
-    "finetune": "strategies.finetune:make_finetune",
-    "replay": "strategies.replay:make_replay",
-    "urma": "strategies.urma:make_urma",
-}
-AVALANCHE_PREFIX = "avalanche:"
-# URMA labels itself (per-frame self-training): map-based rounds do not apply to it.
-SINGLE_ROUND = {"urma"}
-
-
-def check_names(names, key: str = "adapt.strategies") -> None:
-    for n in names:
-        if n not in STRATEGIES and not n.startswith(AVALANCHE_PREFIX):
-            raise ConfigError(
-                f"{key}: unknown strategy {n!r}; valid: {', '.join(STRATEGIES)} "
-                f"or {AVALANCHE_PREFIX}<Name> (e.g. avalanche:LwF)"
-            )
-
-
-def build_strategy(name: str, model, ctx):
-    check_names([name])
-    if name.startswith(AVALANCHE_PREFIX):
-        from strategies.avalanche_baselines import make_avalanche
-
-        return make_avalanche(name, model, ctx)
-    module, func = STRATEGIES[name].split(":")
-    return getattr(importlib.import_module(module), func)(model, ctx)
+__all__ = ["AVALANCHE_PREFIX", "BUILTIN", "LAST", "ORACLE_BEST_EPOCH", "StrategySpec", "resolve",
+           "resolve_all"]

@@ -19,7 +19,7 @@ own units, e.g.::
 
 The plugin code runs unchanged on the benchmark's stream: adding a baseline is one line of config,
 and a plugin of your own is any ``SupervisedPlugin`` you add to ``avalanche.training.plugins``'
-namespace or build in a factory registered in :data:`strategies.STRATEGIES`.
+namespace, or a factory named ``package.module:factory`` in ``adapt.strategies``.
 
 **Priming.** In the independent protocol every job trains ONE experience from the pre-trained
 weights, so a stock regulariser would have nothing to protect: LwF has no previous model, EWC no
@@ -49,7 +49,7 @@ classes provide.
 
 from __future__ import annotations
 
-import copy
+import functools
 import inspect
 import warnings
 
@@ -61,10 +61,16 @@ from avalanche.training.plugins import EWCPlugin, LwFPlugin
 from avalanche.training.templates import SupervisedTemplate
 from avalanche.training.utils import copy_params_dict
 
-from benchmark.errors import ConfigError, UserError
-from strategies.base import StrategyContext, recipe_kwargs, recipe_plugins
+from scenecl.benchmark.errors import ConfigError, UserError
+from scenecl.strategies.avalanche_compat import (
+    count_pretraining_as_experience,
+    install_lwf_previous_model,
+    plain_criterion,
+)
+from scenecl.strategies.base import StrategyContext, recipe_kwargs, recipe_plugins
+from scenecl.strategies.spec import AVALANCHE_PREFIX, StrategySpec
 
-PREFIX = "avalanche:"
+PREFIX = AVALANCHE_PREFIX
 PRIME_FRAMES = 200  # pre-training frames used to compute EWC importances
 # plugins that are no baselines: infrastructure of every strategy
 _NOT_BASELINES = {"EvaluationPlugin", "SupervisedPlugin", "LRSchedulerPlugin"}
@@ -113,23 +119,23 @@ def _construct(cls: type, name: str, kwargs: dict):
         ) from None
 
 
-def _default_args(cls: type, ctx: StrategyContext) -> dict:
-    """Defaults that make a classification plugin sensible on dense B×C×H×W outputs."""
+def _given_args(cfg, short: str) -> dict:
+    """``adapt.plugin_args.<Name>`` (or ``."avalanche:<Name>"``)."""
+    given = cfg.adapt.plugin_args
+    return given.get(short, given.get(PREFIX + short, {}))
+
+
+def _arguments(cls: type, cfg, short: str) -> dict:
+    """The given keyword arguments over the defaults that make a classification plugin sensible
+    on dense B×C×H×W outputs."""
+    defaults = {}
     if cls is LwFPlugin or cls.__name__ == "LwF":
-        h, w = ctx.cfg.data.image_size
-        return {"alpha": 1.0 / (h * w)}  # per-pixel mean KL (Avalanche sums over pixels)
-    return {}
+        h, w = cfg.data.image_size
+        defaults["alpha"] = 1.0 / (h * w)  # per-pixel mean KL (Avalanche sums over pixels)
+    return {**defaults, **_given_args(cfg, short)}
 
 
 # -- priming ----------------------------------------------------------------------------------
-def prime_lwf(plugin: LwFPlugin, model, num_classes: int) -> None:
-    """The pre-trained network becomes LwF's previous model, every class a previous unit."""
-    lwf = plugin.lwf
-    lwf.prev_model = copy.deepcopy(model).train()  # as Avalanche copies it after an experience
-    lwf.prev_classes_by_task[0] = set(range(num_classes))
-    lwf.expcount = max(lwf.expcount, 1)
-
-
 def prime_subset(dataset, max_frames: int = PRIME_FRAMES):
     """At most ``max_frames`` evenly spaced frames of ``dataset``."""
     n = len(dataset)
@@ -142,7 +148,7 @@ def prime_ewc(plugin: EWCPlugin, strategy: SupervisedTemplate, pretrain_data) ->
     """Importances of the pre-trained weights on pre-training frames, stored as experience 0."""
     importances = plugin.compute_importances(
         strategy.model,
-        strategy._criterion,
+        plain_criterion(strategy),
         strategy.optimizer,
         prime_subset(pretrain_data).eval(),
         strategy.device,
@@ -159,7 +165,7 @@ def prime(strategy: SupervisedTemplate, ctx: StrategyContext) -> list[str]:
     primed, counts_experience = [], False
     for p in strategy.plugins:
         if isinstance(p, LwFPlugin):
-            prime_lwf(p, strategy.model, ctx.cfg.model.num_classes)
+            install_lwf_previous_model(p, strategy.model, ctx.cfg.model.num_classes)
         elif isinstance(p, EWCPlugin):
             if ctx.pretrain_data is None:
                 raise ValueError("EWC needs ctx.pretrain_data (pre-training frames with ground "
@@ -177,8 +183,8 @@ def prime(strategy: SupervisedTemplate, ctx: StrategyContext) -> list[str]:
         else:
             continue
         primed.append(type(p).__name__)
-    if counts_experience and strategy.clock.train_exp_counter == 0:
-        strategy.clock.train_exp_counter = 1  # pre-training was experience 0
+    if counts_experience:
+        count_pretraining_as_experience(strategy)
     return primed
 
 
@@ -188,8 +194,7 @@ def make_avalanche(name: str, model, ctx: StrategyContext) -> SupervisedTemplate
     pre-trained ``model`` as the previous task."""
     short = name.removeprefix(PREFIX)
     kind, cls = resolve(short)
-    given = ctx.adapt.plugin_args
-    args = {**_default_args(cls, ctx), **given.get(short, given.get(PREFIX + short, {}))}
+    args = _arguments(cls, ctx.cfg, short)
     model.to(ctx.device)
     recipe = recipe_kwargs(model, ctx)
     if kind == "plugin":
@@ -199,3 +204,28 @@ def make_avalanche(name: str, model, ctx: StrategyContext) -> SupervisedTemplate
         strategy = _construct(cls, short, {**recipe, "plugins": recipe_plugins(ctx), **args})
     strategy.primed = prime(strategy, ctx)
     return strategy
+
+
+def avalanche_spec(name: str) -> StrategySpec:
+    """The spec of ``avalanche:<Name>``; resolving it checks that the name exists."""
+    kind, cls = resolve(name)
+    short = name.removeprefix(PREFIX)
+
+    def validate(cfg) -> None:
+        args = _arguments(cls, cfg, short)
+        # a strategy class takes **kwargs on to its base: its own named parameters, up the MRO
+        named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+        known = {n for c in cls.__mro__ if "__init__" in vars(c)
+                 for n, p in inspect.signature(c.__init__).parameters.items()
+                 if p.kind in named} - {"self"}
+        unknown = sorted(set(args) - known)
+        if unknown:
+            raise ConfigError(
+                f"adapt.plugin_args.{short}: unknown argument(s) {', '.join(unknown)}. "
+                f"Arguments of {cls.__name__}: {inspect.signature(cls.__init__)}"
+            )
+        if kind == "plugin":  # cheap to build: catches missing and bad values too
+            _construct(cls, short, args)
+
+    return StrategySpec(name, functools.partial(make_avalanche, name), label=short,
+                        validate=validate)

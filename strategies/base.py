@@ -15,10 +15,12 @@ from typing import Any
 import psutil
 import torch
 from avalanche.core import SupervisedPlugin
+from avalanche.training.templates import SupervisedTemplate
 
-from benchmark.augment import augment
-from benchmark.config import AdaptConfig, AugmentConfig, Config
-from benchmark.datasets import IGNORE_INDEX
+from scenecl.benchmark.augment import augment
+from scenecl.benchmark.config import AdaptConfig, AugmentConfig, Config
+from scenecl.benchmark.data.datasets import IGNORE_INDEX
+from scenecl.benchmark.metrics.plugin import default_evaluator
 
 
 @dataclass
@@ -28,11 +30,10 @@ class StrategyContext:
     cfg: Config
     device: torch.device
     seed: int
-    evaluator: Any = None  # avalanche EvaluationPlugin
-    plugins: list = field(default_factory=list)  # extra plugins (loggers, cost meters)
+    evaluator: Any = None  # avalanche EvaluationPlugin (default: dense segmentation metrics)
+    plugins: list = field(default_factory=list)  # extra plugins (loggers, cost meters, selection)
     memory: Any = None  # AvalancheDataset of replay samples (pre-training frames + GT)
     pretrain_data: Any = None  # AvalancheDataset of pre-training frames, for priming regularisers
-    eval_streams: list = field(default_factory=list)  # for per-epoch (oracle) evaluation
 
     @property
     def adapt(self) -> AdaptConfig:
@@ -108,6 +109,15 @@ class Augmentation(SupervisedPlugin):
         strategy.mbatch[0], strategy.mbatch[1] = augment(x, y, self.aug, self.generator)
 
 
+class RecipeTemplate(SupervisedTemplate):
+    """Avalanche's SupervisedTemplate that trains on full batches by default: replay mixes an
+    exact new:memory ratio only in full batches (``ReplayDataLoader``)."""
+
+    def train(self, experiences, eval_streams=None, **kwargs):
+        kwargs.setdefault("drop_last", True)
+        return super().train(experiences, eval_streams, **kwargs)
+
+
 def recipe_kwargs(model, ctx: StrategyContext) -> dict:
     """The shared training recipe as keyword arguments of an Avalanche template (plugins
     apart: see :func:`recipe_plugins`)."""
@@ -120,7 +130,7 @@ def recipe_kwargs(model, ctx: StrategyContext) -> dict:
         train_epochs=a.epochs,
         eval_mb_size=2 * a.batch_size,
         device=ctx.device,
-        evaluator=ctx.evaluator,
+        evaluator=ctx.evaluator if ctx.evaluator is not None else default_evaluator(),
     )
 
 

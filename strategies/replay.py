@@ -6,8 +6,8 @@ The memory holds N_M pre-training samples with ground truth, drawn once with a l
 scenes, assembled by the runner; the total is explicit in the cost accounting). With
 ``adapt.batch_size`` new samples and ratio new:memory = a:b, each batch holds exactly
 ``batch_size`` new and ``batch_size * b / a`` replayed samples (8 + 2 for 4:1), so replay and
-fine-tuning see the same new samples per step. Batches are exact because the runner trains with
-``drop_last=True`` (Avalanche's ``ReplayDataLoader`` mixes exactly only on full batches).
+fine-tuning see the same new samples per step. Batches are exact because the recipe trains on
+full batches (``drop_last=True``: Avalanche's ``ReplayDataLoader`` mixes exactly only then).
 """
 
 from __future__ import annotations
@@ -16,10 +16,9 @@ import numpy as np
 from avalanche.training.plugins import ReplayPlugin
 from avalanche.training.storage_policy import ExemplarsBuffer
 
-from benchmark.config import ReplayConfig
-from benchmark.errors import ConfigError
-from strategies.base import StrategyContext
-from strategies.finetune import make_finetune
+from scenecl.strategies.base import StrategyContext
+from scenecl.strategies.finetune import make_finetune
+from scenecl.strategies.settings import ReplayConfig
 
 
 def memory_size(cfg: ReplayConfig, pool: int) -> int:
@@ -32,16 +31,6 @@ def draw_memory(pool: int, cfg: ReplayConfig, seed: int) -> np.ndarray:
     """Indices of the replay memory in the pre-training pool (local RNG, sorted)."""
     rng = np.random.default_rng(seed)
     return np.sort(rng.choice(pool, memory_size(cfg, pool), replace=False))
-
-
-def memory_batch_size(batch_size: int, ratio: tuple[int, int]) -> int:
-    new, mem = ratio
-    if (batch_size * mem) % new:
-        raise ConfigError(
-            f"adapt.replay.ratio {new}:{mem} with adapt.batch_size {batch_size} gives no whole "
-            f"number of replayed samples per batch; choose batch_size a multiple of {new}"
-        )
-    return batch_size * mem // new
 
 
 class FixedMemory(ExemplarsBuffer):
@@ -66,7 +55,7 @@ def make_replay(model, ctx: StrategyContext):
     plugin = ReplayPlugin(
         mem_size=storage.max_size,
         batch_size=a.batch_size,
-        batch_size_mem=memory_batch_size(a.batch_size, a.replay.ratio),
+        batch_size_mem=a.replay.memory_batch_size(a.batch_size),
         storage_policy=storage,
     )
     return make_finetune(model, ctx, plugins=[plugin])

@@ -19,29 +19,34 @@ Learning rate: SGD at ``urma.lr`` with polynomial decay per experience (URMA's r
 1cycle schedule of the pseudo-label strategies: that schedule is defined by ``adapt.lr_*``
 (peak 0.05, 50× URMA's rate) and would replace URMA's own learning rate altogether.
 
-The paper benchmarked here reports URMA's best of 10 epochs per scene (an oracle advantage): after
-every epoch the model is scored on the evaluation experiences (ground truth, plain forward), the
-scores are kept in :attr:`Urma.epoch_metrics` and the weights of the best epoch (by accuracy on
-the first evaluation experience) can be loaded with :meth:`Urma.load_weights`. The auxiliary
-decoders live in the strategy, never in the model: what is saved and evaluated is a plain network.
+The paper benchmarked here reports URMA's best of 10 epochs per scene (an oracle advantage): its
+spec declares the ``oracle-best-epoch`` selection (:mod:`scenecl.strategies.selection`), and the
+last epoch is reported too. The auxiliary decoders live in the strategy, never in the model: what
+is saved and evaluated is a plain network.
 """
 
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterable
 
 import torch
 import torch.nn.functional as F
 from avalanche.core import SupervisedPlugin
-from avalanche.training.templates import SupervisedTemplate
 from torch import nn
 
-from benchmark.config import UrmaConfig
-from benchmark.datasets import IGNORE_INDEX, SegmentationDataset
-from benchmark.evaluate import score_model
-from benchmark.models.resize import upsample_logits
-from strategies.base import OneCycleSchedule, StrategyContext, criterion, recipe_plugins, sgd
+from scenecl.benchmark.data.datasets import IGNORE_INDEX
+from scenecl.benchmark.metrics.plugin import default_evaluator
+from scenecl.benchmark.models.resize import upsample_logits
+from scenecl.strategies.avalanche_compat import plain_criterion
+from scenecl.strategies.base import (
+    OneCycleSchedule,
+    RecipeTemplate,
+    StrategyContext,
+    criterion,
+    recipe_plugins,
+    sgd,
+)
+from scenecl.strategies.settings import UrmaConfig
 
 
 # -- the loss -------------------------------------------------------------------------------
@@ -112,129 +117,23 @@ class PolySchedule(SupervisedPlugin):
         self.scheduler = None
 
 
-# -- per-epoch oracle -------------------------------------------------------------------------
-def _experiences(streams) -> list:
-    """Flatten a list of experiences and/or streams (iterables of experiences)."""
-    out = []
-    for s in streams:
-        out.extend(s if isinstance(s, Iterable) else [s])
-    return out
-
-
-def _experience_name(exp, index: int) -> str:
-    """``stream/scene`` (or ``stream/k``); an experience outside a stream is ``eval<index>``."""
-    try:
-        stream = exp.origin_stream.name
-    except AssertionError:  # Avalanche asserts instead of returning None when unset
-        stream = f"eval{index}"
-    tag = getattr(exp, "scene", None)
-    if tag is None:
-        try:
-            tag = exp.current_experience
-        except AssertionError:
-            tag = index
-    return f"{stream}/{tag}"
-
-
-def _frames(exp):
-    """The uint8 frames (``images``, NYU40 ``labels``) behind an evaluation experience."""
-    inner = getattr(exp.dataset, "_datasets", [])
-    if len(inner) == 1 and isinstance(inner[0], SegmentationDataset) \
-            and len(inner[0]) == len(exp.dataset):
-        return inner[0]
-    raise ValueError("URMA's per-epoch evaluation needs experiences over one "
-                     "SegmentationDataset (benchmark.scenario.segmentation_dataset)")
-
-
-def _cpu_state(model: nn.Module) -> dict:
-    return {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
-
-
-class BestEpochTracker:
-    """Scores the model after every epoch (with :func:`score_model`, as the runner scores it:
-    an inference copy, training is untouched) and keeps the best (by accuracy on the first
-    evaluation experience) and the last weights of the current experience."""
-
-    def __init__(self, eval_streams, batch_size: int):
-        self.experiences = _experiences(eval_streams)
-        self.names = [_experience_name(e, i) for i, e in enumerate(self.experiences)]
-        self.frames = [_frames(e) for e in self.experiences]
-        self.batch_size = batch_size
-        self.reset()
-
-    def reset(self) -> None:
-        self.epoch_metrics: list[dict] = []
-        self.best_epoch: int | None = None
-        self.best_state: dict | None = None
-        self.last_state: dict | None = None
-
-    def observe(self, model: nn.Module, device, entry: dict) -> dict:
-        """Add the scores of ``model`` to ``entry`` (which has ``epoch``) and record it."""
-        streams = {
-            name: score_model(model, f.images, f.labels, self.batch_size, device).compute()
-            for name, f in zip(self.names, self.frames, strict=True)
-        }
-        entry["streams"] = {n: {"accuracy": s["accuracy"], "miou": s["miou"]}
-                            for n, s in streams.items()}
-        self.last_state = _cpu_state(model)
-        if streams:
-            first = streams[self.names[0]]
-            entry.update(accuracy=first["accuracy"], miou=first["miou"])
-        best = None if self.best_epoch is None else self.epoch_metrics[self.best_epoch - 1]
-        # without evaluation experiences there is no oracle: "best" is the last epoch
-        if best is None or not streams or entry["accuracy"] > best["accuracy"]:
-            self.best_epoch, self.best_state = entry["epoch"], self.last_state
-        self.epoch_metrics.append(entry)
-        return entry
-
-
 # -- the strategy -----------------------------------------------------------------------------
-class Urma(SupervisedTemplate):
+class Urma(RecipeTemplate):
     """URMA on Avalanche's SupervisedTemplate: its own forward (clean main + corrupted auxiliary
     decoders) and criterion (the URMA loss) while training; plain forward and cross-entropy
-    against the ground truth in evaluation."""
+    against the ground truth in evaluation. ``epoch_losses``: the mean loss terms per epoch of
+    the last experience."""
 
-    def __init__(self, *, aux_decoders: nn.ModuleList, urma: UrmaConfig,
-                 eval_streams=(), **kwargs):
+    def __init__(self, *, aux_decoders: nn.ModuleList, urma: UrmaConfig, **kwargs):
         super().__init__(**kwargs)
         self.aux_decoders = aux_decoders.to(self.device)
         self.urma = urma
-        self.tracker = BestEpochTracker(eval_streams, self.eval_mb_size)
         self.mb_aux: list[torch.Tensor] = []
         self.mb_main_low: torch.Tensor | None = None
         self.loss_terms: dict[str, torch.Tensor] = {}  # of the last mini-batch, detached
+        self.epoch_losses: list[dict[str, float]] = []
         self._sums: dict[str, torch.Tensor] = {}  # loss terms summed over the epoch, on device
         self._batches = 0
-
-    # results
-    @property
-    def epoch_metrics(self) -> list[dict]:
-        """Per epoch of the last experience: ``epoch``, mean loss terms, ``accuracy``/``miou`` on
-        the first evaluation experience and ``streams`` (every evaluation experience)."""
-        return self.tracker.epoch_metrics
-
-    @property
-    def best_epoch(self) -> int | None:
-        return self.tracker.best_epoch
-
-    def load_weights(self, which: str = "best") -> int:
-        """Put the ``"best"`` (oracle) or ``"last"`` epoch's weights into the model; returns
-        that epoch's number."""
-        t = self.tracker
-        if which not in ("best", "last"):
-            raise ValueError(f"which must be 'best' or 'last', got {which!r}")
-        if t.last_state is None:
-            raise RuntimeError("URMA has not trained yet: no epoch weights to load")
-        state, epoch = ((t.best_state, t.best_epoch) if which == "best"
-                        else (t.last_state, t.epoch_metrics[-1]["epoch"]))
-        self.model.load_state_dict(state)
-        return epoch
-
-    def load_best(self) -> int:
-        return self.load_weights("best")
-
-    def load_last(self) -> int:
-        return self.load_weights("last")
 
     # training step
     def forward(self):
@@ -252,7 +151,7 @@ class Urma(SupervisedTemplate):
 
     def criterion(self):
         if not self.is_training:  # evaluation experiences carry ground truth
-            return self._criterion(self.mb_output, self.mb_y)
+            return plain_criterion(self)(self.mb_output, self.mb_y)
         u = self.urma
         terms = urma_loss_terms(self.mb_output, self.mb_main_low, self.mb_aux, u.confident_top)
         self.loss_terms = {k: v.detach() for k, v in terms.items()}
@@ -262,7 +161,7 @@ class Urma(SupervisedTemplate):
 
     # hooks
     def _before_training_exp(self, **kwargs):
-        self.tracker.reset()
+        self.epoch_losses = []
         self.aux_decoders.to(self.device).train()
         super()._before_training_exp(**kwargs)
 
@@ -278,10 +177,8 @@ class Urma(SupervisedTemplate):
         super()._after_training_iteration(**kwargs)
 
     def _after_training_epoch(self, **kwargs):
-        n = max(1, self._batches)
-        entry = {"epoch": len(self.tracker.epoch_metrics) + 1,
-                 **{k: float(v) / n for k, v in self._sums.items()}}
-        self.tracker.observe(self.model, self.device, entry)
+        n = max(1, self._batches)  # one host sync per epoch, not per step
+        self.epoch_losses.append({k: float(v) / n for k, v in self._sums.items()})
         super()._after_training_epoch(**kwargs)
 
 
@@ -301,7 +198,6 @@ def make_urma(model, ctx: StrategyContext) -> Urma:
         model=model,
         aux_decoders=heads,
         urma=u,
-        eval_streams=ctx.eval_streams,
         optimizer=optimizer,
         criterion=criterion(),
         train_mb_size=a.batch_size,
@@ -309,5 +205,5 @@ def make_urma(model, ctx: StrategyContext) -> Urma:
         eval_mb_size=2 * a.batch_size,
         device=ctx.device,
         plugins=[PolySchedule(u.lr, u.poly_power), *plugins],
-        evaluator=ctx.evaluator,
+        evaluator=ctx.evaluator if ctx.evaluator is not None else default_evaluator(),
     )

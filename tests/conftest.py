@@ -3,13 +3,13 @@ frames, pre-trained weights, pseudo-labels: all keyed by content) are shared bet
 
 import pytest
 
-from benchmark.config import load_config
+from scenecl.benchmark.config import load_config
 
 
 @pytest.fixture(scope="session")
 def smoke_root(tmp_path_factory):
     """A generated smoke dataset (configs/smoke.yaml) in ScanNet's layout."""
-    from benchmark.data.synthetic.generate import generate_dataset
+    from scenecl.benchmark.data.synthetic.generate import generate_dataset
 
     root = tmp_path_factory.mktemp("smoke") / "data"
     generate_dataset(load_config("configs/smoke.yaml").synthetic, root)

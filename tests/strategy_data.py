@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from benchmark.config import Config
-from benchmark.models import build_model
-from strategies.base import StrategyContext
+from scenecl.benchmark.config import Config
+from scenecl.benchmark.models import build_model
+from scenecl.strategies.base import StrategyContext
 
 SIZE = (64, 96)
 
@@ -35,15 +35,27 @@ def frames(n: int = 8, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def dataset(n: int = 8, seed: int = 0):
-    from benchmark.scenario import segmentation_dataset
+    from scenecl.benchmark.scenario import segmentation_dataset
 
     return segmentation_dataset(*frames(n, seed))
 
 
 def experience(n: int = 8, seed: int = 0):
-    from avalanche.benchmarks.scenarios.dataset_scenario import DatasetExperience
+    """A one-experience stream's experience, as the benchmark's jobs train on."""
+    from scenecl.benchmark.scenario import scene_experience
 
-    return DatasetExperience(dataset=dataset(n, seed), current_experience=0)
+    return scene_experience(*frames(n, seed), scene=f"tiny{seed}")
+
+
+def scene_frames(n: int = 8, seed: int = 0):
+    """A scene's frames with ground truth, as the oracle checkpoint selection scores them (the
+    same random frames as adaptation and test frames; no poses are needed)."""
+    from scenecl.benchmark.data.cache import FrameArrays
+    from scenecl.benchmark.data.frames import SceneFrames
+
+    images, labels = frames(n, seed)
+    arrays = FrameArrays(images, labels, np.tile(np.eye(4), (n, 1, 1)), [])
+    return SceneFrames(f"tiny{seed}", adapt=arrays, test=arrays)
 
 
 def model(seed: int = 0) -> torch.nn.Module:

@@ -6,9 +6,10 @@ import strategy_data as tiny
 import torch
 from avalanche.core import SupervisedPlugin
 
-from benchmark.errors import ConfigError, UserError
-from strategies import build_strategy
-from strategies.avalanche_baselines import available, resolve
+from scenecl.benchmark.errors import ConfigError, UserError
+from scenecl.strategies import StrategySpec, resolve_all
+from scenecl.strategies import resolve as resolve_spec
+from scenecl.strategies.avalanche_baselines import available, resolve
 
 
 class PenaltyProbe(SupervisedPlugin):
@@ -30,8 +31,8 @@ def _train(name: str, plugin_args=None, pretrain=True, epochs=2):
     probe = PenaltyProbe()
     ctx = tiny.context(cfg, plugins=[probe],
                        pretrain_data=tiny.dataset(seed=3) if pretrain else None)
-    strategy = build_strategy(name, tiny.model(), ctx)
-    strategy.train(tiny.experience(), eval_streams=[], shuffle=False)
+    strategy = resolve_spec(name).build(tiny.model(), ctx)
+    strategy.train(tiny.experience(), shuffle=False)
     return strategy, probe.penalties
 
 
@@ -45,16 +46,64 @@ def test_resolution_of_plugins_and_strategies():
     names = available()
     assert {"LwF", "EWC", "SynapticIntelligence", "Naive", "Cumulative"} <= set(names)
     assert "Evaluation" not in names
+    # the benchmark's view: a spec with the shared recipe's single round-able "last" network
+    spec = resolve_spec("avalanche:LwF")
+    assert isinstance(spec, StrategySpec) and spec.name == "avalanche:LwF"
+    assert spec.label == "LwF" and spec.selections == ("last",)
+    assert spec.map_rounds and not spec.needs_memory and not spec.primary
+
+
+def _config(strategies, plugin_args=None, **adapt):
+    """The tiny config running ``strategies``, one round each (the default ``rounds`` names
+    replay, which not every run here has)."""
+    cfg = tiny.tiny_config(**{"rounds": 1, **adapt})
+    cfg.adapt.strategies = list(strategies)
+    cfg.adapt.plugin_args = plugin_args or {}
+    return cfg
 
 
 def test_unknown_name_is_a_user_error_listing_valid_names():
     with pytest.raises(ConfigError, match="valid names: .*LwF"):
-        build_strategy("avalanche:Foo", tiny.model(), tiny.context(tiny.tiny_config()))
+        resolve_spec("avalanche:Foo")
+    # before any job: the whole run's strategies are validated together
+    with pytest.raises(ConfigError, match="valid names: .*LwF"):
+        resolve_all(_config(["replay", "avalanche:Foo"]))
+    with pytest.raises(ConfigError, match="unknown strategy 'foo'.*avalanche:<Name>"):
+        resolve_all(_config(["replay", "foo"]))
+    with pytest.raises(ConfigError, match="listed more than once"):
+        resolve_all(_config(["avalanche:LwF", "avalanche:LwF"]))
 
 
 def test_bad_plugin_arguments_are_a_user_error():
+    assert set(resolve_all(_config(["avalanche:EWC"], {"EWC": {"ewc_lambda": 1.0}}))) == {
+        "avalanche:EWC"}  # fmt: skip
+    # a required argument missing
     with pytest.raises(UserError, match=r"adapt.plugin_args.EWC.*ewc_lambda"):
-        build_strategy("avalanche:EWC", tiny.model(), tiny.context(tiny.tiny_config()))
+        resolve_all(_config(["avalanche:EWC"]))
+    # an argument the plugin (or strategy class) does not take
+    with pytest.raises(ConfigError, match=r"adapt.plugin_args.EWC.*bogus"):
+        resolve_all(_config(["avalanche:EWC"], {"EWC": {"ewc_lambda": 1.0, "bogus": 2}}))
+    # arguments of a strategy that is not in the run
+    with pytest.raises(ConfigError, match=r"adapt.plugin_args: LwF names no strategy"):
+        resolve_all(_config(["avalanche:EWC"], {"EWC": {"ewc_lambda": 1.0}, "LwF": {}}))
+
+
+def test_bad_arguments_of_a_strategy_class_are_a_user_error():
+    """Avalanche's strategy classes take ``**kwargs`` (passed up to their base templates): an
+    argument none of them takes must fail here too, not when a job builds the strategy."""
+    assert resolve_all(_config(["avalanche:Naive"], {"Naive": {"eval_every": 1}}))
+    with pytest.raises(UserError, match=r"adapt.plugin_args.Naive.*bogus"):
+        resolve_all(_config(["avalanche:Naive"], {"Naive": {"bogus": 2}}))
+
+
+def test_a_bad_strategy_fails_before_any_job_of_the_run(tmp_path):
+    from scenecl.benchmark.runner import Runner
+
+    cfg = _config(["replay", "avalanche:EWC"])  # EWC without its ewc_lambda
+    cfg.runs_dir, cfg.results_dir = str(tmp_path / "runs"), str(tmp_path / "results")
+    with pytest.raises(UserError, match=r"adapt.plugin_args.EWC.*ewc_lambda"):
+        Runner(cfg, "bad", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "results").exists()
 
 
 def test_lwf_is_primed_and_distils_from_the_first_experience():

@@ -1,9 +1,9 @@
 import pytest
 import yaml
 
-from benchmark.cli import main
-from benchmark.config import Config, load_config, parse_overrides, save_config
-from benchmark.errors import ConfigError
+from scenecl.benchmark.cli import main
+from scenecl.benchmark.config import Config, load_config, parse_overrides, save_config
+from scenecl.benchmark.errors import ConfigError
 
 
 @pytest.mark.parametrize("preset", ["synthetic", "smoke", "scannet"])
@@ -77,3 +77,11 @@ def test_resolved_config_round_trips(tmp_path):
     again = load_config(tmp_path / "config.yaml")
     assert again == cfg
     assert again.hash() == cfg.hash() and cfg.hash() != Config().hash()
+
+
+def test_label_space_is_fixed_to_nyu40(capsys):
+    assert load_config("configs/smoke.yaml", ["model.num_classes=40"]).model.num_classes == 40
+    with pytest.raises(ConfigError, match=r"model\.num_classes.*NYU40 \(40 classes\)"):
+        load_config("configs/smoke.yaml", ["model.num_classes=20"])
+    assert main(["generate", "--config", "configs/smoke.yaml", "model.num_classes=20"]) == 2
+    assert "not supported" in capsys.readouterr().err

@@ -10,7 +10,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from mapping import (
+from scenecl.mapping import (
     PseudoLabelRenderer,
     SemanticVolume,
     apply_fallback,
@@ -19,7 +19,7 @@ from mapping import (
     resize_labels,
     scale_intrinsics,
 )
-from mapping.camera import pixel_correspondence, pixel_rays, subsample_intrinsics
+from scenecl.mapping.camera import pixel_correspondence, pixel_rays, subsample_intrinsics
 
 LO = np.array([0.0, 0.0, 0.0])
 HI = np.array([4.02, 3.13, 2.51])  # not on the voxel lattice
@@ -147,6 +147,14 @@ def test_labels_follow_the_label_camera_not_the_depth_camera(box_frames, box_vol
     assert acc_w < acc - 0.05, (acc_w, acc)
 
 
+def project_centres(src_K, src_size, dst_K):
+    """Continuous destination pixel coordinates (u, v) of each source pixel centre."""
+    v, u = np.mgrid[0 : src_size[0], 0 : src_size[1]].astype(np.float64) + 0.5
+    x = (u - src_K[0, 2]) / src_K[0, 0]
+    y = (v - src_K[1, 2]) / src_K[1, 1]
+    return dst_K[0, 0] * x + dst_K[0, 2], dst_K[1, 1] * y + dst_K[1, 2]
+
+
 def test_pixel_correspondence_between_cameras():
     # The label pixel under each depth pixel centre, checked against explicit projection.
     corr = pixel_correspondence(K_DEPTH, DEPTH_SIZE, K_LABEL, LABEL_SIZE).reshape(DEPTH_SIZE)
@@ -156,7 +164,23 @@ def test_pixel_correspondence_between_cameras():
     u = int(np.floor(K_LABEL[0, 0] * x + K_LABEL[0, 2]))
     v = int(np.floor(K_LABEL[1, 1] * y + K_LABEL[1, 2]))
     assert corr[i, j] == v * LABEL_SIZE[1] + u
-    assert (corr >= -1).all()
+    # The label camera sees more than the depth camera: every depth pixel lands inside, in the
+    # label pixel containing its projected centre (float64 here, float32 rays there: centres
+    # exactly on a pixel border may go either way, hence the tolerance).
+    uu, vv = project_centres(K_DEPTH, DEPTH_SIZE, K_LABEL)
+    rows, cols = np.divmod(corr, LABEL_SIZE[1])
+    assert ((corr >= 0) & (corr < LABEL_SIZE[0] * LABEL_SIZE[1])).all()
+    assert ((cols <= uu + 1e-4) & (uu - 1e-4 < cols + 1)).all()
+    assert ((rows <= vv + 1e-4) & (vv - 1e-4 < rows + 1)).all()
+    # The other way round, many label pixels fall outside the depth image: exactly those are
+    # -1, the others are the depth pixel their centre falls into (no centre is near a border).
+    back = pixel_correspondence(K_LABEL, LABEL_SIZE, K_DEPTH, DEPTH_SIZE).reshape(LABEL_SIZE)
+    uu, vv = project_centres(K_LABEL, LABEL_SIZE, K_DEPTH)
+    ui, vi = np.floor(uu).astype(np.int64), np.floor(vv).astype(np.int64)
+    outside = (ui < 0) | (ui >= DEPTH_SIZE[1]) | (vi < 0) | (vi >= DEPTH_SIZE[0])
+    assert 0.2 < outside.mean() < 0.8
+    np.testing.assert_array_equal(back == -1, outside)
+    np.testing.assert_array_equal(back[~outside], (vi * DEPTH_SIZE[1] + ui)[~outside])
     # The same camera at twice the resolution: pixel (i, j) covers (2i..2i+1, 2j..2j+1), its
     # centre is their common corner.
     K2 = scale_intrinsics(K_DEPTH, DEPTH_SIZE, (120, 160))
@@ -310,6 +334,20 @@ def test_fallback():
         apply_fallback(pseudo, pred, "nearest")
 
 
+def test_resize_labels_is_pillows_nearest():
+    # The frame cache and every reference number were made with Pillow's NEAREST resize,
+    # including its float64 rounding where a pixel centre falls exactly on a source edge.
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    shapes = [(1, 160, 1, 36), (18, 27, 27, 18), (480, 640, 128, 160), (968, 1296, 240, 320)]
+    shapes += [tuple(s) for s in rng.integers(1, 700, (300, 4))]
+    for H, W, h, w in shapes:
+        labels = rng.integers(0, 41, (H, W), dtype=np.uint8)
+        expected = np.asarray(Image.fromarray(labels).resize((w, h), Image.NEAREST))
+        np.testing.assert_array_equal(resize_labels(labels, (h, w)), expected)
+
+
 def test_ply_exports_are_readable(box_volume, tmp_path):
     mesh = box_volume.extract_mesh()
     for colors in ("labels", "confidence"):
@@ -322,7 +360,7 @@ def test_ply_exports_are_readable(box_volume, tmp_path):
 
 
 def test_from_config_and_memory(box_frames):
-    from benchmark.config import MappingConfig
+    from scenecl.benchmark.config import MappingConfig
 
     cfg = MappingConfig(voxel_size=0.04, measurement_prob=0.8, device="cpu", block_count=500)
     vol = SemanticVolume.from_config(cfg)
@@ -345,8 +383,8 @@ SMOKE_FRAMES = 30  # smoke's 15 frames leave too much of the room unseen for a f
 @pytest.fixture(scope="module")
 def smoke_scenes(tmp_path_factory):
     """One smoke-config room rendered with a clean and with the default (noisy) sensor."""
-    from benchmark.config import load_config
-    from benchmark.data.synthetic.generate import generate_scene
+    from scenecl.benchmark.config import load_config
+    from scenecl.benchmark.data.synthetic.generate import generate_scene
 
     cfg = load_config("configs/smoke.yaml").synthetic
     scenes = {}
@@ -360,7 +398,7 @@ def smoke_scenes(tmp_path_factory):
 def _pseudo_label(scene_dir, out, *extra):
     import json
 
-    from benchmark.cli import main
+    from scenecl.benchmark.cli import main
 
     rc = main(["pseudo-label", "--scene", str(scene_dir), "--out", str(out),
                "--config", "configs/smoke.yaml", *extra])
@@ -372,7 +410,7 @@ def _pseudo_label(scene_dir, out, *extra):
 def test_gt_pse_reproduces_ground_truth(smoke_scenes, tmp_path, noise, min_acc, capsys):
     from PIL import Image
 
-    from benchmark.data.scannet import ScanNetScene
+    from scenecl.benchmark.data.scannet import ScanNetScene
 
     scene_dir = smoke_scenes[noise]
     s = _pseudo_label(scene_dir, tmp_path, "--labels", "gt")
@@ -395,7 +433,7 @@ def test_gt_pse_reproduces_ground_truth(smoke_scenes, tmp_path, noise, min_acc, 
 def test_pseudo_label_from_predictions_with_fallback(smoke_scenes, tmp_path):
     from PIL import Image
 
-    from benchmark.data.scannet import ScanNetScene
+    from scenecl.benchmark.data.scannet import ScanNetScene
 
     scene = ScanNetScene(smoke_scenes[0.0])
     valid = [n for n in scene.frames if scene.pose(n) is not None]
@@ -423,7 +461,7 @@ def test_pseudo_label_from_predictions_with_fallback(smoke_scenes, tmp_path):
 def test_bad_frames_error_or_skip(smoke_scenes, tmp_path):
     import shutil
 
-    from benchmark.cli import main
+    from scenecl.benchmark.cli import main
 
     scene_dir = tmp_path / "scans" / "scene0000_00"
     shutil.copytree(smoke_scenes[0.0], scene_dir)

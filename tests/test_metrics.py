@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from benchmark.datasets import IGNORE_INDEX, to_nyu40, to_target
-from benchmark.metrics import ConfusionMatrix
+from scenecl.benchmark.data.datasets import IGNORE_INDEX, to_nyu40, to_target
+from scenecl.benchmark.metrics import ConfusionMatrix
 
 # 9 pixels; target 0 = unlabeled (ignored), pred 0 = undefined (wrong unless ignored).
 # Class 5 is predicted but absent from the target; class 4 is absent from both.
@@ -74,7 +74,7 @@ def test_plugin_metric_in_evaluation_plugin():
     from avalanche.training.plugins import EvaluationPlugin
     from torch.utils.data import TensorDataset
 
-    from benchmark.plugin_metrics import segmentation_metrics
+    from scenecl.benchmark.metrics.plugin import segmentation_metrics
 
     class Oracle(torch.nn.Module):
         """Logits that predict the NYU40 id stored in the image's first channel."""
@@ -114,7 +114,7 @@ def _evaluate(capsys, **kw):
     import argparse
     import json
 
-    from benchmark.evaluate import cli
+    from scenecl.benchmark.evaluate import cli
 
     args = argparse.Namespace(pred=None, checkpoint=None, ignore_undefined=False, json=True,
                               config=None, overrides=[])
@@ -126,8 +126,8 @@ def _evaluate(capsys, **kw):
 def test_evaluate_prediction_folder(smoke_cfg, tmp_path, capsys):
     from PIL import Image
 
-    from benchmark.data.scannet import ScanNetScene
-    from benchmark.errors import BadFrameError
+    from scenecl.benchmark.data.scannet import ScanNetScene
+    from scenecl.benchmark.errors import BadFrameError
 
     scene = ScanNetScene(f"{smoke_cfg.data.root}/scans/scene0000_00")
     names = scene.frames[:3]
@@ -156,8 +156,8 @@ def test_evaluate_prediction_folder(smoke_cfg, tmp_path, capsys):
 
 
 def test_evaluate_checkpoint(smoke_cfg, capsys):
-    from benchmark.data.scannet import ScanNetScene
-    from benchmark.pretrain import ensure_pretrained
+    from scenecl.benchmark.data.scannet import ScanNetScene
+    from scenecl.benchmark.pretrain import ensure_pretrained
 
     scene = ScanNetScene(f"{smoke_cfg.data.root}/scans/scene0001_00")
     s = _evaluate(capsys, checkpoint=str(ensure_pretrained(smoke_cfg)), scene=str(scene.dir))

@@ -7,18 +7,19 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from benchmark.augment import augment
-from benchmark.checkpoint import (
+from scenecl.benchmark.augment import augment
+from scenecl.benchmark.checkpoint import (
+    check_compatible,
     load_checkpoint,
     model_from_checkpoint,
     save_checkpoint,
 )
-from benchmark.config import AugmentConfig, ModelConfig
-from benchmark.datasets import IGNORE_INDEX, SegmentationDataset
-from benchmark.errors import ConfigError, UserError
-from benchmark.evaluate import predict
-from benchmark.models import build_model, register_model
-from benchmark.models.inference import inference_copy
+from scenecl.benchmark.config import AugmentConfig, ModelConfig
+from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
+from scenecl.benchmark.errors import ConfigError, UserError
+from scenecl.benchmark.evaluate import predict
+from scenecl.benchmark.models import build_model, register_model
+from scenecl.benchmark.models.inference import inference_copy
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +68,7 @@ def test_registry():
     def tiny(num_classes, aux, width=4):
         return torch.nn.Conv2d(3, num_classes, 1)
 
-    assert build_model(ModelConfig(name="tiny_test_net", num_classes=5)).out_channels == 5
+    assert build_model(ModelConfig(name="tiny_test_net")).out_channels == 40
     with pytest.raises(ConfigError, match="options"):
         build_model(ModelConfig(name="tiny_test_net", options={"depth": 3}))
 
@@ -106,7 +107,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, net):
     path = save_checkpoint(tmp_path / "m.pt", net, cfg, (64, 96), config={"a": [1, 2]},
                            metrics={"accuracy": 0.5, "per_class_iou": {1: 0.2}}, epoch=3,
                            optimizer=opt, extra={"rng": torch.Generator().get_state()})
-    assert not list(tmp_path.glob(".*.tmp"))  # atomic write leaves no temp file
+    assert not list(tmp_path.glob(".*.tmp*"))  # atomic write leaves no temp file
     ckpt = load_checkpoint(path)
     assert ckpt["epoch"] == 3 and ckpt["classes"][0] == "wall" and len(ckpt["classes"]) == 40
     assert ckpt["image_size"] == [64, 96] and ckpt["metrics"]["per_class_iou"] == {1: 0.2}
@@ -115,11 +116,14 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, net):
         assert torch.equal(a, b), k
 
     with pytest.raises(UserError, match="num_classes"):
-        model_from_checkpoint(path, model_cfg=ModelConfig(num_classes=20))
+        check_compatible({**ckpt, "num_classes": 20}, path, cfg)
+    torch.save({**ckpt, "num_classes": 20}, tmp_path / "other.pt")
+    with pytest.raises(UserError, match="NYU40"):
+        model_from_checkpoint(tmp_path / "other.pt")
     with pytest.raises(UserError, match="image_size"):
         model_from_checkpoint(path, model_cfg=cfg, image_size=(128, 160))
     other = build_model(ModelConfig(aux=True))
-    from benchmark.checkpoint import load_weights
+    from scenecl.benchmark.checkpoint import load_weights
     with pytest.raises(UserError, match=r"m\.pt.*missing"):
         load_weights(other, ckpt, path)
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
@@ -180,7 +184,7 @@ def test_dataset_items():
 @pytest.mark.parametrize("shape,size", [((2, 5, 16, 20), (128, 160)), ((1, 3, 3, 3), (16, 20)),
                                         ((1, 2, 6, 4), (5, 9))])
 def test_resize_bilinear_matches_interpolate(shape, size):
-    from benchmark.models.resize import resize_bilinear
+    from scenecl.benchmark.models.resize import resize_bilinear
 
     with torch.inference_mode():  # the cached weights must serve autograd afterwards
         resize_bilinear(torch.randn(*shape), size)

@@ -1,13 +1,25 @@
-"""Pre-training on the smoke data: the loss falls, results are cached, a killed run resumes."""
+"""Pre-training on the smoke data: the loss falls, the network beats the majority class, results
+are cached, a killed run resumes."""
 
+from pathlib import Path
+
+import numpy as np
 import pytest
 import torch
 
-from benchmark import pretrain
-from benchmark.checkpoint import load_checkpoint
-from benchmark.config import load_config
-from benchmark.errors import UserError
-from benchmark.pretrain import ensure_pretrained, poly_lr, pretrain_dir, pretrain_key, train
+from scenecl.benchmark import pretrain
+from scenecl.benchmark.checkpoint import load_checkpoint
+from scenecl.benchmark.config import load_config
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.metrics import ConfusionMatrix
+from scenecl.benchmark.pretrain import (
+    ensure_pretrained,
+    load_pool,
+    poly_lr,
+    pretrain_dir,
+    pretrain_key,
+    train,
+)
 
 
 def test_poly_lr():
@@ -30,6 +42,7 @@ def test_cache_key_ignores_adaptation_settings():
 
 
 def test_pretrain_learns_logs_and_is_cached(smoke_cfg):
+    smoke_cfg.pretrain.epochs = 3  # a pre-training of its own: logged in this test's store
     path = ensure_pretrained(smoke_cfg)
     assert path == pretrain_dir(smoke_cfg) / "model.pt" and path.is_file()
     assert not (path.parent / "last.pt").exists()
@@ -42,10 +55,11 @@ def test_pretrain_learns_logs_and_is_cached(smoke_cfg):
 
     from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(f"sqlite:///{(path.parents[2] / 'mlflow.db').resolve()}")
-    exp = client.get_experiment_by_name("pretrain").experiment_id
+    client = MlflowClient(f"sqlite:///{(Path(smoke_cfg.runs_dir) / 'mlflow.db').resolve()}")
+    exp = client.get_experiment_by_name("scenecl").experiment_id
     (run,) = client.search_runs([exp], f"tags.pretrain_key = '{pretrain_key(smoke_cfg)}'")
-    assert run.info.status == "FINISHED"
+    assert run.info.status == "FINISHED" and run.data.tags["scenecl.kind"] == "pretrain"
+    assert ckpt["extra"]["mlflow_run_id"] == run.info.run_id  # what runs link to
     assert run.data.params["pretrain.batch_size"] == str(smoke_cfg.pretrain.batch_size)
     losses = client.get_metric_history(run.info.run_id, "train_loss")
     assert [m.value for m in losses] == pytest.approx([h["train_loss"] for h in hist])
@@ -55,16 +69,30 @@ def test_pretrain_learns_logs_and_is_cached(smoke_cfg):
 
     smoke_cfg.model.pretrained_checkpoint = str(path)
     assert ensure_pretrained(smoke_cfg) == path
-    smoke_cfg.model.num_classes = 20
-    with pytest.raises(UserError, match="num_classes"):
+    smoke_cfg.data.image_size = (32, 64)
+    with pytest.raises(UserError, match="image_size"):
         ensure_pretrained(smoke_cfg)
 
 
+def test_smoke_pretraining_beats_the_majority_class(smoke_cfg):
+    # the smoke preset must learn: if its network only predicted the most frequent class, every
+    # adaptation method would score like 1-Pred and no end-to-end test could tell them apart
+    src = load_checkpoint(ensure_pretrained(smoke_cfg))["metrics"]["source_test"]
+    labels = np.asarray(load_pool(smoke_cfg)[1].labels)  # the pre-training test split
+    ids, counts = np.unique(labels[labels > 0], return_counts=True)
+    majority = np.where(labels > 0, ids[counts.argmax()], 0).astype(np.uint8)
+    base = ConfusionMatrix().update(majority, labels).compute()
+    assert len(ids) >= 5 and base["accuracy"] < 0.5  # a test split with several classes
+    assert src["accuracy"] > base["accuracy"] + 0.10, (src["accuracy"], base["accuracy"])
+    assert src["miou"] > max(3 * base["miou"], base["miou"] + 0.08), (src["miou"], base["miou"])
+
+
 def test_killed_run_resumes_from_last(smoke_cfg, tmp_path, monkeypatch):
-    # the straight run: the cached pre-training of this config (MLflow logging does not change it)
-    reference = load_checkpoint(ensure_pretrained(smoke_cfg))
     cfg = smoke_cfg
-    cfg.pretrain.log_mlflow = False
+    cfg.pretrain.epochs = 2  # killed after epoch 1, resumed for epoch 2: no need for all ten
+    cfg.pretrain.log_mlflow = False  # not part of the cache key
+    # the straight run: the cached pre-training of this config
+    reference = load_checkpoint(ensure_pretrained(cfg))
 
     real_save = pretrain.save_checkpoint
 

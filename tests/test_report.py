@@ -9,12 +9,23 @@ import pandas as pd
 import pytest
 import yaml
 
-from benchmark.cli import main
-from benchmark.errors import UserError
-from benchmark.report import cost, paper, plots, sequential, stats, tables, write_report
-from benchmark.report.sources import RunData, from_results
+from scenecl.benchmark.cli import main
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.report import cost, paper, plots, sequential, stats, tables, write_report
+from scenecl.benchmark.report.sources import RunData, from_results
 
-PAPER_TEX = Path("/work/shared/paper/frey2022_continual_adaptation_2d3d.tex")
+# the paper's LaTeX source, next to the repository: <repo root>/../shared/paper/
+PAPER_TEX = (
+    Path(__file__).resolve().parents[1] / ".." / "shared" / "paper"
+    / "frey2022_continual_adaptation_2d3d.tex"
+).resolve()  # fmt: skip
+
+
+def read_paper_tex() -> str:
+    if not PAPER_TEX.is_file():
+        pytest.fail(f"the paper's LaTeX source is missing: looked for {PAPER_TEX}")
+    return PAPER_TEX.read_text()
+
 
 # method → (strategy, round, selection, {(stream, scene): (acc seed 0, acc seed 1)}); mIoU = acc/2
 S = ("scene_a", "scene_b")
@@ -270,30 +281,43 @@ def test_published_numbers_have_the_papers_averages():
     assert mean == 56.6 and np.isnan(std) and mark == "bold"
 
 
-@pytest.mark.skipif(not PAPER_TEX.is_file(), reason="the paper's LaTeX source is not here")
-def test_transcription_and_marks_against_the_papers_latex():
-    tex = PAPER_TEX.read_text()
-    body = tex.split(r"\label{tab:verify}")[0].rsplit(r"\begin{tabular}", 1)[1]
+def latex_table_cells() -> tuple[list[dict], dict[str, tuple[float, float]]]:
+    """Table tab:verify as parsed from the paper's LaTeX source: one dict per cell (metric, row,
+    block, method, value, the paper's mark) and the Train/Test frames of each scene."""
+    body = read_paper_tex().split(r"\label{tab:verify}")[0].rsplit(r"\begin{tabular}", 1)[1]
     lines = [ln for ln in body.split(r"\\") if re.search(r"\d+\.\d", ln)]
     assert len(lines) == 12
-    t = paper.paper_table()
-    differ = []
+    methods = [("Adaptation", m) for m in paper.ADAPTATION_METHODS] + [
+        ("Generalization", m) for m in paper.GENERALIZATION_METHODS
+    ]
+    out, frames = [], {}
     for k, line in enumerate(lines):
         metric = "accuracy" if k < 6 else "miou"
         line = re.sub(r"\\(cmidrule|midrule|bottomrule)(\{[^}]*\})?", "", line)
         cells = [c.strip() for c in _split_cells(line) if c.strip() and "multirow" not in c]
         row = "AVG" if "AVG" in cells[0] else cells[0]
-        nums = cells[-14:]
-        methods = [("Adaptation", m) for m in paper.ADAPTATION_METHODS] + [
-            ("Generalization", m) for m in paper.GENERALIZATION_METHODS
-        ]
-        for (block, m), c in zip(methods, nums, strict=True):
-            value = float(re.search(r"\d+\.\d", c).group())
-            theirs = "bold" if "textbf" in c else "underline" if "underline" in c else ""
-            mean, _, ours = t.cell(metric, block, m, row)
-            assert mean == value, (metric, row, block, m)
-            if ours != theirs:
-                differ.append((metric, row, block, m, theirs, ours))
+        assert len(cells) == 3 + len(methods), (metric, row)
+        if row != "AVG":
+            frames[row] = (float(cells[1]), float(cells[2]))
+        for (block, m), c in zip(methods, cells[3:], strict=True):
+            out.append({
+                "metric": metric, "row": row, "block": block, "method": m,
+                "value": float(re.fullmatch(r"\D*(\d+\.\d)\D*", c).group(1)),
+                "mark": "bold" if "textbf" in c else "underline" if "underline" in c else "",
+            })  # fmt: skip
+    return out, frames
+
+
+def test_transcription_and_marks_against_the_papers_latex():
+    t = paper.paper_table()
+    differ = []
+    for c in latex_table_cells()[0]:
+        metric, row, block, m = c["metric"], c["row"], c["block"], c["method"]
+        value, theirs = c["value"], c["mark"]
+        mean, _, ours = t.cell(metric, block, m, row)
+        assert mean == value, (metric, row, block, m)
+        if ours != theirs:
+            differ.append((metric, row, block, m, theirs, ours))
     # our rules reproduce every mark of the paper but these, where its marks are not the
     # row's best (or missing): documented in benchmark/report/paper.py
     assert sorted(differ) == sorted([
@@ -305,11 +329,43 @@ def test_transcription_and_marks_against_the_papers_latex():
     ])  # fmt: skip
 
 
+COMPARED = r"(\d+\.\d) / (\d+\.\d) \(([+-]\d+\.\d)\)"  # "ours / paper (Δ)"
+
+
 def test_comparison_with_the_paper():
-    ours = paper.paper_table()
-    md = paper.comparison_markdown(ours)
-    assert "| 1 | 61.7 / 61.7 (+0.0) |" in md
+    # benchmark/report/paper.py against the numbers of the paper's LaTeX table: the same cells,
+    # the same values, and the same frames per scene (a typo in paper.py fails here).
+    cells, frames = latex_table_cells()
+    keys = ["block", "metric", "method", "row"]
+    latex = pd.DataFrame(cells).drop(columns="mark").assign(seed=0)
+    published = paper.published_values()
+    assert len(latex) == len(published) == 2 * 6 * (9 + 5)
+    both = published.merge(
+        latex, on=[*keys, "seed"], how="outer", suffixes=("_py", "_tex"), indicator=True
+    )
+    assert (both["_merge"] == "both").all(), both[both["_merge"] != "both"]
+    wrong = both[both["value_py"] != both["value_tex"]]
+    assert wrong.empty, wrong[[*keys, "value_py", "value_tex"]]
+    assert paper.FRAMES == {s: (int(a), int(b)) for s, (a, b) in frames.items()}
+    # the side-by-side comparison of a table read from the LaTeX with paper.py: no difference
+    # anywhere, and a one-point change in one cell shows up in that cell only
+    md = paper.comparison_markdown(
+        tables.ResultTable(values=latex, scenes=list(paper.SCENES), blocks=tables.PAPER_BLOCKS)
+    )
     assert md.count("### ") == 4
+    assert "| 1 | 61.7 / 61.7 (+0.0) |" in md
+    pairs = re.findall(COMPARED, md)
+    assert len(pairs) == len(latex)
+    assert all(a == b and d == "+0.0" for a, b, d in pairs), pairs
+    one = (latex["block"] == "Adaptation") & (latex["metric"] == "accuracy")
+    one &= (latex["method"] == "2-FT") & (latex["row"] == "3")
+    assert one.sum() == 1
+    bumped = latex.assign(value=latex["value"] + one)
+    md = paper.comparison_markdown(
+        tables.ResultTable(values=bumped, scenes=list(paper.SCENES), blocks=tables.PAPER_BLOCKS)
+    )
+    changed = [p for p in re.findall(COMPARED, md) if p[2] != "+0.0"]
+    assert changed == [("40.8", "39.8", "+1.0")]
 
 
 # -- statistics --------------------------------------------------------------------------------
@@ -419,7 +475,8 @@ def test_sequential_rows_from_metrics_csv():
     for t, trained in enumerate(["s0", "s1"]):
         for ev in ["s0", "s1"]:
             rows.append({"protocol": "sequential", "stream": "test", "method": "2-FT",
-                         "strategy": "finetune", "round": 1, "seed": 0, "step": t,
+                         "strategy": "finetune", "round": 1, "selection": "last", "seed": 0,
+                         "step": t,
                          "scene": trained, "eval_scene": ev,
                          "accuracy": 0.5 + 0.1 * (ev == trained),
                          "miou": 0.2})  # fmt: skip
@@ -450,9 +507,10 @@ def test_figures_are_written(table, tmp_path):
     with pytest.raises(ValueError, match="label row"):
         plots.qualitative_figure(images, {"1-Pred": labels[:2]}, tmp_path / "bad.png")
     c1, c2 = rng.beta(3, 2, 2000), rng.beta(8, 1.5, 2000)
-    assert _is_png(plots.consistency_figure(c1, c2, tmp_path / "c.png"))
+    assert _is_png(plots.consistency_figure({"1-Pred": c1, "2-Pred": c2}, tmp_path / "c.png"))
+    assert _is_png(plots.consistency_figure({"1-Pred": c1}, tmp_path / "one.png"))
     with pytest.raises(ValueError, match="in \\[0, 1\\]"):
-        plots.consistency_figure(c1 * 2, c2, tmp_path / "bad.png")
+        plots.consistency_figure({"1-Pred": c1 * 2, "2-Pred": c2}, tmp_path / "bad.png")
 
 
 def write_run(root: Path, name: str, source: str = "synthetic") -> Path:
@@ -471,10 +529,11 @@ def test_cli_writes_every_output(tmp_path, capsys):
     data = tmp_path / "runs" / "hand" / "figures_data"
     data.mkdir(parents=True)
     rng = np.random.default_rng(1)
+    # arrays named by what they are: <kind>:<strategy>:<round> (the report names them)
     np.savez(data / "qualitative_scene_a.npz", images=rng.integers(0, 255, (2, 16, 16, 3),
-             dtype=np.uint8), **{"1-Pred": np.ones((2, 16, 16), np.uint8)})  # fmt: skip
-    np.savez(data / "consistency_scene_a.npz", conf_1pred=rng.random(500),
-             conf_2pred=rng.random(500))  # fmt: skip
+             dtype=np.uint8), **{"pred:pretrained:0": np.ones((2, 16, 16), np.uint8)})  # fmt: skip
+    np.savez(data / "consistency_scene_a.npz", **{"conf:pretrained:0": rng.random(500),
+             "conf:replay:1": rng.random(500)})  # fmt: skip
     assert main(["report", "--run", "hand", "--results-dir", str(tmp_path / "results")]) == 0
     printed = capsys.readouterr().out
     assert "| **61.0 ± 1.4** |" in printed
@@ -509,13 +568,13 @@ def test_write_report_without_config(tmp_path):
 
 
 def test_report_from_mlflow(tmp_path, capsys, monkeypatch):
-    from benchmark.tracking import Tracker, client
+    from scenecl.benchmark.tracking import Tracker, client
 
     monkeypatch.chdir(tmp_path)  # a sqlite store keeps artifacts in ./mlruns
 
     folder = write_run(tmp_path, "tracked")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    tracker = Tracker(uri, "exp", "tracked")
+    tracker = Tracker(uri, "tracked", "exp")
     tracker.log_config({"data": {"source": "synthetic", "scenes": list(S)}})
     tracker.log_artifact(tracker.parent_id, folder / "metrics.csv")
     tracker.end()

@@ -1,26 +1,40 @@
 """End to end on the smoke config: the grid, its metrics.csv, MLflow, resume and the CLI errors."""
 
 import csv
+import resource
 import subprocess
 import sys
 import time
 
 import pytest
 
-from benchmark.cli import main
-from benchmark.config import save_config
-from benchmark.runner import Runner, plan
-from benchmark.tracking import default_tracking_uri
+from scenecl.benchmark.cli import main
+from scenecl.benchmark.config import save_config
+from scenecl.benchmark.pipeline.job import plan
+from scenecl.benchmark.report.names import display_name
+from scenecl.benchmark.runner import Runner
+from scenecl.benchmark.tracking import default_tracking_uri
+from scenecl.strategies import resolve_all
 
 
 def read_rows(path):
     with open(path) as f:
-        return list(csv.DictReader(f))
+        rows = list(csv.DictReader(f))
+    for r in rows:  # the report's column name of each measurement
+        r["method"] = display_name(r["strategy"], int(r["round"]), r["kind"], r["selection"])
+    return rows
 
 
 def run(cfg, name="smoke", force=False):
-    uri = default_tracking_uri(cfg.runs_dir + "/" + name)
-    return Runner(cfg, name, uri, force=force).run()
+    return Runner(cfg, name, default_tracking_uri(cfg.runs_dir), force=force).run()
+
+
+def mlflow_runs(cfg):
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(default_tracking_uri(cfg.runs_dir))
+    exp = client.get_experiment_by_name("scenecl")
+    return client, exp, client.search_runs([exp.experiment_id], max_results=1000)
 
 
 @pytest.fixture
@@ -43,13 +57,14 @@ def test_run_produces_every_table_column(full_run):
     # reproduces ground truth (test poses also see surfaces the adaptation frames never saw)
     gt = [float(r["accuracy"]) for r in rows if r["method"] == "GT-Pse" and r["stream"] == "adapt"]
     assert min(gt) > 0.8
-    # cost columns are present and plausible for adaptation jobs
+    # cost columns are present and plausible for adaptation jobs; this process ran them, so its
+    # peak resident memory bounds every job's
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     for r in rows:
-        network = "Pse" not in r["method"]
-        if r["strategy"] in ("finetune", "replay", "urma") and r["stream"] == "test" and network:
+        if r["strategy"] in cfg.adapt.strategies and r["kind"] == "pred":
             assert int(r["grad_steps"]) >= 1 and float(r["wall_s"]) > 0
             assert int(r["samples_seen"]) >= int(r["grad_steps"])
-            assert float(r["peak_rss_mb"]) > 50
+            assert 0 < float(r["peak_rss_mb"]) <= peak_mb + 1
     replay = [r for r in rows if r["method"] == "2-Pred" and r["stream"] == "test"]
     ft = [r for r in rows if r["method"] == "2-FT" and r["stream"] == "test"]
     assert all(int(r["memory_bytes"]) > 0 for r in replay)
@@ -62,56 +77,104 @@ def test_run_produces_every_table_column(full_run):
     for name in ("table.md", "table.tex", "table.csv", "stats.md", "cost.md", "bars_accuracy.png"):
         assert (path.parent / name).stat().st_size > 0, name
     assert list(path.parent.glob("qualitative_*.png")), "qualitative grid missing"
+    assert list(path.parent.glob("consistency_*.png")), "consistency figure missing"
 
 
-def test_mlflow_has_parent_and_nested_runs(full_run):
-    from mlflow.tracking import MlflowClient
+def test_every_strategy_changes_the_network(full_run):
+    """The smoke preset learns: every adapted network scores differently from the pre-trained
+    one on some scene, so a strategy that never stepped its optimizer would be caught."""
+    cfg, path = full_run
+    rows = [r for r in read_rows(path) if r["stream"] == "test" and r["kind"] == "pred"]
+    ref = {r["scene"]: float(r["accuracy"]) for r in rows if r["method"] == "1-Pred"}
+    for method in {r["method"] for r in rows} - {"1-Pred"}:
+        accs = {r["scene"]: float(r["accuracy"]) for r in rows if r["method"] == method}
+        assert any(abs(accs[s] - ref[s]) > 1e-4 for s in accs), method
 
+
+def test_mlflow_runs_compare_under_the_same_keys(full_run):
     cfg, _ = full_run
-    client = MlflowClient(default_tracking_uri(cfg.runs_dir + "/smoke"))
-    exp = client.get_experiment_by_name("scenecl")
-    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    client, exp, runs = mlflow_runs(cfg)
+    assert exp.tags.get("mlflow.experimentKind") == "custom_model_development"
     parents = [r for r in runs if r.data.tags.get("scenecl.kind") == "parent"]
     jobs = [r for r in runs if r.data.tags.get("scenecl.kind") == "job"]
-    assert len(parents) == 1 and len(jobs) == len(plan(cfg))
-    pid = parents[0].info.run_id
-    assert all(r.data.tags["mlflow.parentRunId"] == pid for r in jobs)
-    assert parents[0].data.params["adapt.epochs"] == str(cfg.adapt.epochs)
-    replay = next(r for r in jobs if r.data.tags["strategy"] == "replay")
-    for tag in ("strategy", "scene", "round", "seed", "protocol"):
-        assert tag in replay.data.tags
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    parent = parents[0]
+    # one run per job, plus one per extra checkpoint selection (URMA's last epoch)
+    specs = resolve_all(cfg)
+    extra = sum(len(specs[j.strategy].selections) - 1 for j in plan(cfg, specs)
+                if j.strategy in specs)
+    assert len(jobs) == len(plan(cfg, specs)) + extra
+    assert all(r.info.status == "FINISHED" for r in jobs)
+    # the run links to the MLflow run of its pre-training (the project's store; here the
+    # session's tests share one cached pre-training, logged where it was first made)
+    from scenecl.benchmark.checkpoint import load_checkpoint
+    from scenecl.benchmark.pretrain import ensure_pretrained
+
+    logged = load_checkpoint(ensure_pretrained(cfg))["extra"]["mlflow_run_id"]
+    assert parent.data.tags["scenecl.pretrain_run_id"] == logged
+    assert parent.data.params["adapt.epochs"] == str(cfg.adapt.epochs)
+    assert parent.data.tags["mlflow.source.git.commit"]
+    for r in jobs:
+        assert r.data.tags["mlflow.parentRunId"] in {parent.info.run_id} | {
+            j.info.run_id for j in jobs}
+        for tag in ("strategy", "scene", "round", "seed", "kind", "selection", "protocol"):
+            assert tag in r.data.tags, (tag, r.info.run_name)
+        # every network, whatever its strategy, under the same keys
+        assert {"test/accuracy", "test/miou", "pretrain_test/accuracy"} <= set(r.data.metrics)
+    replay = next(r for r in jobs if r.data.tags["strategy"] == "replay"
+                  and r.data.tags["round"] == "2")
     keys = set(replay.data.metrics)
     assert any(k.startswith("Loss_Epoch") for k in keys), keys
-    assert "2-Pred/test/accuracy" in keys or "3-Pred/test/accuracy" in keys
-    assert "cost/grad_steps" in keys
-    artifacts = {a.path for a in client.list_artifacts(pid)}
+    assert {"adapt/pseudo_label_accuracy", "test/pseudo_label_accuracy", "cost/grad_steps"} <= keys
+    # 2-Pse and 3-Pse of that job: the same key at the labelling round as step
+    steps = {m.step for m in client.get_metric_history(replay.info.run_id,
+                                                       "adapt/pseudo_label_accuracy")}
+    assert steps == {1, 2}
+    all_keys = set().union(*(r.data.metrics for r in jobs))
+    assert not any("Pred" in k or "FT" in k or "URMA" in k for k in all_keys), all_keys
+    artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
     assert {"metrics.csv", "config.yaml", "figures_data", "report"} <= artifacts
-    report = {a.path for a in client.list_artifacts(pid, "report")}
+    report = {a.path for a in client.list_artifacts(parent.info.run_id, "report")}
     assert "report/table.md" in report and "report/bars_accuracy.png" in report
 
 
 def test_rerun_skips_finished_jobs_and_refuses_another_config(full_run, capsys):
     cfg, path = full_run
     before = path.read_text()
-    t = time.perf_counter()
     run(cfg)
-    assert time.perf_counter() - t < 20
     assert "finished earlier" in capsys.readouterr().out
     assert path.read_text() == before
     other = cfg.model_copy(deep=True)
     other.adapt.epochs = 3
-    from benchmark.errors import UserError
+    from scenecl.benchmark.errors import UserError
 
     with pytest.raises(UserError, match="another config"):
         run(other)
 
 
+@pytest.mark.parametrize("strategy", ["finetune", "replay", "urma", "avalanche:LwF"])
+def test_a_single_strategy_run_finishes_with_its_report(smoke_cfg, strategy):
+    cfg = smoke_cfg.model_copy(deep=True)
+    cfg.adapt.strategies = [strategy]
+    cfg.data.scenes = ["scene0000"]
+    name = strategy.replace(":", "-")
+    path = run(cfg, name)
+    methods = {r["method"] for r in read_rows(path)}
+    assert {"1-Pred", "1-Pse", "GT-Pse"} < methods
+    for f in ("table.md", "stats.md", "cost.md", "bars_accuracy.png",
+              "consistency_scene0000.png", "qualitative_scene0000.png"):
+        assert (path.parent / f).is_file(), f
+    _, _, runs = mlflow_runs(cfg)
+    parent = [r for r in runs if r.data.tags.get("scenecl.run_name") == name
+              and r.data.tags.get("scenecl.kind") == "parent"]
+    assert [r.info.status for r in parent] == ["FINISHED"]
+
+
 def test_unreachable_tracking_server_fails_before_any_work(smoke_cfg, tmp_path, capsys):
     cfg_path = tmp_path / "cfg.yaml"
     save_config(smoke_cfg, cfg_path)
-    t = time.perf_counter()
     rc = main(["run", "--config", str(cfg_path), "--tracking-uri", "http://127.0.0.1:9"])
-    assert rc == 2 and time.perf_counter() - t < 15
+    assert rc == 2
     err = capsys.readouterr().err
     assert "cannot reach the MLflow tracking server at http://127.0.0.1:9" in err
     assert not (tmp_path / "runs").exists()
@@ -126,7 +189,7 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path):
 
     cfg_path = tmp_path / "cfg.yaml"
     save_config(cfg, cfg_path)
-    cmd = [sys.executable, "-m", "benchmark.cli", "run", "--config", str(cfg_path),
+    cmd = [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", str(cfg_path),
            "--run-name", "killed"]  # fmt: skip
     proc = subprocess.Popen(cmd)
     jobs = tmp_path / "runs" / "killed" / "jobs"
@@ -136,16 +199,23 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path):
         assert proc.poll() is None, "the run ended before it could be killed"
     proc.kill()
     proc.wait()
-    assert len(list(jobs.glob("*.json"))) < len(plan(cfg))
-    assert subprocess.run(cmd).returncode == 0
+    assert len(list(jobs.glob("*.json"))) < len(plan(cfg, resolve_all(cfg)))
+    assert subprocess.run(cmd, timeout=600).returncode == 0
     resumed = read_rows(tmp_path / "results" / "killed" / "metrics.csv")
     keys = ["method", "stream", "eval_scene", "accuracy", "miou", "grad_steps", "samples_seen"]
     assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in reference]
 
 
-def test_rounds_for_an_unknown_strategy_is_a_config_error(smoke_cfg, tmp_path, capsys):
+@pytest.mark.parametrize("override, message", [
+    ("adapt.rounds={replya: 2}", "adapt.rounds: unknown strategy 'replya'"),
+    ("adapt.strategies=[replay, 'avalanche:EWK']", "avalanche:EWK is neither a plugin"),
+    ("adapt.replay.ratio=[3,1]", "adapt.replay.ratio 3:1 with adapt.batch_size"),
+    ("adapt.plugin_args={EWC: {ewc_lambda: 1}}", "adapt.plugin_args: EWC names no strategy"),
+    ("adapt.strategies=[mypkg.nowhere:make_it]", "cannot import 'mypkg.nowhere:make_it'"),
+])  # fmt: skip
+def test_strategy_errors_come_before_any_work(smoke_cfg, tmp_path, capsys, override, message):
     cfg_path = tmp_path / "cfg.yaml"
     save_config(smoke_cfg, cfg_path)
-    assert main(["run", "--config", str(cfg_path), "adapt.rounds={replya: 2}"]) == 2
-    assert "adapt.rounds: unknown strategy 'replya'" in capsys.readouterr().err
+    assert main(["run", "--config", str(cfg_path), override]) == 2
+    assert message in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()

@@ -6,9 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from benchmark.continual_metrics import backward_transfer, forgetting
-from benchmark.runner import Runner, plan, previous
-from benchmark.tracking import default_tracking_uri
+from scenecl.benchmark.metrics.continual import backward_transfer, forgetting
+from scenecl.benchmark.pipeline.job import Job, dependency, plan
+from scenecl.benchmark.runner import Runner
+from scenecl.benchmark.tracking import default_tracking_uri
+from scenecl.strategies import resolve_all
 
 
 def test_bwt_and_forgetting_by_hand():
@@ -23,18 +25,40 @@ def test_bwt_and_forgetting_by_hand():
     assert np.isnan(backward_transfer(R[:1, :1]))
 
 
+def test_sequential_plan_is_a_chain_per_strategy(smoke_cfg):
+    cfg = smoke_cfg.model_copy(deep=True)
+    cfg.protocol = "sequential"
+    cfg.adapt.strategies = ["replay", "finetune"]
+    cfg.adapt.rounds = {"replay": 2}
+    specs = resolve_all(cfg)
+    jobs = plan(cfg, specs)
+    a, b = cfg.data.scenes
+    # scene k starts from the last round of scene k-1; round r+1 from round r
+    assert dependency(cfg, specs, Job("replay", a, 1, 0)) is None
+    assert dependency(cfg, specs, Job("replay", a, 2, 0)) == Job("replay", a, 1, 0)
+    assert dependency(cfg, specs, Job("replay", b, 1, 0)) == Job("replay", a, 2, 0)
+    assert dependency(cfg, specs, Job("finetune", b, 1, 0)) == Job("finetune", a, 1, 0)
+    assert dependency(cfg, specs, Job("pretrained", b, 0, 0)) is None
+    for job in jobs:  # every job after the one it starts from
+        dep = dependency(cfg, specs, job)
+        assert dep is None or jobs.index(dep) < jobs.index(job)
+
+
 def test_sequential_chain_and_accuracy_matrix(smoke_cfg):
-    from benchmark.checkpoint import model_from_checkpoint
-    from benchmark.scenario import weights_hash
+    from scenecl.benchmark.checkpoint import model_from_checkpoint
+    from scenecl.benchmark.report.names import display_name
+    from scenecl.benchmark.scenario import weights_hash
 
     cfg = smoke_cfg.model_copy(deep=True)
     cfg.protocol = "sequential"
     cfg.adapt.strategies = ["replay"]
     cfg.adapt.rounds = 1
     cfg.adapt.replay.scene_memory_size = 4
-    jobs = [j for j in plan(cfg) if j.strategy == "replay"]
+    specs = resolve_all(cfg)
+    jobs = [j for j in plan(cfg, specs) if j.strategy == "replay"]
     assert [j.scene for j in jobs] == cfg.data.scenes
-    assert previous(cfg, jobs[0]) is None and previous(cfg, jobs[1]) == jobs[0]
+    assert dependency(cfg, specs, jobs[0]) is None
+    assert dependency(cfg, specs, jobs[1]) == jobs[0]
 
     runner = Runner(cfg, "seq", default_tracking_uri(f"{cfg.runs_dir}/seq"))
     path = runner.run()
@@ -46,15 +70,46 @@ def test_sequential_chain_and_accuracy_matrix(smoke_cfg):
     assert first["pseudo_labels_from"] != second["pseudo_labels_from"]
     # the second scene replays pseudo-labelled samples of the first one
     assert (runner.run_dir / "memory" / f"{jobs[0].id}.npz").is_file()
-    mem = [r for r in second["rows"] if r["stream"] == "test"]
-    assert int(mem[0]["memory_bytes"]) > int(first["rows"][0]["memory_bytes"])
 
-    rows = list(csv.DictReader(open(path.parent / "sequential.csv")))
-    matrix = [r for r in rows if r["kind"] == "matrix"]
+    def pred_rows(record):
+        return [r for r in record["rows"] if r["kind"] == "pred" and r["stream"] == "test"]
+
+    assert pred_rows(first) and pred_rows(second)
+    assert int(pred_rows(second)[0]["memory_bytes"]) > int(pred_rows(first)[0]["memory_bytes"])
+
+    # metrics.csv: what was measured, by strategy / round / kind / selection (no display names)
+    rows = list(csv.DictReader(open(path)))
+    assert {"job", "strategy", "round", "kind", "selection"} <= set(rows[0])
+    assert "method" not in rows[0]
     n = len(cfg.data.scenes)
+    adapted = [r for r in rows if r["strategy"] == "replay" and r["kind"] == "pred"]
+    assert {(r["round"], r["selection"]) for r in adapted} == {("1", "last")}
+    assert {r["job"] for r in adapted} == {j.id for j in jobs}
+    # after every step, every scene's test frames are scored: a row of the accuracy matrix
+    tests = [r for r in adapted if r["stream"] == "test"]
+    assert sorted((int(r["step"]), r["eval_scene"]) for r in tests) == [
+        (t, s) for t in range(n) for s in cfg.data.scenes]  # fmt: skip
+    # the final network's pseudo-labels (2-Pse) carry its round, 1; the reference job's 1-Pse
+    # round 0, and GT-Pse is its own label source
+    pse = [r for r in rows if r["kind"] == "pse"]
+    assert {(r["strategy"], r["round"]) for r in pse} == {
+        ("replay", "1"), ("pretrained", "0"), ("ground_truth", "0")}  # fmt: skip
+    assert {r["stream"] for r in pse} == {"test", "adapt"}
+    names = {display_name(r["strategy"], int(r["round"]), r["kind"], r["selection"])
+             for r in rows}  # fmt: skip
+    assert names == {"1-Pred", "1-Pse", "GT-Pse", "2-Pred", "2-Pse"}
+
+    seq = list(csv.DictReader(open(path.parent / "sequential.csv")))
+    matrix = [r for r in seq if r["kind"] == "matrix"]
     assert len(matrix) == n * n
     R = np.zeros((n, n))
     for r in matrix:
         R[int(r["step"]), cfg.data.scenes.index(r["eval_scene"])] = float(r["accuracy"])
-    bwt = next(r for r in rows if r["kind"] == "bwt")
+    # the matrix cells are the adapted networks' test rows of metrics.csv
+    for r in tests:
+        assert R[int(r["step"]), cfg.data.scenes.index(r["eval_scene"])] == pytest.approx(
+            float(r["accuracy"]))  # fmt: skip
+    bwt = next(r for r in seq if r["kind"] == "bwt")
     assert float(bwt["accuracy"]) == pytest.approx(backward_transfer(R))
+    forget = next(r for r in seq if r["kind"] == "forgetting")
+    assert float(forget["accuracy"]) == pytest.approx(forgetting(R))

@@ -16,16 +16,16 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from benchmark.config import load_config
-from benchmark.data.scannet import LABELS_TSV, ScanNetScene, read_label_map, scene_sequences
-from benchmark.data.synthetic.generate import (
+from scenecl.benchmark.config import load_config
+from scenecl.benchmark.data.scannet import LABELS_TSV, ScanNetScene, read_label_map, scene_sequences
+from scenecl.benchmark.data.synthetic.generate import (
     generate_dataset,
     generate_scene,
     plan,
     sequences_of_scene,
 )
-from benchmark.errors import BadFrameError, UserError
-from mapping.nyu40 import NUM_CLASSES, class_id
+from scenecl.benchmark.errors import BadFrameError, UserError
+from scenecl.mapping.nyu40 import NUM_CLASSES, class_id
 
 
 @pytest.fixture(scope="module")
@@ -230,7 +230,7 @@ def test_domain_shift_zero_draws_adaptation_from_pretraining_style(tmp_path, cfg
 
 
 def test_cli_prints_summary(tmp_path, capsys):
-    from benchmark.cli import main
+    from scenecl.benchmark.cli import main
 
     rc = main(["generate", "--config", "configs/smoke.yaml", "--out", str(tmp_path),
                "synthetic.pretrain_rooms=2", "synthetic.adaptation_scenes=1",

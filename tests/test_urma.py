@@ -1,16 +1,24 @@
 """URMA: the class-balanced confident mask, the loss pieces, gradients of the auxiliary
-decoders, source-freeness, and the best/last epoch weights."""
+decoders, source-freeness; the oracle best-epoch selection (a plugin on any strategy) and
+``adapt`` with URMA's two checkpoint selections."""
 
 import copy
+import dataclasses
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import strategy_data as tiny
 import torch
 import torch.nn.functional as F
 from avalanche.core import SupervisedPlugin
 
-from benchmark.datasets import IGNORE_INDEX
-from strategies.urma import confident_pseudo_labels, make_urma, urma_loss_terms
+from scenecl.benchmark.data.datasets import IGNORE_INDEX
+from scenecl.benchmark.evaluate import score_model
+from scenecl.benchmark.pipeline.adaptation import adapt
+from scenecl.strategies.selection import BestEpochSelection, cpu_state
+from scenecl.strategies.spec import BUILTIN, LAST, ORACLE_BEST_EPOCH, StrategySpec
+from scenecl.strategies.urma import confident_pseudo_labels, make_urma, urma_loss_terms
 
 
 class LrProbe(SupervisedPlugin):
@@ -24,8 +32,43 @@ class LrProbe(SupervisedPlugin):
         self.steps.append(tuple(g["lr"] for g in strategy.optimizer.param_groups))
 
 
+class EpochWeights(SupervisedPlugin):
+    """The model's weights after every training epoch."""
+
+    def __init__(self):
+        super().__init__()
+        self.states: list[dict] = []
+
+    def after_training_epoch(self, strategy, **kwargs):
+        self.states.append(cpu_state(strategy.model))
+
+
 def _params(module) -> dict:
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def _same(a: dict, b: dict) -> bool:
+    assert a.keys() == b.keys()
+    return all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _forced_scores(monkeypatch, accuracies: list[float]) -> None:
+    """The oracle selection scores epoch i with ``accuracies[i]`` instead of scoring the model."""
+    it = iter(accuracies)
+
+    def fake_score_model(model, images, labels, batch_size=16, device=None):
+        acc = next(it)
+        return SimpleNamespace(compute=lambda: {"accuracy": acc, "miou": acc / 2})
+
+    monkeypatch.setattr("scenecl.strategies.selection.score_model", fake_score_model)
+
+
+def _urma_config(epochs: int = 2):
+    cfg = tiny.tiny_config()
+    cfg.adapt.urma.aux_decoders = 2
+    cfg.adapt.urma.epochs = epochs
+    cfg.adapt.urma.lr = 0.05  # big steps: the epochs differ
+    return cfg
 
 
 def test_confident_mask_keeps_the_top_fraction_of_every_class():
@@ -75,75 +118,161 @@ def test_loss_terms_are_finite_and_reach_every_decoder():
 
 @pytest.fixture(scope="module")
 def trained():
-    """URMA trained for 2 epochs (2 steps each) with per-epoch evaluation on a test experience."""
-    cfg = tiny.tiny_config()
-    cfg.adapt.urma.aux_decoders = 2
-    cfg.adapt.urma.epochs = 2
-    cfg.adapt.urma.lr = 0.05  # big steps: the epochs differ
+    """URMA adapted by ``adapt`` with its spec: 2 epochs of 2 steps, the oracle selection scoring
+    every epoch on held-out frames; the built strategy and per-epoch weights are recorded."""
+    cfg = _urma_config()
     model = tiny.model()
-    lrs = LrProbe()
-    strategy = make_urma(model, tiny.context(cfg, eval_streams=[tiny.experience(seed=1)],
-                                             plugins=[lrs]))
-    heads_before = _params(strategy.aux_decoders)
-    with pytest.raises(RuntimeError):
-        strategy.load_best()  # nothing trained yet
-    strategy.train(tiny.experience(), eval_streams=[])
-    return cfg, model, strategy, heads_before, lrs.steps, _params(model)
+    initial = _params(model)
+    built = {}
+
+    def factory(m, ctx):
+        built["strategy"] = make_urma(m, ctx)
+        built["heads_before"] = _params(built["strategy"].aux_decoders)
+        return built["strategy"]
+
+    spec = dataclasses.replace(BUILTIN["urma"], factory=factory)
+    lrs, weights = LrProbe(), EpochWeights()
+    oracle = tiny.scene_frames(seed=1)
+    adapted = adapt(model, tiny.experience(), spec, tiny.context(cfg, plugins=[lrs, weights]),
+                    oracle_frames=oracle)
+    strategy = built["strategy"]
+    selection = next(p for p in strategy.plugins if isinstance(p, BestEpochSelection))
+    return SimpleNamespace(cfg=cfg, model=model, initial=initial, strategy=strategy,
+                           heads_before=built["heads_before"], lr_steps=lrs.steps,
+                           epoch_states=weights.states, adapted=adapted, selection=selection,
+                           oracle=oracle)
 
 
 def test_urma_trains_its_auxiliary_heads_and_keeps_the_model_plain(trained):
-    cfg, model, strategy, heads_before, lr_steps, _ = trained
+    cfg, model, strategy = trained.cfg, trained.model, trained.strategy
+    heads_before = trained.heads_before
     after = _params(strategy.aux_decoders)
     changed = [k for k in heads_before if heads_before[k].dtype.is_floating_point
                and not torch.equal(heads_before[k], after[k])]
     assert any(k.endswith("weight") for k in changed)
     assert set(model.state_dict()) == set(tiny.model().state_dict())  # no auxiliary decoders
-    assert len(lr_steps) == 4
+    lr_steps = trained.lr_steps
+    assert len(lr_steps) == 4 and trained.adapted.cost["grad_steps"] == 4
+    assert trained.adapted.cost["samples_seen"] == 16
     assert lr_steps[0][0] == pytest.approx(cfg.adapt.urma.lr)
     assert all(b[0] < a[0] for a, b in zip(lr_steps[:-1], lr_steps[1:], strict=True))  # poly decay
     for main, aux in lr_steps:
         assert aux == pytest.approx(cfg.adapt.urma.aux_lr_mult * main)
-    for m in strategy.epoch_metrics:
-        for k in ("loss", "ce", "entropy", "uncertainty", "accuracy", "miou"):
-            assert m[k] == m[k] and abs(m[k]) < 1e6, k  # finite
-        assert 0.0 <= m["accuracy"] <= 1.0 and list(m["streams"]) == ["eval0/0"]
+    u = cfg.adapt.urma
+    assert len(strategy.epoch_losses) == 2
+    for m in strategy.epoch_losses:
+        assert set(m) == {"loss", "ce", "entropy", "uncertainty"}
+        for k, v in m.items():
+            assert np.isfinite(v) and 0 < v < 1e6, k
+        assert m["loss"] == pytest.approx(
+            m["ce"] + u.lambda_ent * m["entropy"] + u.lambda_unc * m["uncertainty"], rel=1e-5)
 
 
 def test_urma_is_source_free():
     """Different targets in the experience, same images: the very same weights."""
+    from scenecl.benchmark.scenario import scene_experience
+
     cfg = tiny.tiny_config()
     cfg.adapt.urma.aux_decoders = 1
-    weights = []
+    weights, targets = [], []
     initial = _params(tiny.model())
     for label_seed in (0, 5):
         images, _ = tiny.frames(seed=0)
         _, labels = tiny.frames(seed=label_seed)
-        from avalanche.benchmarks.scenarios.dataset_scenario import DatasetExperience
-
-        from benchmark.scenario import segmentation_dataset
-
-        exp = DatasetExperience(dataset=segmentation_dataset(images, labels))
+        targets.append(labels)
         model = tiny.model()
         torch.manual_seed(1)
-        make_urma(model, tiny.context(cfg)).train(exp, eval_streams=[], shuffle=False)
+        make_urma(model, tiny.context(cfg)).train(scene_experience(images, labels, "s"),
+                                                  shuffle=False)
         weights.append(_params(model))
-    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    assert not np.array_equal(targets[0], targets[1])  # the experiences' targets differ
+    assert _same(weights[0], weights[1])
     assert any(not torch.equal(initial[k], weights[0][k]) for k in initial)  # it did train
 
 
-def test_best_and_last_epoch_weights_are_selectable(trained):
-    _, model, strategy, _, _, final = trained
-    metrics = strategy.epoch_metrics
-    assert [m["epoch"] for m in metrics] == [1, 2]
-    accs = [m["accuracy"] for m in metrics]
-    assert strategy.best_epoch == 1 + accs.index(max(accs))
-    assert strategy.load_best() == strategy.best_epoch
-    best = _params(model)
-    assert all(torch.equal(best[k], strategy.tracker.best_state[k]) for k in best)
-    assert strategy.load_last() == 2
-    assert all(torch.equal(final[k], v) for k, v in _params(model).items())
-    epoch1 = strategy.tracker.best_state if strategy.best_epoch == 1 else None
-    if epoch1 is not None:  # the two epochs' weights differ
-        assert any(not torch.equal(epoch1[k], final[k]) for k in final)
-    with pytest.raises(ValueError):
-        strategy.load_weights("first")
+def test_best_epoch_selection_keeps_the_weights_of_the_best_epoch(trained):
+    sel, states = trained.selection, trained.epoch_states
+    assert [s["epoch"] for s in sel.epoch_scores] == [1, 2] and len(states) == 2
+    assert not _same(states[0], states[1])  # the two epochs' weights differ
+    # each epoch's score is that of the weights after the epoch
+    for score, state in zip(sel.epoch_scores, states, strict=True):
+        net = tiny.model()
+        net.load_state_dict(state)
+        m = score_model(net, trained.oracle.test.images, trained.oracle.test.labels).compute()
+        assert (score["accuracy"], score["miou"]) == pytest.approx((m["accuracy"], m["miou"]))
+    accs = [s["accuracy"] for s in sel.epoch_scores]
+    best = 1 + accs.index(max(accs))
+    assert sel.best_epoch == best
+    assert _same(sel.best_state, states[best - 1])
+    assert trained.adapted.epoch_scores == sel.epoch_scores
+
+
+def test_adapt_returns_both_selections_and_keeps_the_oracle_one(trained):
+    adapted, model = trained.adapted, trained.model
+    assert BUILTIN["urma"].selections == (ORACLE_BEST_EPOCH, LAST)
+    assert set(adapted.states) == {ORACLE_BEST_EPOCH, LAST}
+    assert _same(adapted.states[LAST], trained.epoch_states[-1])
+    assert _same(adapted.states[ORACLE_BEST_EPOCH], trained.selection.best_state)
+    assert _same(_params(model), adapted.states[ORACLE_BEST_EPOCH])  # the spec's first
+    assert not _same(adapted.states[LAST], trained.initial)  # it trained
+    # the states are copies: changing the model leaves them as they are
+    last = {k: v.clone() for k, v in adapted.states[LAST].items()}
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)
+    assert _same(adapted.states[LAST], last)
+    model.load_state_dict(adapted.states[ORACLE_BEST_EPOCH])
+
+
+@pytest.mark.parametrize(("accuracies", "best"), [([0.9, 0.1], 1), ([0.1, 0.9], 2),
+                                                  ([0.5, 0.5], 1)])  # a tie keeps the earlier
+def test_adapt_keeps_the_best_epoch_not_the_last(monkeypatch, accuracies, best):
+    _forced_scores(monkeypatch, accuracies)
+    model, weights = tiny.model(), EpochWeights()
+    adapted = adapt(model, tiny.experience(), BUILTIN["urma"],
+                    tiny.context(_urma_config(), plugins=[weights]),
+                    oracle_frames=tiny.scene_frames(seed=1))
+    assert [s["accuracy"] for s in adapted.epoch_scores] == accuracies
+    first, last = weights.states
+    assert not _same(first, last)  # the two epochs' weights differ, unconditionally
+    assert _same(adapted.states[LAST], last)
+    assert _same(adapted.states[ORACLE_BEST_EPOCH], weights.states[best - 1])
+    assert _same(_params(model), weights.states[best - 1])
+    assert _same(_params(model), last) == (best == 2)
+
+
+def test_best_epoch_selection_is_a_plugin_of_any_strategy(monkeypatch):
+    """On fine-tuning: it keeps the best epoch, leaves training alone, resets per experience."""
+    from scenecl.strategies.finetune import make_finetune
+
+    _forced_scores(monkeypatch, [0.7, 0.2, 0.1, 0.3])
+    cfg = tiny.tiny_config(epochs=2)
+    trained = []
+    for with_selection in (True, False):
+        model, weights = tiny.model(), EpochWeights()
+        selection = BestEpochSelection(*tiny.frames(seed=1))
+        assert selection.best_state is None and selection.best_epoch is None  # nothing yet
+        plugins = [weights, selection] if with_selection else [weights]
+        torch.manual_seed(1)
+        strategy = make_finetune(model, tiny.context(cfg, plugins=plugins))
+        strategy.train(tiny.experience(), shuffle=False)
+        trained.append((_params(model), weights, selection, strategy))
+    (final, weights, selection, strategy), (plain_final, _, _, _) = trained
+    assert _same(final, plain_final)  # scoring after every epoch does not change training
+    assert selection.best_epoch == 1 and _same(selection.best_state, weights.states[0])
+    assert not _same(selection.best_state, final)  # the model keeps its last weights
+    # a new experience starts a new selection
+    strategy.train(tiny.experience(seed=2), shuffle=False)
+    assert [s["accuracy"] for s in selection.epoch_scores] == [0.1, 0.3]
+    assert selection.best_epoch == 2 and _same(selection.best_state, _params(strategy.model))
+
+
+def test_the_oracle_selection_needs_the_test_frames():
+    model = tiny.model()
+    ctx = tiny.context(_urma_config())
+    with pytest.raises(ValueError, match="oracle-best-epoch"):
+        adapt(model, tiny.experience(), BUILTIN["urma"], ctx)
+    assert _same(_params(model), _params(tiny.model()))  # nothing trained
+    with pytest.raises(ValueError, match="selections"):
+        StrategySpec("mine", make_urma, label="Mine", selections=("first",))
+    with pytest.raises(ValueError, match="selections"):
+        StrategySpec("mine", make_urma, label="Mine", selections=())

@@ -7,6 +7,7 @@ re-exported frames are decoded again.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -21,9 +22,11 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from benchmark.data.scannet import ScanNetScene
-from benchmark.data.splits import FrameRef
-from benchmark.errors import BadFrameError
+from scenecl.benchmark.data.scannet import ScanNetScene
+from scenecl.benchmark.data.splits import FrameRef
+from scenecl.benchmark.errors import BadFrameError
+from scenecl.benchmark.files import temp_path
+from scenecl.mapping.camera import resize_labels
 
 log = logging.getLogger(__name__)
 
@@ -66,13 +69,6 @@ def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if img.shape[:2] == (h, w):
         return img
     return np.asarray(Image.fromarray(img).resize((w, h), Image.BILINEAR))
-
-
-def resize_labels(labels: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    h, w = size
-    if labels.shape[:2] == (h, w):
-        return labels
-    return np.asarray(Image.fromarray(labels).resize((w, h), Image.NEAREST))
 
 
 def _decode(ref: FrameRef, size: tuple[int, int]):
@@ -130,15 +126,17 @@ def load_frames(
     kept = [r for r, k in zip(refs, ok, strict=True) if k]
     arrays = FrameArrays(images[ok], labels[ok], poses[ok], kept)
 
-    tmp = folder.with_name(f".{key}.{os.getpid()}.tmp")
+    # A whole folder appears at once (atomic_path replaces single files only).
+    tmp = temp_path(folder)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    np.save(tmp / "images.npy", arrays.images)
-    np.save(tmp / "labels.npy", arrays.labels)
-    np.save(tmp / "poses.npy", arrays.poses)
-    (tmp / "refs.json").write_text(json.dumps([[r.scene_dir, r.name] for r in kept]))
     try:
-        os.replace(tmp, folder)
-    except OSError:  # another process finished the same cache first
+        np.save(tmp / "images.npy", arrays.images)
+        np.save(tmp / "labels.npy", arrays.labels)
+        np.save(tmp / "poses.npy", arrays.poses)
+        (tmp / "refs.json").write_text(json.dumps([[r.scene_dir, r.name] for r in kept]))
+        with contextlib.suppress(OSError):  # another process finished the same cache first
+            os.replace(tmp, folder)
+    finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return arrays

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from benchmark.config import Config
-from benchmark.errors import UserError
+from scenecl.benchmark.config import Config
+from scenecl.benchmark.errors import UserError
 
 
 def ensure_dataset(cfg: Config) -> Path:
@@ -13,7 +13,7 @@ def ensure_dataset(cfg: Config) -> Path:
     that the export is there."""
     root = Path(cfg.data.root)
     if cfg.data.source == "synthetic":
-        from benchmark.data.synthetic.generate import generate_dataset
+        from scenecl.benchmark.data.synthetic.generate import generate_dataset
 
         generate_dataset(cfg.synthetic, root)
     elif not (root / "scans").is_dir():

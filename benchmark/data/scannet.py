@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from benchmark.errors import BadFrameError, UserError
+from scenecl.benchmark.errors import BadFrameError, UserError
+from scenecl.mapping.nyu40 import NUM_CLASSES
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +42,7 @@ def read_label_map(tsv: str | Path) -> np.ndarray:
     pairs = [(int(r["id"]), int(r["nyu40id"] or 0)) for r in rows]
     lut = np.zeros(max(i for i, _ in pairs) + 1, dtype=np.uint8)
     for raw, nyu in pairs:
-        lut[raw] = nyu if 0 <= nyu <= 40 else 0
+        lut[raw] = nyu if 0 <= nyu <= NUM_CLASSES else 0
     return lut
 
 

@@ -11,15 +11,15 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from benchmark.config import Config
-from benchmark.data.scannet import ScanNetScene, list_scenes, scene_sequences
-from benchmark.errors import UserError
+from scenecl.benchmark.config import Config
+from scenecl.benchmark.data.scannet import ScanNetScene, list_scenes, scene_sequences
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.files import write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -77,13 +77,6 @@ def _checksum(train: list, test: list) -> str:
     return hashlib.sha256(json.dumps([train, test]).encode()).hexdigest()
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def manifest_path(cfg: Config) -> Path:
     key = cfg.hash("data")
     return Path(cfg.data.cache_dir) / "splits" / f"pretrain-{key}.json"
@@ -121,6 +114,6 @@ def pretrain_split(cfg: Config, seed: int = 0) -> tuple[list[FrameRef], list[Fra
         "test": test,
         "checksum": _checksum(train, test),
     }
-    _write_atomic(path, json.dumps(manifest, indent=1))
+    write_json_atomic(path, manifest)
     log.info("pre-training split: %d train / %d test frames -> %s", len(train), len(test), path)
     return [FrameRef(*r) for r in train], [FrameRef(*r) for r in test]

@@ -25,7 +25,7 @@ from collections.abc import Callable
 
 from torch import nn
 
-from benchmark.errors import ConfigError
+from scenecl.benchmark.errors import ConfigError
 
 _REGISTRY: dict[str, Callable[..., nn.Module]] = {}
 
@@ -65,7 +65,7 @@ def _lookup(name: str) -> Callable[..., nn.Module]:
 
 
 def build_model(model_cfg) -> nn.Module:
-    """The network described by a :class:`benchmark.config.ModelConfig` (random weights)."""
+    """The network described by a :class:`scenecl.benchmark.config.ModelConfig` (random weights)."""
     factory = _lookup(model_cfg.name)
     kwargs = {"num_classes": model_cfg.num_classes, "aux": model_cfg.aux, **model_cfg.options}
     try:
@@ -78,4 +78,4 @@ def build_model(model_cfg) -> nn.Module:
 
 
 # built-in networks register themselves on import
-from benchmark.models import fast_scnn as _fast_scnn  # noqa: E402,F401
+from scenecl.benchmark.models import fast_scnn as _fast_scnn  # noqa: E402,F401

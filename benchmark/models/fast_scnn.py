@@ -12,8 +12,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from benchmark.models import register_model
-from benchmark.models.resize import resize_bilinear, upsample_logits
+from scenecl.benchmark.models import register_model
+from scenecl.benchmark.models.resize import resize_bilinear, upsample_logits
+from scenecl.mapping.nyu40 import NUM_CLASSES
 
 # ImageNet statistics: the network normalises its [0, 1] input itself, so every caller agrees.
 MEAN = (0.485, 0.456, 0.406)
@@ -141,7 +142,7 @@ class AuxHead(nn.Sequential):
 
 
 class FastSCNN(nn.Module):
-    def __init__(self, num_classes: int = 40, aux: bool = False):
+    def __init__(self, num_classes: int = NUM_CLASSES, aux: bool = False):
         super().__init__()
         self.num_classes = num_classes
         self.register_buffer("mean", torch.tensor(MEAN).view(1, 3, 1, 1), persistent=False)
@@ -213,5 +214,5 @@ class FastSCNN(nn.Module):
 
 
 @register_model("fast_scnn")
-def fast_scnn(num_classes: int = 40, aux: bool = False) -> FastSCNN:
+def fast_scnn(num_classes: int = NUM_CLASSES, aux: bool = False) -> FastSCNN:
     return FastSCNN(num_classes=num_classes, aux=aux)

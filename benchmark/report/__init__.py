@@ -20,9 +20,9 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from benchmark.errors import UserError
-from benchmark.report import cost, paper, plots, sequential, stats, tables
-from benchmark.report.sources import RunData, from_mlflow, from_results
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.report import cost, paper, plots, sequential, stats, tables
+from scenecl.benchmark.report.sources import RunData, from_mlflow, from_results
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,7 @@ def write_report(run: RunData, out: str | Path) -> Report:
         (out / name).write_text(text)
         files.append(out / name)
 
+    run.metrics = tables.check_metrics(run.metrics, run.source)  # display names, kinds
     table = tables.build_table(run.metrics, scenes=run.scenes, title=run.name, source=run.source)
     markdown = f"## Run {run.name}\n\n" + tables.to_markdown(table)
     if (run.metrics["stream"] == tables.PSEUDO_LABELS.stream).any():
@@ -93,7 +94,7 @@ def write_report(run: RunData, out: str | Path) -> Report:
 
 
 def _log_to_mlflow(run: RunData, report: Report) -> None:
-    from benchmark.tracking import client
+    from scenecl.benchmark.tracking import client
 
     uri, run_id = run.mlflow
     c = client(uri)

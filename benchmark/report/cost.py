@@ -6,31 +6,43 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from benchmark.report.tables import markdown_table, method_order, pseudo_label_mask
+from scenecl.benchmark.pipeline.measurement import PSE
+from scenecl.benchmark.report.tables import (
+    check_metrics,
+    markdown_table,
+    method_meta,
+    method_order,
+)
 
 COST_COLUMNS = ("wall_s", "grad_steps", "samples_seen", "peak_rss_mb", "memory_bytes")
-JOB_KEYS = ("strategy", "round", "scene", "seed")
 
 
 def job_costs(df: pd.DataFrame) -> pd.DataFrame:
-    """One line per job: its cost columns (every row of a job carries the same)."""
-    if not set(JOB_KEYS) <= set(df.columns):
+    """One line per job: its strategy and round (those of the network it made), and its cost
+    columns (every row of a job carries the same)."""
+    if "job" not in df.columns:
         return pd.DataFrame()
     d = df.copy()
     for c in COST_COLUMNS:
         d[c] = pd.to_numeric(d[c], errors="coerce") if c in d.columns else np.nan
-    return d.groupby(list(JOB_KEYS), dropna=False)[list(COST_COLUMNS)].max().reset_index()
+    costs = d.groupby("job", dropna=False)[list(COST_COLUMNS)].max()
+    keys = ["strategy", "round", "scene", "seed"]
+    made = d[d["kind"] != PSE].drop_duplicates("job").set_index("job")[keys]
+    return made.join(costs, how="inner").reset_index().sort_values(keys, kind="stable")
 
 
 def cost_table(df: pd.DataFrame) -> pd.DataFrame:
     """Per strategy and round: number of jobs, mean and total of time/steps/samples, peak RSS
     (max) and buffer bytes (mean)."""
+    df = check_metrics(df)
     jobs = job_costs(df)
     if jobs.empty:
         return jobs
     g = jobs.groupby(["strategy", "round"], sort=True)
-    nets = df[~pseudo_label_mask(df["method"])]
-    made = nets.groupby(["strategy", "round"])["method"].agg(lambda m: ", ".join(method_order(m)))
+    nets = df[(df["kind"] != PSE) & df["job"].isin(jobs["job"])]
+    meta = method_meta(df)
+    made = nets.groupby(["strategy", "round"])["method"].agg(
+        lambda m: ", ".join(method_order(m, meta)))
     out = pd.DataFrame({
         "methods": made.reindex(g.size().index).fillna(""),
         "jobs": g.size(),

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import pandas as pd
 
-from benchmark.report.tables import (
+from scenecl.benchmark.pipeline.measurement import PRED, PSE
+from scenecl.benchmark.report.tables import (
     ADAPTATION,
     AVG,
     GENERALIZATION,
@@ -26,6 +27,10 @@ ADAPTATION_METHODS = (
     "1-Pred", "1-Pse", "URMA", "2-FT", "2-Pred", "2-Pse", "3-Pred", "3-Pse", "GT-Pse",
 )  # fmt: skip
 GENERALIZATION_METHODS = ("1-Pred", "URMA", "2-FT", "2-Pred", "3-Pred")
+# (round, kind) of the published columns: what each measures
+META = {"1-Pred": (0, PRED), "1-Pse": (0, PSE), "URMA": (1, PRED), "2-FT": (1, PRED),
+        "2-Pred": (1, PRED), "2-Pse": (1, PSE), "3-Pred": (2, PRED), "3-Pse": (2, PSE),
+        "GT-Pse": (0, PSE)}
 SCENES = ("1", "2", "3", "4", "5")
 FRAMES = {"1": (1415, 352), "2": (227, 57), "3": (997, 249), "4": (381, 96), "5": (75, 18)}
 
@@ -71,7 +76,7 @@ def paper_table() -> ResultTable:
     return ResultTable(
         values=published_values(), scenes=list(SCENES), blocks=PAPER_BLOCKS,
         frames={s: (float(a), float(b)) for s, (a, b) in FRAMES.items()},
-        display={"URMA": "URMA (oracle)"}, title="Frey et al. 2022, Table tab:verify",
+        display={"URMA": "URMA (oracle)"}, meta=META, title="Frey et al. 2022, Table tab:verify",
     )  # fmt: skip
 
 

@@ -3,13 +3,13 @@ figures that need arrays (qualitative grid, multi-view consistency).
 
 Precomputed arrays can be left in ``runs/<run>/figures_data/`` as ``.npz`` files:
 
-- ``qualitative_<scene>.npz``: ``images`` (N, H, W, 3) uint8 RGB, and one (N, H, W) array of
-  NYU40 ids (0 = undefined) per label row, its key being the row name, e.g. ``1-Pred``,
-  ``1-Pse``, ``2-Pred``, ``GT`` (rows are drawn in that order, other keys after them);
-- ``consistency_<scene>.npz``: ``conf_1pred`` and ``conf_2pred``, 1-D voxel confidences (the
-  voxel's maximum class posterior, in [0, 1]) of the maps fused from 1-Pred and from 2-Pred
-  predictions, and optionally ``view_1pred`` / ``view_2pred``, (H, W, 3) renderings of the
-  meshes coloured by confidence.
+- ``qualitative_<scene>.npz``: ``images`` (N, H, W, 3) uint8 RGB, ``gt`` and one (N, H, W)
+  array of NYU40 ids (0 = undefined) per label row, named by what it is:
+  ``<kind>:<strategy>:<round>`` (``pred:pretrained:0`` is 1-Pred, ``pse:ground_truth:0``
+  GT-Pse); rows are drawn in the paper's order;
+- ``consistency_<scene>.npz``: ``conf:<strategy>:<round>``, 1-D voxel confidences (the voxel's
+  maximum class posterior, in [0, 1]) of the map fused from that network's predictions, and
+  optionally ``view:<strategy>:<round>``, its rendered confidence at one adaptation pose.
 """
 
 from __future__ import annotations
@@ -19,9 +19,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from benchmark.errors import UserError
-from benchmark.figures import _pyplot, label_grid
-from benchmark.report.tables import METRICS, UPPER_BOUND, ResultTable, is_pseudo_label
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.pipeline.measurement import PRED, PSE
+from scenecl.benchmark.report.figures import _pyplot, label_grid
+from scenecl.benchmark.report.names import UPPER_BOUND, display_name
+from scenecl.benchmark.report.tables import METRICS, ResultTable
 
 QUALITATIVE_ORDER = ("1-Pred", "1-Pse", "2-Pred", "2-Pse", "3-Pred", "GT-Pse", "GT")
 HIGH_CONFIDENCE = 0.9
@@ -68,7 +70,7 @@ def bar_chart(table: ResultTable, metric: str, path: str | Path) -> Path:
                 x - 0.4 + (k + 0.5) * w, mean, w,
                 yerr=np.nan_to_num(std) if np.isfinite(std).any() else None, capsize=1.5,
                 color=colors[m], label=table.header(m), edgecolor="white", linewidth=0.3,
-                hatch="///" if is_pseudo_label(m) else None, error_kw={"linewidth": 0.6},
+                hatch="///" if table.is_pse(m) else None, error_kw={"linewidth": 0.6},
             )  # fmt: skip
         ax.set_xticks(x, table.rows, rotation=30 if len(table.rows) > 4 else 0, fontsize=8)
         ax.set_title(b.name, fontsize=10)
@@ -148,21 +150,19 @@ def _confidence(values, name: str) -> np.ndarray:
     return c
 
 
-def consistency_figure(
-    conf_1pred, conf_2pred, path: str | Path, mesh_views=None, title: str | None = None
-) -> Path:
-    """Multi-view consistency (Fig. scannet_certainty): voxel confidence of the map fused from
-    1-Pred predictions vs from 2-Pred predictions. Voxels whose fused predictions disagree have
-    low confidence, so a shift to the right is a gain in consistency. ``mesh_views``: optional
-    two (H, W, 3) images (a sequence, or a dict label → image) drawn above the histogram."""
+def consistency_figure(maps: dict[str, np.ndarray], path: str | Path,
+                       mesh_views: dict[str, np.ndarray] | None = None,
+                       title: str | None = None) -> Path:
+    """Multi-view consistency (Fig. scannet_certainty): the voxel confidences of maps fused from
+    different networks' predictions (``maps``: label → confidences, e.g. 1-Pred and 2-Pred).
+    Voxels whose fused predictions disagree have low confidence, so a shift to the right is a
+    gain in consistency. ``mesh_views``: label → (H, W) rendered confidence or (H, W, 3) image,
+    drawn above the histogram."""
     plt = _pyplot()
-    c1, c2 = _confidence(conf_1pred, "conf_1pred"), _confidence(conf_2pred, "conf_2pred")
-    if isinstance(mesh_views, dict):
-        views = list(mesh_views.items())
-    elif mesh_views is not None:
-        views = list(zip(("1-Pred map", "2-Pred map"), mesh_views, strict=False))
-    else:
-        views = []
+    confs = {name: _confidence(c, f"confidences of {name}") for name, c in maps.items()}
+    if not confs:
+        raise ValueError("no voxel confidences to draw")
+    views = list((mesh_views or {}).items())
     if views:
         fig = plt.figure(figsize=(7.5, 6.2), layout="constrained")
         grid = fig.add_gridspec(2, len(views), height_ratios=[1.2, 1])
@@ -172,7 +172,7 @@ def consistency_figure(
             img = np.asarray(img)
             img = img.astype(float) if img.ndim == 2 else img  # 2D: rendered confidence
             im = ax.imshow(img, cmap="viridis", vmin=0.0, vmax=1.0)
-            ax.set_title(name, fontsize=9)
+            ax.set_title(f"{name} map", fontsize=9)
             ax.axis("off")
             view_axes.append(ax)
         if img.ndim == 2:
@@ -181,21 +181,34 @@ def consistency_figure(
     else:
         fig, ax = plt.subplots(figsize=(6.5, 3.4), layout="constrained")
     bins = np.linspace(0, 1, 41)
-    for c, name, color in ((c1, "1-Pred", "tab:orange"), (c2, "2-Pred", "tab:blue")):
+    colors = plt.get_cmap("tab10")
+    for k, (name, c) in enumerate(confs.items()):
+        color = "tab:orange" if k == 0 else colors((k + 1) % 10)
         ax.hist(c, bins=bins, weights=np.full(c.size, 100.0 / c.size), alpha=0.55, color=color,
                 label=f"{name}: mean {c.mean():.3f}, {c.size:,} voxels")  # fmt: skip
         ax.axvline(c.mean(), color=color, linestyle="--", linewidth=1)
     ax.set_xlabel("voxel confidence (max class posterior)")
     ax.set_ylabel("voxels (%)")
     ax.legend(fontsize=8, frameon=False, loc="upper left")
-    hi1, hi2 = 100 * (c1 >= HIGH_CONFIDENCE).mean(), 100 * (c2 >= HIGH_CONFIDENCE).mean()
     head = f"{title}: " if title else ""
-    ax.set_title(
-        f"{head}mean confidence {c1.mean():.3f} (1-Pred) → {c2.mean():.3f} (2-Pred); "
-        f"≥ {HIGH_CONFIDENCE}: {hi1:.1f}% → {hi2:.1f}%",
-        fontsize=9,
-    )
+    means = " → ".join(f"{c.mean():.3f} ({n})" for n, c in confs.items())
+    highs = " → ".join(f"{100 * (c >= HIGH_CONFIDENCE).mean():.1f}%" for c in confs.values())
+    ax.set_title(f"{head}mean confidence {means}\nvoxels ≥ {HIGH_CONFIDENCE}: {highs}",
+                 fontsize=9)
     return _save(fig, path)
+
+
+def _named_arrays(z, prefix: str) -> dict[str, np.ndarray]:
+    """Arrays ``<prefix>:<strategy>:<round>`` of figure data, by display name, ordered by
+    round (the runner names arrays by what they measure: ``pred:replay:1``)."""
+    found = []
+    for key in z.files:
+        kind, _, rest = key.partition(":")
+        strategy, _, round = rest.rpartition(":")
+        if kind == prefix and round.isdigit():
+            kind_of = {"conf": PRED, "view": PRED}.get(prefix, prefix)  # the fused network
+            found.append((int(round), display_name(strategy, int(round), kind_of), key))
+    return {name: z[key] for _, name, key in sorted(found)}
 
 
 def figures_from_data(folder: str | Path, out: str | Path) -> list[Path]:
@@ -206,25 +219,27 @@ def figures_from_data(folder: str | Path, out: str | Path) -> list[Path]:
         with np.load(f) as z:
             if "images" not in z.files:
                 raise UserError(f"{f}: needs an 'images' array (N, H, W, 3) next to label rows")
-            names = [k for k in QUALITATIVE_ORDER if k in z.files]
-            names += sorted(k for k in z.files if k not in names and k != "images")
+            rows = _named_arrays(z, PRED) | _named_arrays(z, PSE)
+            if "gt" in z.files:
+                rows["GT"] = z["gt"]
+            names = [k for k in QUALITATIVE_ORDER if k in rows]
+            names += sorted(k for k in rows if k not in names)
             try:
                 made.append(qualitative_figure(
-                    z["images"], {k: z[k] for k in names}, out / f"{f.stem}.png",
+                    z["images"], {k: rows[k] for k in names}, out / f"{f.stem}.png",
                     title=f.stem.removeprefix("qualitative_"),
                 ))  # fmt: skip
             except ValueError as e:
                 raise UserError(f"{f}: {e}") from None
     for f in sorted(folder.glob("consistency_*.npz")):
         with np.load(f) as z:
-            missing = [k for k in ("conf_1pred", "conf_2pred") if k not in z.files]
-            if missing:
-                raise UserError(f"{f}: missing array(s) {', '.join(missing)}")
-            views = [z[k] for k in ("view_1pred", "view_2pred") if k in z.files]
+            maps, views = _named_arrays(z, "conf"), _named_arrays(z, "view")
+            if not maps:
+                raise UserError(f"{f}: no voxel confidences (arrays conf:<strategy>:<round>)")
             try:
                 made.append(consistency_figure(
-                    z["conf_1pred"], z["conf_2pred"], out / f"{f.stem}.png",
-                    mesh_views=views or None, title=f.stem.removeprefix("consistency_"),
+                    maps, out / f"{f.stem}.png", mesh_views=views or None,
+                    title=f.stem.removeprefix("consistency_"),
                 ))  # fmt: skip
             except ValueError as e:
                 raise UserError(f"{f}: {e}") from None

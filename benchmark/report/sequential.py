@@ -1,5 +1,5 @@
 """The sequential protocol: the accuracy matrix R[t, i] (score on scene i after training step t)
-and its backward transfer / forgetting (benchmark.continual_metrics).
+and its backward transfer / forgetting (scenecl.benchmark.metrics.continual).
 
 Input is the runner's ``sequential.csv`` (tidy; columns ``strategy, seed, kind, step,
 trained_scene, eval_scene, accuracy, miou``; ``kind`` = ``matrix`` for the cells, ``bwt`` /
@@ -13,9 +13,11 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from benchmark.continual_metrics import backward_transfer, forgetting
-from benchmark.errors import UserError
-from benchmark.report.tables import METRICS, markdown_table, pseudo_label_mask
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.metrics.continual import backward_transfer, forgetting
+from scenecl.benchmark.pipeline.measurement import PRED, PRETRAINED
+from scenecl.benchmark.report.names import primary_selection
+from scenecl.benchmark.report.tables import METRICS, check_metrics, markdown_table
 
 MATRIX_COLUMNS = ("strategy", "seed", "step", "trained_scene", "eval_scene", "accuracy", "miou")
 
@@ -42,9 +44,10 @@ def rows_from_metrics(df: pd.DataFrame) -> pd.DataFrame | None:
     need = {"protocol", "step", "eval_scene", "round", "strategy"}
     if not need <= set(df.columns):
         return None
+    df = check_metrics(df)
     d = df[(df["protocol"] == "sequential") & (df["stream"] == "test")]
-    d = d[~pseudo_label_mask(d["method"]) & (d["method"] != "URMA (last)").to_numpy(bool)]
-    d = d[d["strategy"] != "pretrained"]
+    d = d[(d["kind"] == PRED) & (d["strategy"] != PRETRAINED)]
+    d = d[d["selection"] == d["strategy"].map(primary_selection)]
     if d.empty:
         return None
     last = d.groupby("strategy")["round"].transform("max")

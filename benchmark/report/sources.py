@@ -18,7 +18,7 @@ from pathlib import Path
 import pandas as pd
 import yaml
 
-from benchmark.errors import UserError
+from scenecl.benchmark.errors import UserError
 
 RUN_NAME_TAG = "scenecl.run_name"  # = benchmark.tracking.RUN_NAME_TAG (not imported: no mlflow)
 PARENT_FILTER = "tags.`scenecl.kind` = 'parent'"
@@ -104,7 +104,7 @@ def _unflatten(params: dict[str, str]) -> dict:
 
 def from_mlflow(uri: str, experiment: str, name: str | None, download_dir: Path) -> list[RunData]:
     """The latest parent run of each run name (or of ``name``) that has a metrics.csv."""
-    from benchmark.tracking import check_reachable, client
+    from scenecl.benchmark.tracking import check_reachable, client
 
     check_reachable(uri)
     c = client(uri)

@@ -16,13 +16,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-from benchmark.report.tables import (
+from scenecl.benchmark.report.tables import (
     ADAPTATION,
     AVG,
     GENERALIZATION,
     METRICS,
     ResultTable,
-    is_pseudo_label,
     markdown_table,
 )
 
@@ -144,7 +143,7 @@ def default_comparisons(table: ResultTable) -> list[tuple[str, str, object]]:
     known = {x for c in COMPARISONS for x in c[:2]} | {"1-Pred", "URMA (last)", "3-FT"}
     for block in (ADAPTATION, GENERALIZATION):
         for m in table.methods(block):
-            if m not in known and not is_pseudo_label(m):
+            if m not in known and not table.is_pse(m):
                 out.append((m, "2-Pred", block))
     return out
 

@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from benchmark.errors import UserError
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.pipeline.measurement import PRETRAINED, PSE
+from scenecl.benchmark.report.names import UPPER_BOUND, from_legacy, with_display_names
 
 
 @dataclass(frozen=True)
@@ -40,48 +42,56 @@ PAPER_BLOCKS = (ADAPTATION, GENERALIZATION)
 
 METRICS = {"accuracy": "accuracy", "miou": "mIoU"}  # metrics.csv column → the paper's label
 AVG = "AVG"
-UPPER_BOUND = "GT-Pse"
 # The paper's column order; other methods follow (by round, networks first), GT-Pse comes last.
 PAPER_ORDER = (
     "1-Pred", "1-Pse", "URMA", "URMA (last)", "2-FT", "3-FT", "2-Pred", "2-Pse", "3-Pred", "3-Pse",
 )  # fmt: skip
-REQUIRED_COLUMNS = ("seed", "scene", "method", "stream", "accuracy", "miou")
+REQUIRED_COLUMNS = ("seed", "scene", "strategy", "round", "kind", "selection", "stream",
+                    "accuracy", "miou")
 DIGITS = 1
 
-
-def is_pseudo_label(method: str) -> bool:
-    """``1-Pse``, ``2-Pse (finetune)``, ``GT-Pse``: labels rendered from a map, not a network."""
-    return re.match(r"^[^\s-]+-Pse\b", method) is not None
+Meta = dict[str, tuple[int, str]]  # display name → (round, kind) of what it measures
 
 
-def pseudo_label_mask(methods: pd.Series) -> np.ndarray:
-    return np.array([is_pseudo_label(str(m)) for m in methods], dtype=bool)
+def method_meta(df: pd.DataFrame) -> Meta:
+    """Round and kind of every display name in checked rows (:func:`check_metrics`)."""
+    d = df[["method", "round", "kind"]].drop_duplicates("method")
+    return {str(m): (int(r), str(k)) for m, r, k in d.itertuples(index=False, name=None)}
 
 
-def method_order(methods) -> list[str]:
+def method_order(methods, meta: Meta) -> list[str]:
+    """The paper's columns in its order, then the others by round (networks first), GT-Pse
+    last."""
+
     def key(m: str):
         if m == UPPER_BOUND:
             return (2, 0, 0, m)
         if m in PAPER_ORDER:
             return (0, PAPER_ORDER.index(m), 0, m)
-        r = re.match(r"^(\d+)-", m)
-        return (1, int(r.group(1)) if r else 99, int(is_pseudo_label(m)), m)
+        round, kind = meta.get(m, (99, ""))
+        return (1, round + 1, int(kind == PSE), m)
 
     return sorted(set(methods), key=key)
 
 
 def check_metrics(df: pd.DataFrame, source: str = "metrics.csv") -> pd.DataFrame:
     """Validate and normalise a metrics table (types, string scene names)."""
+    df = from_legacy(df)
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
     if missing:
         raise UserError(
-            f"{source}: missing column(s) {', '.join(missing)}; it must have the columns of "
-            "benchmark.jobs.COLUMNS (written by `scenecl run`). Regenerate it with `scenecl run`"
+            f"{source}: missing column(s) {', '.join(missing)}; it must have the columns that "
+            "`scenecl run` writes (scenecl.benchmark.pipeline.measurement.COLUMNS). Regenerate "
+            "it with `scenecl run`"
         )
     if df.empty:
         raise UserError(f"{source} has no rows; run `scenecl run` to fill it")
     df = df.copy()
-    for c in ("scene", "method", "stream", "eval_scene", "selection", "strategy"):
+    df["round"] = pd.to_numeric(df["round"], errors="coerce")
+    if df["round"].isna().any():
+        raise UserError(f"{source}: column round must be an integer in every row")
+    df["round"] = df["round"].astype(int)
+    for c in ("scene", "stream", "eval_scene", "selection", "strategy", "kind"):
         if c in df.columns:
             df[c] = df[c].astype("string").str.strip()
     for c in ("accuracy", "miou"):
@@ -96,7 +106,7 @@ def check_metrics(df: pd.DataFrame, source: str = "metrics.csv") -> pd.DataFrame
     if df["seed"].isna().any():
         raise UserError(f"{source}: column seed must be an integer in every row")
     df["seed"] = df["seed"].astype(int)
-    return df
+    return with_display_names(df)
 
 
 @dataclass
@@ -109,6 +119,7 @@ class ResultTable:
     blocks: tuple[Block, ...]
     frames: dict[str, tuple[float, float]] = field(default_factory=dict)
     display: dict[str, str] = field(default_factory=dict)  # method → header text
+    meta: Meta = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     title: str = "results"
     cells: pd.DataFrame = field(init=False)
@@ -116,7 +127,7 @@ class ResultTable:
     def __post_init__(self):
         g = self.values.groupby(["block", "metric", "method", "row"], sort=False)["value"]
         cells = g.agg(mean="mean", std="std", n="count").reset_index()
-        cells["mark"] = _marks(cells, self.blocks)
+        cells["mark"] = _marks(cells, self.blocks, self.is_pse)
         self.cells = cells.set_index(["metric", "block", "method", "row"]).sort_index()
 
     @property
@@ -127,8 +138,13 @@ class ResultTable:
     def rows(self) -> list[str]:
         return [*self.scenes, AVG]
 
+    def is_pse(self, method: str) -> bool:
+        """Pseudo-labels (rendered from a map), not a network."""
+        return self.meta.get(method, (0, ""))[1] == PSE
+
     def methods(self, block: Block) -> list[str]:
-        return method_order(self.values.loc[self.values["block"] == block.name, "method"])
+        return method_order(self.values.loc[self.values["block"] == block.name, "method"],
+                            self.meta)
 
     @property
     def columns(self) -> list[tuple[Block, str]]:
@@ -147,9 +163,9 @@ class ResultTable:
         return self.display.get(method, method)
 
 
-def _marks(cells: pd.DataFrame, blocks: tuple[Block, ...]) -> pd.Series:
+def _marks(cells: pd.DataFrame, blocks: tuple[Block, ...], is_pse_method) -> pd.Series:
     excluded = {(b.name, m) for b in blocks for m in b.bold_excludes}
-    is_pse = pd.Series(pseudo_label_mask(cells["method"]), index=cells.index)
+    is_pse = pd.Series([is_pse_method(m) for m in cells["method"]], index=cells.index, dtype=bool)
     is_ref = pd.Series(
         [(b, m) in excluded for b, m in zip(cells["block"], cells["method"], strict=True)],
         index=cells.index,
@@ -227,7 +243,7 @@ def build_table(
             )
     return ResultTable(
         values=values, scenes=order, blocks=blocks, frames=frame_counts(df), display=display,
-        notes=notes, title=title,
+        meta=method_meta(df), notes=notes, title=title,
     )  # fmt: skip
 
 
@@ -235,11 +251,11 @@ def frame_counts(df: pd.DataFrame) -> dict[str, tuple[float, float]]:
     """Train/test frame counts per scene, from the reference (1-Pred) rows where present."""
     if "train_frames" not in df.columns or "test_frames" not in df.columns:
         return {}
-    d = df[["scene", "method", "train_frames", "test_frames"]].copy()
+    d = df[["scene", "strategy", "train_frames", "test_frames"]].copy()
     for c in ("train_frames", "test_frames"):
         d[c] = pd.to_numeric(d[c], errors="coerce")
     d = d.dropna(subset=["train_frames", "test_frames"])
-    d["ref"] = d["method"] != "1-Pred"  # False sorts first
+    d["ref"] = d["strategy"] != PRETRAINED  # False sorts first
     d = d.sort_values("ref", kind="stable").drop_duplicates("scene")
     return {
         str(s): (float(a), float(b))
@@ -283,7 +299,7 @@ def legend(table: ResultTable) -> str:
         parts.append("Adaptation: each scene's test frames.")
     if GENERALIZATION.name in names:
         parts.append("Gen.: the pre-training test split.")
-    pse = pseudo_label_mask(table.values["method"])
+    pse = np.array([table.is_pse(m) for m in table.values["method"]], dtype=bool)
     if (~pse).any():
         parts.append("**Bold**: best network per row (Gen.: best adapted network).")
     if pse.any():

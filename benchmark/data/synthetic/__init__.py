@@ -24,7 +24,7 @@ __all__ = ["generate_dataset", "generate_scene"]
 
 def __getattr__(name: str):
     if name in __all__:
-        from benchmark.data.synthetic import generate
+        from scenecl.benchmark.data.synthetic import generate
 
         return getattr(generate, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt, gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
-from benchmark.data.synthetic.rooms import Room
+from scenecl.benchmark.data.synthetic.rooms import Room
 
 FOCAL_PER_WIDTH = 0.9  # fx / width: ScanNet's depth camera has 577.6 px at 640 px (58° fov)
 GRID = 0.05  # free-space map resolution, metres

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.nyu40 import NAMES, class_id
+from scenecl.benchmark.files import atomic_open
+from scenecl.mapping.nyu40 import NAMES, class_id
 
 # raw id, raw category, NYU40 class name ("" = unlabeled, NYU40 id 0). Ids are our own.
 RAW_CATEGORIES: tuple[tuple[int, str, str], ...] = (
@@ -81,13 +82,9 @@ def nyu40_lookup() -> np.ndarray:
 def write_label_tsv(path: str | Path, counts: Mapping[int, int] | None = None) -> None:
     """Write the tsv: one row per raw category; ``count`` = instances in the data set."""
     counts = counts or {}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tsv.tmp")
-    with tmp.open("w", newline="") as f:
+    with atomic_open(path, newline="") as f:
         w = csv.writer(f, delimiter="\t", lineterminator="\n")
         w.writerow(TSV_COLUMNS)
         for rid, name, _ in RAW_CATEGORIES:
             nyu = NYU40_OF_RAW[rid]
             w.writerow([rid, name, name, counts.get(rid, 0), nyu, NAMES[nyu] if nyu else ""])
-    tmp.replace(path)

@@ -39,11 +39,11 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
-from benchmark.config import SyntheticConfig, load_config
-from benchmark.data.scannet import LABELS_TSV
-from benchmark.data.synthetic.categories import RAW_ID, nyu40_lookup, write_label_tsv
-from benchmark.errors import UserError
-from mapping.nyu40 import NAMES, NUM_CLASSES
+from scenecl.benchmark.config import SyntheticConfig, load_config
+from scenecl.benchmark.data.scannet import LABELS_TSV
+from scenecl.benchmark.data.synthetic.categories import RAW_ID, nyu40_lookup, write_label_tsv
+from scenecl.benchmark.errors import UserError
+from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
 
 log = logging.getLogger(__name__)
 
@@ -140,12 +140,12 @@ def _render_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame=None)
 
 
 def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> dict:
-    from benchmark.data.synthetic.camera import intrinsics, trajectory
-    from benchmark.data.synthetic.render import ViewGrid, build_scene, render
-    from benchmark.data.synthetic.rooms import build_room
-    from benchmark.data.synthetic.sensor import ColorCamera, blur_flow, depth_measurement
-    from benchmark.data.synthetic.styles import assign_materials, sample_lighting
-    from benchmark.data.synthetic.writer import SequenceWriter
+    from scenecl.benchmark.data.synthetic.camera import intrinsics, trajectory
+    from scenecl.benchmark.data.synthetic.render import ViewGrid, build_scene, render
+    from scenecl.benchmark.data.synthetic.rooms import build_room
+    from scenecl.benchmark.data.synthetic.sensor import ColorCamera, blur_flow, depth_measurement
+    from scenecl.benchmark.data.synthetic.styles import assign_materials, sample_lighting
+    from scenecl.benchmark.data.synthetic.writer import SequenceWriter
 
     room = build_room(job.rng(_LAYOUT, per_sequence=False))
     style = job.rng(_STYLE, per_sequence=False)
@@ -191,7 +191,7 @@ def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> di
 
 def _existing_stats(job: SequenceJob, root: Path) -> dict | None:
     """Stats of a finished sequence with the same settings; None if it is not there yet."""
-    from benchmark.data.synthetic.writer import read_stats
+    from scenecl.benchmark.data.synthetic.writer import read_stats
 
     final = root / "scans" / job.name
     if not final.exists():
@@ -331,7 +331,7 @@ def generate_dataset(cfg: SyntheticConfig, out, workers: int | None = None,
         "config": cfg.model_dump(mode="json"),
     }
     if todo or not (root / "preview.png").exists() or not (root / "summary.json").exists():
-        from benchmark.data.synthetic.preview import write_preview
+        from scenecl.benchmark.data.synthetic.preview import write_preview
 
         write_preview(root, [j.name for j in jobs if j.kind == "pretrain"],
                       [j.name for j in jobs if j.kind == "adaptation"], cfg.domain_shift)

@@ -1,7 +1,7 @@
 """``preview.png``: a grid of frames (colour, depth, NYU40 labels) from both domains.
 
-Frames are read back through :class:`benchmark.data.scannet.ScanNetScene`, so the preview shows
-what every consumer of the data set sees.
+Frames are read back through :class:`scenecl.benchmark.data.scannet.ScanNetScene`, so the preview
+shows what every consumer of the data set sees.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmark.data.scannet import ScanNetScene, read_label_map
-from mapping.nyu40 import colorize
+from scenecl.benchmark.data.scannet import ScanNetScene, read_label_map
+from scenecl.mapping.nyu40 import colorize
 
 
 def _pick(names: list[str], n: int) -> list[str]:

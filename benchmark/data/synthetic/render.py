@@ -24,10 +24,10 @@ from functools import cached_property
 import numpy as np
 import open3d as o3d
 
-from benchmark.data.synthetic.categories import raw_id
-from benchmark.data.synthetic.rooms import Room
-from benchmark.data.synthetic.styles import Lighting
-from benchmark.data.synthetic.textures import Material, albedo
+from scenecl.benchmark.data.synthetic.categories import raw_id
+from scenecl.benchmark.data.synthetic.rooms import Room
+from scenecl.benchmark.data.synthetic.styles import Lighting
+from scenecl.benchmark.data.synthetic.textures import Material, albedo
 
 _INVALID = np.iinfo(np.uint32).max
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)

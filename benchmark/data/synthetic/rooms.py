@@ -18,7 +18,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from benchmark.data.synthetic.shapes import Shape, box, box_on, cylinder, folded_sheet, frustum
+from scenecl.benchmark.data.synthetic.shapes import (
+    Shape,
+    box,
+    box_on,
+    cylinder,
+    folded_sheet,
+    frustum,
+)
 
 ROOM_WIDTH = (3.5, 6.0)
 ROOM_DEPTH = (3.0, 5.0)

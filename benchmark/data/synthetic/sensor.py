@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from benchmark.data.synthetic.camera import interpolate_pose
-from benchmark.data.synthetic.textures import linear_to_srgb
+from scenecl.benchmark.data.synthetic.camera import interpolate_pose
+from scenecl.benchmark.data.synthetic.textures import linear_to_srgb
 
 DEPTH_MIN = 0.3  # metres; closer surfaces read as missing
 KINECT_FOCAL_BASELINE = 580.0 * 0.075  # px·m of a 640-wide structured-light sensor

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from benchmark.data.synthetic.rooms import Room
-from benchmark.data.synthetic.textures import Material, srgb_to_linear
+from scenecl.benchmark.data.synthetic.rooms import Room
+from scenecl.benchmark.data.synthetic.textures import Material, srgb_to_linear
 
 TARGET_SHARE = 0.3  # share of target-style materials at domain_shift = 1
 

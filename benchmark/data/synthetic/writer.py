@@ -4,7 +4,7 @@ A sequence is written into ``<root>/.partial/<name>/`` and renamed to ``<root>/s
 only when complete, so an interrupted run never leaves a half-written scene where readers
 look, and a rerun can skip every scene folder that exists.
 
-Files (see :mod:`benchmark.data.scannet`): ``color/<n>.jpg``, ``depth/<n>.png`` (uint16 mm),
+Files (see :mod:`scenecl.benchmark.data.scannet`): ``color/<n>.jpg``, ``depth/<n>.png`` (uint16 mm),
 ``pose/<n>.txt`` (4×4 camera-to-world, all ``-inf`` when invalid), ``label-filt/<n>.png``
 (uint16 raw ids), ``intrinsic/{intrinsic,extrinsic}_{color,depth}.txt``, the ScanNet-style
 ``<name>.txt`` metadata and ``synthetic.json`` (generator settings and statistics).

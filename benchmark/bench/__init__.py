@@ -3,7 +3,7 @@ measured side by side in the same run."""
 
 import importlib
 
-TARGETS = {"mapping": "benchmark.bench_mapping", "train": "benchmark.bench_train"}
+TARGETS = {"mapping": "scenecl.benchmark.bench.mapping", "train": "scenecl.benchmark.bench.train"}
 
 
 def cli(args) -> int:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.nyu40 import colorize
+from scenecl.mapping.nyu40 import colorize
 
 
 def _pyplot():

@@ -47,7 +47,8 @@ class SegmentationDataset(Dataset):
     """``(image float 3×H×W in [0, 1], target long H×W)`` pairs from uint8 arrays.
 
     ``images`` (N, H, W, 3) and ``labels`` (N, H, W) NYU40 ids, e.g. a
-    :class:`benchmark.data.cache.FrameArrays` (memory-mapped arrays are read lazily per item).
+    :class:`scenecl.benchmark.data.cache.FrameArrays` (memory-mapped arrays are read lazily per
+    item).
     """
 
     def __init__(self, images: np.ndarray, labels: np.ndarray):

@@ -6,7 +6,8 @@ Training, same model, batches and metric work, measured side by side (interleave
   ``AvalancheDataset`` with the segmentation plugin metrics (no loggers);
 - ``plain``: a PyTorch loop over a ``DataLoader`` of the same dataset, updating the same metrics;
 - ``plain_interpolate``: the same loop with the network's bilinear resizes done by
-  ``F.interpolate`` instead of :mod:`benchmark.models.resize` (what the matmul backward gains).
+  ``F.interpolate`` instead of :mod:`scenecl.benchmark.models.resize` (what the matmul backward
+  gains).
 
 Throughput counts steady-state iterations (after warm-up); each figure is the best of interleaved
 repeats (background load only ever slows a run down; all runs are kept in the JSON).
@@ -30,12 +31,18 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from benchmark.config import Config, load_config
-from benchmark.datasets import IGNORE_INDEX, SegmentationDataset, predicted_nyu40, to_image_tensor
-from benchmark.device import configure_threads, resolve_device
-from benchmark.evaluate import predict
-from benchmark.models import build_model
-from benchmark.models.inference import inference_copy
+from scenecl.benchmark.config import Config, load_config
+from scenecl.benchmark.data.datasets import (
+    IGNORE_INDEX,
+    SegmentationDataset,
+    predicted_nyu40,
+    to_image_tensor,
+)
+from scenecl.benchmark.device import configure_threads, resolve_device
+from scenecl.benchmark.evaluate import predict
+from scenecl.benchmark.models import build_model
+from scenecl.benchmark.models.inference import inference_copy
+from scenecl.mapping.nyu40 import NUM_CLASSES
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +56,7 @@ def random_frames(n: int, size: tuple[int, int], seed: int = 0):
     """Blocky random labels with images that depend on them (a learnable, realistic load)."""
     rng = np.random.default_rng(seed)
     h, w = size
-    labels = rng.integers(0, 41, (n, h // 16 + 1, w // 16 + 1), dtype=np.uint8)
+    labels = rng.integers(0, NUM_CLASSES + 1, (n, h // 16 + 1, w // 16 + 1), dtype=np.uint8)
     labels = labels.repeat(16, 1).repeat(16, 2)[:, :h, :w]
     images = (labels[..., None] * np.array([37, 91, 151])) % 256 + rng.integers(0, 32, (n, h, w, 3))
     return images.astype(np.uint8), np.ascontiguousarray(labels)
@@ -71,7 +78,7 @@ def _model(cfg: Config, device: torch.device, seed: int = 0):
 
 
 def time_plain(cfg, images, labels, batch, device) -> float:
-    from benchmark.plugin_metrics import ConfusionMetric
+    from scenecl.benchmark.metrics.plugin import ConfusionMetric
 
     model = _model(cfg, device)
     opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9)
@@ -97,7 +104,7 @@ def time_plain(cfg, images, labels, batch, device) -> float:
 @contextmanager
 def interpolate_resizes():
     """Fast-SCNN with ``F.interpolate`` for every bilinear resize (the reference kernel)."""
-    from benchmark.models import fast_scnn
+    from scenecl.benchmark.models import fast_scnn
 
     def interpolate(x, size):
         return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
@@ -116,14 +123,12 @@ def time_plain_interpolate(cfg, images, labels, batch, device) -> float:
 
 
 def time_avalanche(cfg, images, labels, batch, device) -> float:
-    from avalanche.benchmarks.scenarios.dataset_scenario import DatasetExperience
-    from avalanche.benchmarks.scenarios.generic_scenario import EagerCLStream
     from avalanche.core import SupervisedPlugin
     from avalanche.training import Naive
     from avalanche.training.plugins import EvaluationPlugin
 
-    from benchmark.plugin_metrics import segmentation_metrics
-    from benchmark.scenario import segmentation_dataset
+    from scenecl.benchmark.metrics.plugin import segmentation_metrics
+    from scenecl.benchmark.scenario import scene_experience
 
     class Stamps(SupervisedPlugin):
         def __init__(self):
@@ -144,9 +149,7 @@ def time_avalanche(cfg, images, labels, batch, device) -> float:
         criterion=torch.nn.CrossEntropyLoss(ignore_index=IGNORE_INDEX), train_mb_size=batch,
         train_epochs=1, evaluator=evaluator, plugins=[stamps], device=device,
     )
-    exp = DatasetExperience(dataset=segmentation_dataset(images, labels))
-    EagerCLStream("train", [exp])  # sets the experience's stream info, as the scenario does
-    strategy.train(exp, drop_last=True)
+    strategy.train(scene_experience(images, labels, "bench"), drop_last=True)
     return _throughput(stamps.t, batch)
 
 

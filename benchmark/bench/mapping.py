@@ -25,12 +25,12 @@ import open3d as o3d
 import open3d.core as o3c
 from tqdm import tqdm
 
-from benchmark.config import load_config
-from benchmark.data.scannet import ScanNetScene
-from benchmark.data.synthetic.writer import read_stats
-from mapping import PseudoLabelRenderer, SemanticVolume
-from mapping.camera import world_to_camera
-from mapping.volume import BLOCK_RESOLUTION
+from scenecl.benchmark.config import load_config
+from scenecl.benchmark.data.scannet import ScanNetScene
+from scenecl.benchmark.data.synthetic.writer import read_stats
+from scenecl.mapping import PseudoLabelRenderer, SemanticVolume
+from scenecl.mapping.camera import world_to_camera
+from scenecl.mapping.volume import BLOCK_RESOLUTION
 
 DEPTH_SIZE = (320, 640)
 FRAMES = 40
@@ -40,7 +40,7 @@ SCENE = "scene0000_00"
 
 def bench_scene(cfg) -> ScanNetScene:
     """The benchmark sequence: room 0 of the config's synthetic seed, 320x640 depth."""
-    from benchmark.data.synthetic.generate import generate_scene  # heavy: only here
+    from scenecl.benchmark.data.synthetic.generate import generate_scene  # heavy: only here
 
     root = Path(cfg.data.cache_dir) / "bench" / f"mapping-{DEPTH_SIZE[0]}x{DEPTH_SIZE[1]}"
     generate_scene(root, SCENE, cfg.synthetic, kind="adaptation", depth_size=DEPTH_SIZE,

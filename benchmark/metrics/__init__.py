@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-NUM_CLASSES = 40
+from scenecl.mapping.nyu40 import NUM_CLASSES
 
 
 def _is_tensor(x) -> bool:

@@ -1,11 +1,12 @@
 """Dense segmentation metrics for Avalanche's ``EvaluationPlugin``.
 
 Avalanche's accuracy metric assumes one class per sample; these count pixels instead, through
-:class:`benchmark.metrics.ConfusionMatrix`. Contract with the strategy:
+:class:`scenecl.benchmark.metrics.ConfusionMatrix`. Contract with the strategy:
 
 - ``strategy.mb_output``: logits (B, C, H, W), class c = NYU40 id c + 1;
 - ``strategy.mb_y``: long targets (B, H, W) in the training encoding of
-  :func:`benchmark.datasets.to_target` (class index, ``IGNORE_INDEX`` = −1 = unlabeled, ignored).
+  :func:`scenecl.benchmark.data.datasets.to_target` (class index, ``IGNORE_INDEX`` = −1 =
+  unlabeled, ignored).
 
 ``EvaluationPlugin(*segmentation_metrics(experience=True, stream=True))`` emits, per evaluation
 experience and per stream, ``Acc_Exp`` / ``mIoU_Exp`` and ``Acc_Stream`` / ``mIoU_Stream``
@@ -16,8 +17,9 @@ from __future__ import annotations
 
 from avalanche.evaluation import GenericPluginMetric
 
-from benchmark.datasets import predicted_nyu40, to_nyu40
-from benchmark.metrics import ConfusionMatrix
+from scenecl.benchmark.data.datasets import predicted_nyu40, to_nyu40
+from scenecl.benchmark.metrics import ConfusionMatrix
+from scenecl.mapping.nyu40 import NUM_CLASSES
 
 SCORES = {"accuracy": "Acc", "miou": "mIoU", "mean_class_accuracy": "mAcc"}
 GRANULARITY = {  # name suffix: (reset_at, emit_at, mode)
@@ -31,7 +33,7 @@ GRANULARITY = {  # name suffix: (reset_at, emit_at, mode)
 class ConfusionMetric:
     """Avalanche standalone metric (``update`` / ``result`` / ``reset``) over logits/targets."""
 
-    def __init__(self, score: str, num_classes: int = 40):
+    def __init__(self, score: str, num_classes: int = NUM_CLASSES):
         self.score = score
         self.cm = ConfusionMatrix(num_classes)
 
@@ -46,7 +48,8 @@ class ConfusionMetric:
 
 
 class SegmentationPluginMetric(GenericPluginMetric[float, ConfusionMetric]):
-    def __init__(self, score: str = "accuracy", granularity: str = "Exp", num_classes: int = 40):
+    def __init__(self, score: str = "accuracy", granularity: str = "Exp",
+                 num_classes: int = NUM_CLASSES):
         if score not in SCORES or granularity not in GRANULARITY:
             raise ValueError(f"score must be one of {list(SCORES)}, granularity one of "
                              f"{list(GRANULARITY)}; got {score!r}, {granularity!r}")
@@ -69,10 +72,22 @@ def segmentation_metrics(
     experience: bool = False,
     stream: bool = False,
     scores: tuple[str, ...] = ("accuracy", "miou"),
-    num_classes: int = 40,
+    num_classes: int = NUM_CLASSES,
 ) -> list[SegmentationPluginMetric]:
     """Plugin metrics for the chosen granularities (train: minibatch, epoch; eval: experience,
     stream), one per score."""
     chosen = [g for g, on in (("MB", minibatch), ("Epoch", epoch), ("Exp", experience),
                               ("Stream", stream)) if on]
     return [SegmentationPluginMetric(s, g, num_classes) for g in chosen for s in scores]
+
+
+def default_evaluator(loggers=()):
+    """The evaluator of every strategy here: mean loss per epoch, pixel accuracy and mIoU per
+    evaluation experience and stream. Avalanche's default evaluator (per-sample classification
+    accuracy) fails on dense masks: pass this one to a stock strategy."""
+    from avalanche.evaluation.metrics import loss_metrics
+    from avalanche.training.plugins import EvaluationPlugin
+
+    return EvaluationPlugin(loss_metrics(epoch=True),
+                            *segmentation_metrics(experience=True, stream=True),
+                            loggers=list(loggers))

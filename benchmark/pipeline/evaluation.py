@@ -1,0 +1,40 @@
+"""Score a network on evaluation streams: one :class:`Measurement` per stream and scene."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scenecl.benchmark.evaluate import score_model
+from scenecl.benchmark.pipeline.measurement import PRED, PSE, Measurement
+
+
+@dataclass(frozen=True)
+class EvalStream:
+    """Frames with ground truth: ``stream`` is ``test`` (a scene's held-out frames) or
+    ``pretrain_test`` (generalization); ``eval_scene`` the scene (``pretrain`` for the pool)."""
+
+    stream: str
+    eval_scene: str
+    images: np.ndarray
+    labels: np.ndarray
+
+
+def evaluate(model, streams: list[EvalStream], *, strategy: str, round: int, selection: str,
+             device=None, step: int = 0, cost: dict | None = None) -> list[Measurement]:
+    """Accuracy, mIoU, mean class accuracy of ``model`` (through an inference copy) on each
+    stream."""
+    return [
+        Measurement(strategy, round, PRED, selection, s.stream, s.eval_scene,
+                    score_model(model, s.images, s.labels, device=device).compute(),
+                    dict(cost or {}), step)
+        for s in streams
+    ]  # fmt: skip
+
+
+def pseudo_label_measurements(pl, *, strategy: str, round: int, scene: str,
+                              cost: dict | None = None) -> list[Measurement]:
+    """The scores of pseudo-labels against ground truth, on the test and adaptation frames."""
+    return [Measurement(strategy, round, PSE, "last", split, scene, pl.scores[split],
+                        dict(cost or {})) for split in ("test", "adapt")]  # fmt: skip

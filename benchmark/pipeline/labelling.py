@@ -1,0 +1,159 @@
+"""2D → 3D → 2D: fuse per-frame labels of a sequence in a semantic volume, render it back.
+
+:func:`fuse` is the one fusion loop, used by :func:`label_scene` (a benchmark scene at training
+resolution, cached) and by ``scenecl pseudo-label`` (a ScanNet folder at colour resolution).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from scenecl.benchmark.config import MappingConfig
+from scenecl.benchmark.data.cache import open_scene
+from scenecl.benchmark.data.frames import SceneFrames
+from scenecl.benchmark.files import save_npz_atomic
+from scenecl.benchmark.metrics import ConfusionMatrix
+from scenecl.mapping import PseudoLabelRenderer, SemanticVolume, apply_fallback, scale_intrinsics
+from scenecl.mapping.evidence import confidence as evidence_confidence
+
+GROUND_TRUTH_SOURCE = "gt"
+
+
+@dataclass
+class Observation:
+    """One frame to fuse: depth (metres or uint16 mm, as the volume takes it) with its
+    intrinsics, the camera-to-world pose, and NYU40 labels with their intrinsics."""
+
+    name: str
+    depth: np.ndarray
+    K_depth: np.ndarray
+    pose: np.ndarray
+    labels: np.ndarray
+    K_labels: np.ndarray
+
+
+@dataclass
+class Fusion:
+    volume: SemanticVolume
+    fused: list[str] = field(default_factory=list)  # frames that added evidence
+    empty: list[str] = field(default_factory=list)  # frames without usable depth
+    integrate_ms: list[float] = field(default_factory=list)
+
+
+def fuse(observations: Iterable[Observation], mapping: MappingConfig, desc: str | None = None,
+         progress: bool = True, total: int | None = None) -> Fusion:
+    """Integrate every observation into a new :class:`SemanticVolume`."""
+    out = Fusion(SemanticVolume.from_config(mapping))
+    for ob in tqdm(observations, desc=desc, total=total, leave=False, disable=not progress):
+        t0 = time.perf_counter()
+        ok = out.volume.integrate(ob.depth, ob.K_depth, ob.pose, ob.labels, ob.K_labels)
+        out.integrate_ms.append((time.perf_counter() - t0) * 1e3)
+        (out.fused if ok else out.empty).append(ob.name)
+    return out
+
+
+@dataclass
+class PseudoLabels:
+    """Pseudo-labels of one scene from one label source (a network, or ground truth)."""
+
+    scene: str
+    source: str  # weights hash of the labelling network, or "gt"
+    adapt: np.ndarray  # (N, H, W) uint8 NYU40 after fallback: the training targets
+    test: np.ndarray  # rendered at the test poses from the adaptation-frame map
+    confidence: np.ndarray  # (N, H, W) float16 rendered voxel confidence at adaptation poses
+    voxel_confidence: np.ndarray  # (V,) float16 confidence of every labelled voxel
+    scores: dict  # {"adapt": metrics, "test": metrics}; metrics vs ground truth
+    summary: dict  # mapping statistics (frames, voxels, map bytes, mean confidence)
+
+
+def _score(pred: np.ndarray, gt: np.ndarray) -> dict:
+    cm = ConfusionMatrix()
+    cm.update(pred, gt)
+    return cm.compute()
+
+
+def cache_key(frames: SceneFrames, source: str, mapping: MappingConfig, size) -> str:
+    blob = json.dumps([
+        source, frames.scene,
+        [[r.scene_dir, r.name] for r in frames.adapt.refs + frames.test.refs],
+        mapping.model_dump(mode="json"), list(size),
+    ])  # fmt: skip
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def label_scene(
+    frames: SceneFrames,
+    predict: Callable[[np.ndarray], np.ndarray] | None,
+    mapping: MappingConfig,
+    cache_dir: str | Path,
+    source: str,
+) -> PseudoLabels:
+    """Fuse ``predict(images)`` of the scene's adaptation frames (ground truth when ``predict``
+    is None) in one map per sequence, as in the paper, and render it at the adaptation and test
+    poses. The network's own predictions fill undefined pixels (``mapping.fallback``).
+
+    ``source`` names the label source (the network's weights hash) in the cache key: the result
+    is cached in ``cache_dir`` by (source, frames, mapping config, size)."""
+    size = frames.adapt.images.shape[1:3]
+    path = Path(cache_dir) / f"{frames.scene}-{cache_key(frames, source, mapping, size)}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in ("adapt", "test", "confidence", "voxel_confidence")}
+            return PseudoLabels(frames.scene, source, **arrays, **json.loads(str(z["meta"])))
+    gt_mode = predict is None
+    fused = frames.adapt.labels if gt_mode else predict(frames.adapt.images)
+    test_pred = None if gt_mode else predict(frames.test.images)
+    fallback = "ignore" if gt_mode else mapping.fallback
+    adapt = np.zeros_like(frames.adapt.labels)
+    test = np.zeros_like(frames.test.labels)
+    confidence = np.zeros(adapt.shape, np.float16)
+    voxel_confidence = []
+    summary = {"sequences": {}, "voxels": 0, "map_bytes": 0, "frames_integrated": 0}
+    for seq in sorted({r.scene_dir for r in frames.adapt.refs}):
+        scene = open_scene(seq)
+        k_label = scale_intrinsics(scene.intrinsic_color, scene.color_size, size)
+        idx = [i for i, r in enumerate(frames.adapt.refs) if r.scene_dir == seq]
+        fusion = fuse(
+            (Observation(frames.adapt.refs[i].name, scene.depth(frames.adapt.refs[i].name),
+                         scene.intrinsic_depth, frames.adapt.poses[i], fused[i], k_label)
+             for i in idx),
+            mapping, desc=f"mapping {scene.name}", total=len(idx),
+        )  # fmt: skip
+        volume = fusion.volume
+        summary["frames_integrated"] += len(fusion.fused)
+        renderer = PseudoLabelRenderer(volume, min_confidence=mapping.min_confidence)
+        for arrays, out, pred, conf_out in (
+            (frames.adapt, adapt, fused, confidence),
+            (frames.test, test, test_pred, None),
+        ):
+            for i, r in enumerate(arrays.refs):
+                if r.scene_dir != seq:
+                    continue
+                lab, conf = renderer.render(arrays.poses[i], k_label, size)
+                out[i] = lab if pred is None else apply_fallback(lab, pred[i], fallback)
+                if conf_out is not None:
+                    conf_out[i] = conf
+        _, counts = volume.labelled_voxels()
+        voxel_confidence.append(evidence_confidence(counts, mapping.measurement_prob))
+        summary["voxels"] += volume.num_voxels
+        summary["map_bytes"] += volume.memory_bytes()
+        summary["sequences"][scene.name] = {
+            "voxels": volume.num_voxels,
+            "mean_confidence": float(volume.mean_confidence()),
+        }
+    scores = {"adapt": _score(adapt, frames.adapt.labels), "test": _score(test, frames.test.labels)}
+    voxel_confidence = np.concatenate(voxel_confidence).astype(np.float16)
+    save_npz_atomic(
+        path, adapt=adapt, test=test, confidence=confidence, voxel_confidence=voxel_confidence,
+        meta=json.dumps({"scores": scores, "summary": summary}),
+    )  # fmt: skip
+    return PseudoLabels(frames.scene, source, adapt, test, confidence, voxel_confidence, scores,
+                        summary)

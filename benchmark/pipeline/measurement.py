@@ -1,0 +1,75 @@
+"""What a job measures: one :class:`Measurement` per (network or label source, stream, scene).
+
+A measurement names what was scored by four fields, never by a display name:
+
+- ``strategy``: the adaptation strategy (``adapt.strategies``), :data:`PRETRAINED` for the
+  un-adapted network, or :data:`GROUND_TRUTH` for labels fused from ground truth (GT-Pse);
+- ``round``: map-labelling rounds the network went through (0 = pre-trained). For pseudo-labels,
+  the round of the network whose predictions were fused (1-Pse is round 0);
+- ``kind``: ``pred`` (a network's predictions) or ``pse`` (pseudo-labels rendered from a map);
+- ``selection``: which checkpoint of training (``last``, ``oracle-best-epoch``).
+
+The paper's column names (2-Pred, URMA (last)) are made from these in the report
+(:mod:`scenecl.benchmark.report.names`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+PRETRAINED = "pretrained"
+GROUND_TRUTH = "ground_truth"
+PRED, PSE = "pred", "pse"
+
+# metrics.csv columns, in order
+COLUMNS = [
+    "run", "protocol", "job", "seed", "strategy", "scene", "round", "kind", "selection", "step",
+    "stream", "eval_scene", "accuracy", "miou", "mean_class_accuracy", "coverage", "pixels",
+    "train_frames", "test_frames", "wall_s", "grad_steps", "samples_seen", "peak_rss_mb",
+    "memory_bytes",
+]  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Scores of one network (or label source) on one stream of one scene.
+
+    ``stream``: ``test`` (the scene's held-out frames), ``adapt`` (its adaptation frames: only
+    pseudo-labels) or ``pretrain_test`` (the pre-training test split: generalization).
+    ``step``: position in the sequential protocol (0 otherwise). ``scores``: accuracy, miou,
+    mean_class_accuracy, coverage, pixels. ``cost``: frames, time, steps, memory of the job."""
+
+    strategy: str
+    round: int
+    kind: str
+    selection: str
+    stream: str
+    eval_scene: str
+    scores: dict
+    cost: dict = field(default_factory=dict)
+    step: int = 0
+
+    def row(self, **context) -> dict:
+        """The metrics.csv row; ``context``: run, protocol, job (its id), seed, scene."""
+        d = asdict(self)
+        scores, cost = d.pop("scores"), d.pop("cost")
+        keep = ("accuracy", "miou", "mean_class_accuracy", "coverage", "pixels")
+        return {**context, **d, **{k: scores[k] for k in keep if k in scores}, **cost}
+
+    @classmethod
+    def from_row(cls, row: dict) -> Measurement:
+        scores = {k: row[k] for k in ("accuracy", "miou", "mean_class_accuracy", "coverage",
+                                      "pixels") if k in row}  # fmt: skip
+        fields = {"strategy", "round", "kind", "selection", "stream", "eval_scene", "step"}
+        cost = {k: v for k, v in row.items() if k in COLUMNS and k not in fields
+                and k not in scores and k not in ("run", "protocol", "job", "seed", "scene")}
+        return cls(**{k: row[k] for k in fields}, scores=scores, cost=cost)
+
+    @property
+    def metric_prefix(self) -> str:
+        """MLflow metric names are ``<stream>/<prefix><metric>``: ``test/accuracy`` for a
+        network, ``test/pseudo_label_accuracy`` for pseudo-labels (``gt_pseudo_label_`` when
+        fused from ground truth)."""
+        if self.kind == PRED:
+            return ""
+        return "gt_pseudo_label_" if self.strategy == GROUND_TRUTH else "pseudo_label_"

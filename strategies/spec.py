@@ -1,0 +1,149 @@
+"""What a strategy is to the benchmark: a :class:`StrategySpec` registry entry.
+
+The runner, the pipeline and the report read a strategy's behaviour from its spec, never from its
+name: the factory that builds the Avalanche template, its config section, whether map-labelling
+rounds apply, whether it needs the replay memory, which checkpoint selections are evaluated, and
+the stem of its column in the paper's table.
+
+Three kinds of names are valid in ``adapt.strategies``:
+
+- a built-in: ``finetune``, ``replay``, ``urma`` (:data:`BUILTIN`);
+- ``avalanche:<Name>``: any Avalanche plugin or strategy on the shared recipe;
+- ``package.module:attribute``: a user's own strategy, where the attribute is a
+  :class:`StrategySpec`, or a factory ``(model, ctx) -> SupervisedTemplate``.
+
+This module imports no Avalanche: specs are resolved and validated before any job runs, and the
+factory is imported only when a job builds its strategy.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from scenecl.benchmark.errors import ConfigError
+
+AVALANCHE_PREFIX = "avalanche:"
+LAST = "last"
+ORACLE_BEST_EPOCH = "oracle-best-epoch"  # best epoch on the scene's test frames (the paper's URMA)
+SELECTIONS = (LAST, ORACLE_BEST_EPOCH)
+
+
+@dataclass(frozen=True)
+class StrategySpec:
+    """A registered adaptation strategy.
+
+    ``factory``: ``"package.module:function"`` or a callable ``(model, ctx) -> template``.
+    ``label``: the stem of its column: ``"Pred"`` gives 2-Pred, 3-Pred; ``"FT"`` gives 2-FT.
+    ``settings``: the name of its own section in ``adapt`` (e.g. ``"replay"``), if any.
+    ``map_rounds``: ``adapt.rounds`` applies (False: the strategy labels itself, one round).
+    ``needs_memory``: the context carries the replay memory (pre-training frames + ground truth).
+    ``selections``: checkpoint selections evaluated after training; the first is the network
+    that is saved and that later rounds start from.
+    ``primary``: the paper's method: its pseudo-labels are the plain ``k-Pse`` columns.
+    ``validate``: checks the config before any job runs (raises :class:`ConfigError`).
+    """
+
+    name: str
+    factory: str | Callable
+    label: str
+    settings: str | None = None
+    map_rounds: bool = True
+    needs_memory: bool = False
+    selections: tuple[str, ...] = (LAST,)
+    primary: bool = False
+    validate: Callable[[Any], None] | None = field(default=None, compare=False)
+
+    def __post_init__(self):
+        bad = [s for s in self.selections if s not in SELECTIONS]
+        if bad or not self.selections:
+            raise ValueError(f"strategy {self.name}: selections {self.selections}; "
+                             f"each must be one of {SELECTIONS}")
+
+    def rounds(self, cfg) -> int:
+        """Map-labelling rounds of this strategy in a run with config ``cfg``."""
+        return cfg.adapt.rounds_of(self.name) if self.map_rounds else 1
+
+    def build(self, model, ctx):
+        """The Avalanche template that adapts ``model`` (the factory, imported now)."""
+        factory = self.factory
+        if isinstance(factory, str):
+            factory = _import(factory, f"strategy {self.name}")
+        return factory(model, ctx)
+
+    def check(self, cfg) -> None:
+        if self.validate is not None:
+            self.validate(cfg)
+
+
+def _import(target: str, what: str):
+    module, _, attr = target.partition(":")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as e:
+        raise ConfigError(f"{what}: cannot import {target!r} ({e})") from None
+
+
+def _check_replay(cfg) -> None:
+    cfg.adapt.replay.memory_batch_size(cfg.adapt.batch_size)
+
+
+BUILTIN: dict[str, StrategySpec] = {
+    s.name: s
+    for s in (
+        StrategySpec("finetune", "scenecl.strategies.finetune:make_finetune", label="FT"),
+        StrategySpec("replay", "scenecl.strategies.replay:make_replay", label="Pred",
+                     settings="replay", needs_memory=True, primary=True, validate=_check_replay),
+        # URMA labels itself (per-frame self-training): map rounds do not apply. The paper
+        # reports its best epoch on the test frames (an oracle); its last epoch is reported too.
+        StrategySpec("urma", "scenecl.strategies.urma:make_urma", label="URMA", settings="urma",
+                     map_rounds=False, selections=(ORACLE_BEST_EPOCH, LAST)),
+    )
+}
+
+
+def resolve(name: str, key: str = "adapt.strategies") -> StrategySpec:
+    """The spec of a name in ``adapt.strategies`` (see the module docstring)."""
+    if name in BUILTIN:
+        return BUILTIN[name]
+    if name.startswith(AVALANCHE_PREFIX):
+        from scenecl.strategies.avalanche_baselines import avalanche_spec
+
+        return avalanche_spec(name)
+    if ":" in name and "." in name.partition(":")[0]:
+        target = _import(name, f"{key}: {name}")
+        if isinstance(target, StrategySpec):
+            return replace(target, name=name)  # jobs and adapt.rounds know it by this name
+        if callable(target):
+            label = getattr(target, "__name__", name).removeprefix("make_")
+            return StrategySpec(name, target, label=label)
+        raise ConfigError(f"{key}: {name} is neither a StrategySpec nor a factory function")
+    raise ConfigError(
+        f"{key}: unknown strategy {name!r}; valid: {', '.join(BUILTIN)}, "
+        f"{AVALANCHE_PREFIX}<Name> (e.g. avalanche:LwF) or package.module:factory"
+    )
+
+
+def resolve_all(cfg) -> dict[str, StrategySpec]:
+    """Every strategy of a run, resolved and validated: call before the first job runs."""
+    names = list(cfg.adapt.strategies)
+    if not names:
+        raise ConfigError("adapt.strategies is empty: name at least one strategy, e.g. [replay]")
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise ConfigError(f"adapt.strategies: {', '.join(dupes)} listed more than once")
+    specs = {n: resolve(n) for n in names}
+    if isinstance(cfg.adapt.rounds, dict):  # may name strategies this run leaves out
+        for n in cfg.adapt.rounds:
+            if n not in specs:
+                resolve(n, key="adapt.rounds")
+    stray = [k for k in cfg.adapt.plugin_args
+             if k not in names and AVALANCHE_PREFIX + k not in names]
+    if stray:
+        raise ConfigError(f"adapt.plugin_args: {', '.join(stray)} names no strategy in "
+                          f"adapt.strategies ({', '.join(names)})")
+    for spec in specs.values():
+        spec.check(cfg)
+    return specs

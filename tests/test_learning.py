@@ -1,0 +1,34 @@
+"""Every strategy steps its optimizer: its network's weights move. The check is shown to catch a
+strategy whose optimizer does not step (its step does nothing)."""
+
+import pytest
+import strategy_data as tiny
+import torch
+
+from scenecl.benchmark.pipeline.adaptation import adapt
+from scenecl.strategies import BUILTIN, resolve
+
+STRATEGIES = [*BUILTIN, "avalanche:LwF", "avalanche:EWC"]
+
+
+def trained_weights_moved(name: str, **adapt_settings) -> bool:
+    """Adapt a tiny network with strategy ``name``; did any parameter change? (Buffers such as
+    batch-norm statistics move without an optimizer step: only parameters count.)"""
+    cfg = tiny.tiny_config(plugin_args={"EWC": {"ewc_lambda": 1.0}}, **adapt_settings)
+    model = tiny.model()
+    before = [p.detach().clone() for p in model.parameters()]
+    ctx = tiny.context(cfg, memory=tiny.dataset(8, seed=3), pretrain_data=tiny.dataset(8, seed=3))
+    adapt(model, tiny.experience(8), resolve(name), ctx, oracle_frames=tiny.scene_frames())
+    return any(not torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("name", STRATEGIES)
+def test_every_strategy_updates_the_network(name):
+    assert trained_weights_moved(name)
+
+
+def test_the_check_catches_an_optimizer_that_does_not_step(monkeypatch):
+    with monkeypatch.context() as m:  # an optimizer whose step does nothing
+        m.setattr(torch.optim.SGD, "step", lambda self, closure=None: None)
+        for name in STRATEGIES:
+            assert not trained_weights_moved(name), name

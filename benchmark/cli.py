@@ -7,7 +7,9 @@ import argparse
 import functools
 import importlib
 import logging
+import signal
 import sys
+import traceback
 
 from scenecl import __version__
 from scenecl.benchmark.config import preset_names
@@ -103,15 +105,35 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     module, func = COMMANDS[args.command].split(":")
+    # a cluster scheduler stops a job with SIGTERM: the same clean stop as Ctrl-C
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return int(getattr(importlib.import_module(module), func)(args) or 0)
     except UserError as e:
-        print(f"scenecl {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return _fail(args, str(e))
+    except OSError as e:  # an output or cache location: read-only, full, a file for a folder
+        where = e.filename2 or e.filename or "a file"  # a rename names its target second
+        return _fail(args, f"{where}: {e.strerror or e}. Make it a writable folder with free "
+                     "space (or point runs_dir / results_dir / data.cache_dir elsewhere), then "
+                     "rerun the same command to resume")
     except KeyboardInterrupt:
         msg = f"scenecl {args.command}: interrupted; rerun the same command to resume"
         print(msg, file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _fail(args, message: str) -> int:
+    """One line on stderr (the traceback too with -v), exit code 2."""
+    if args.verbose:
+        traceback.print_exc()
+    print(f"scenecl {args.command}: error: {message}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -46,7 +46,8 @@ class DataConfig(Section):
     source: Literal["synthetic", "scannet"] = "synthetic"
     root: str = "data/synthetic"
     labels_tsv: str = "scannetv2-labels.combined.tsv"
-    scenes: list[str] = ["scene0000", "scene0001", "scene0002", "scene0003", "scene0004"]
+    scenes: list[str] = Field(["scene0000", "scene0001", "scene0002", "scene0003", "scene0004"],
+                              min_length=1, description="the adaptation scenes, in order")
     pretrain_scenes: list[str] | Literal["rest"] = "rest"
     pretrain_scene_range: tuple[int, int] | None = Field(
         None, description="inclusive scene numbers for 'rest', e.g. (11, 706) on ScanNet"
@@ -181,13 +182,13 @@ class AdaptConfig(Section):
 
 
 class TrackingConfig(Section):
-    uri: str | None = Field(None, description="None = sqlite file in the run directory")
+    uri: str | None = Field(None, description="None = the project's store, <runs_dir>/mlflow.db")
     experiment: str | None = None
 
 
 class Config(Section):
     name: str = "synthetic"
-    seeds: list[int] = [0]
+    seeds: list[int] = Field([0], min_length=1, description="every job runs once per seed")
     device: str = "auto"
     protocol: Literal["independent", "sequential"] = "independent"
     runs_dir: str = "runs"
@@ -225,11 +226,20 @@ def _set_path(tree: dict, dotted: str, value: Any) -> None:
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     """``["adapt.epochs=3", "data.scenes=[scene0000]"]`` → nested dict (values parsed as YAML)."""
     out: dict[str, Any] = {}
+    quote = 'quote the whole override, e.g. "data.scenes=[scene0000, scene0001]"'
     for item in items:
         key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"override {item!r} must look like key.sub=value")
-        _set_path(out, key.strip(), yaml.safe_load(raw) if raw.strip() else None)
+        if not sep or not key.strip():
+            hint = f"; a list split by the shell? {quote}" if item.rstrip().endswith(("]", "}")) \
+                else ""
+            raise ConfigError(f"override {item!r} must look like key.sub=value{hint}")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError as e:
+            problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+            raise ConfigError(f"override {item!r}: the value is not valid YAML ({problem}); "
+                              f"{quote}") from None
+        _set_path(out, key.strip(), value)
     return out
 
 

@@ -4,6 +4,10 @@
 (``<n>.png``, at label resolution); ``--checkpoint CKPT`` runs a network instead (colour resized
 to the checkpoint's training size, predicted ids upsampled back to label resolution, nearest).
 torch is imported only where a network runs.
+
+Scoring zero labelled pixels is an error naming what was scored, not an accuracy of 0. The
+scene's tolerated data problems (label ids the tsv does not list, ...) are warned about once
+and reported in the JSON output as ``data_issues``.
 """
 
 from __future__ import annotations
@@ -99,14 +103,21 @@ def read_prediction(path: Path, shape: tuple[int, int] | None = None) -> np.ndar
     return arr
 
 
-def _labelled_scene(scene_dir: str | Path) -> ScanNetScene:
-    scene = ScanNetScene(scene_dir)
+def _labelled_scene(scene_dir: str | Path | ScanNetScene) -> ScanNetScene:
+    scene = scene_dir if isinstance(scene_dir, ScanNetScene) else ScanNetScene(scene_dir)
     if not scene.has_labels:
         raise UserError(f"{scene.dir} has no label-filt/ folder: nothing to score against")
     return scene
 
 
-def score_prediction_dir(pred_dir: str | Path, scene_dir: str | Path):
+def _pseudo_label_hint(pred_dir: Path) -> str:
+    labels = pred_dir / "labels"
+    if (pred_dir / "summary.json").is_file() and labels.is_dir():
+        return f"; {pred_dir} is a `scenecl pseudo-label` output: pass --pred {labels}"
+    return ""
+
+
+def score_prediction_dir(pred_dir: str | Path, scene_dir: str | Path | ScanNetScene):
     """(confusion matrix, frames scored) of the PNGs in ``pred_dir`` against the scene."""
     scene = _labelled_scene(scene_dir)
     pred_dir = Path(pred_dir)
@@ -115,11 +126,12 @@ def score_prediction_dir(pred_dir: str | Path, scene_dir: str | Path):
     frames = set(scene.frames)
     names = sorted((p.stem for p in pred_dir.glob("*.png")), key=lambda n: (len(n), n))
     if not names:
-        raise UserError(f"{pred_dir} has no <frame>.png predictions")
+        raise UserError(f"{pred_dir} has no <frame>.png predictions{_pseudo_label_hint(pred_dir)}")
     unknown = [n for n in names if n not in frames]
     if unknown:
         raise UserError(f"{pred_dir}: {len(unknown)} PNG(s) name no frame of {scene.dir}, "
-                        f"e.g. {unknown[:3]}")
+                        f"e.g. {unknown[:3]}; the folder must hold <frame>.png predictions only"
+                        f"{_pseudo_label_hint(pred_dir)}")
 
     def pair(name: str):
         return read_prediction(pred_dir / f"{name}.png", scene.color_size), scene.label(name)
@@ -131,7 +143,7 @@ def score_prediction_dir(pred_dir: str | Path, scene_dir: str | Path):
     return cm, len(names)
 
 
-def score_checkpoint(ckpt_path: str | Path, scene_dir: str | Path, device="auto",
+def score_checkpoint(ckpt_path: str | Path, scene_dir: str | Path | ScanNetScene, device="auto",
                      batch_size: int = 16) -> tuple[ConfusionMatrix, int]:
     """(confusion matrix, frames scored) of a checkpoint's network on every frame of the scene."""
     from scenecl.benchmark.checkpoint import model_from_checkpoint
@@ -173,9 +185,26 @@ def format_table(scores: dict, title: str) -> str:
     return "\n".join(lines)
 
 
+def _nothing_labelled(scene: ScanNetScene, what: str, n: int) -> str:
+    """Why ``n`` frames of ``scene`` have no labelled pixel, from what the reader counted."""
+    issues = scene.issues
+    why = []
+    if issues.get("label_pixels_unmapped"):
+        ids = sorted(scene.unmapped_ids)
+        why.append(f"{issues['label_pixels_unmapped']} pixels have raw ids that "
+                   f"{scene.labels_tsv} does not list (e.g. {ids[:5]}): add them to it")
+    if issues.get("label_pixels_mapped_to_0"):
+        why.append(f"{issues['label_pixels_mapped_to_0']} pixels have ids the tsv maps to "
+                   "nyu40id 0")
+    because = "; ".join(why) if why else "the label-filt images are all 0 (unlabeled)"
+    return (f"{what}: nothing to score: the {n} frames' ground truth in {scene.dir / 'label-filt'} "
+            f"has no labelled pixel ({because})")
+
+
 def cli(args) -> int:
+    scene = _labelled_scene(args.scene)
     if args.pred:
-        cm, n = score_prediction_dir(args.pred, args.scene)
+        cm, n = score_prediction_dir(args.pred, scene)
         source = args.pred
     else:
         device = "auto"
@@ -183,10 +212,15 @@ def cli(args) -> int:
             from scenecl.benchmark.config import load_config
 
             device = load_config(args.config, args.overrides).device
-        cm, n = score_checkpoint(args.checkpoint, args.scene, device)
+        cm, n = score_checkpoint(args.checkpoint, scene, device)
         source = args.checkpoint
-    scores = cm.compute(ignore_undefined=args.ignore_undefined)
+    what = f"{source} on {scene.dir}"
+    if not cm.labelled_pixels:  # the message has the counts: no warning before it
+        raise UserError(_nothing_labelled(scene, what, n))
+    issues = scene.warn_issues()
+    scores = cm.compute(ignore_undefined=args.ignore_undefined, what=what)
     scores["frames"] = n
+    scores["data_issues"] = issues
     if args.json:
         print(json.dumps(scores, indent=1))
     else:

@@ -58,14 +58,26 @@ def save_npz_atomic(path: str | Path, compressed: bool = True, **arrays) -> None
         (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
 def sweep_temp_files(folder: str | Path) -> int:
-    """Remove temp files that killed processes left under ``folder``; returns how many."""
+    """Remove the temp files (see :func:`temp_path`) that killed processes left under ``folder``;
+    those of running processes stay. Returns how many were removed."""
     folder = Path(folder)
     if not folder.is_dir():
         return 0
     n = 0
     for p in folder.rglob(".*.tmp*"):
-        if p.is_file():
+        pid = p.name.split(".tmp")[0].rsplit(".", 1)[-1]
+        if p.is_file() and pid.isdigit() and not _alive(int(pid)):
             with contextlib.suppress(OSError):
                 p.unlink()
                 n += 1

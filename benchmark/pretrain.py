@@ -27,6 +27,7 @@ from tqdm import tqdm
 from scenecl.benchmark import tracking
 from scenecl.benchmark.augment import augment
 from scenecl.benchmark.checkpoint import (
+    CorruptCheckpointError,
     check_compatible,
     load_checkpoint,
     load_weights,
@@ -278,11 +279,26 @@ def ensure_pretrained(cfg: Config, force: bool = False) -> Path:
         if force:
             model.unlink(missing_ok=True)
             (out / "last.pt").unlink(missing_ok=True)
+        # damaged files of the cache are made again, not reported: they are the cache's own
+        _discard_if_corrupt(model, "cached pre-trained network", "pre-training it again")
         if not model.is_file():
+            _discard_if_corrupt(out / "last.pt", "pre-training resume file",
+                                "pre-training restarts from its first epoch")
             train(cfg, out)
         else:
             log.info("using cached pre-trained network %s", model)
     return model
+
+
+def _discard_if_corrupt(path: Path, what: str, then: str) -> None:
+    """Delete ``path`` with a warning if it is not a readable checkpoint."""
+    if not path.is_file():
+        return
+    try:
+        load_checkpoint(path)
+    except CorruptCheckpointError as e:
+        log.warning("%s %s is damaged (%s): deleted, %s", what, path, e.found, then)
+        path.unlink(missing_ok=True)
 
 
 def _gap_rows(cfg: Config, path: Path, device) -> list[tuple[str, dict]]:

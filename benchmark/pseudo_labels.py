@@ -2,22 +2,36 @@
 
     scenecl pseudo-label --scene data/synthetic/scans/scene0000_00 --labels gt --out OUT
     scenecl pseudo-label --scene DIR --labels pred:PRED_DIR --out OUT --fallback prediction
+    scenecl evaluate --pred OUT/labels --scene DIR
 
 ``--labels gt`` fuses ``label-filt`` (mapped to NYU40): GT-Pse, the upper bound. ``pred:DIR``
 fuses uint8 NYU40 PNGs ``DIR/<frame>.png`` of any resolution (read as the colour camera, its
-intrinsics scaled to the PNG size). Every frame with a valid pose gets ``OUT/<frame>.png``
-(uint8 NYU40 at the colour resolution; 0 = undefined), also frames whose depth was unusable.
-``fallback: prediction`` fills undefined pixels from the frame's own prediction (resampled to
-the colour resolution by nearest neighbour); with ``gt`` there is no prediction, so undefined
-pixels stay 0. Also written: ``mesh.ply`` (NYU40 colours), ``confidence.ply`` (viridis: dark =
-uncertain, yellow = certain, grey = no evidence), ``preview.png`` (three frames: image, ground
-truth, pseudo-label) and ``summary.json``.
+intrinsics scaled to the PNG size). ``fallback: prediction`` fills undefined pixels from the
+frame's own prediction (resampled to the colour resolution by nearest neighbour); with ``gt``
+there is no prediction, so undefined pixels stay 0.
+
+Output layout::
+
+    OUT/labels/<frame>.png   every frame with a valid pose (also those whose depth was
+                             unusable): uint8 NYU40 at the colour resolution, 0 = undefined.
+                             Only frame PNGs: ``scenecl evaluate --pred OUT/labels`` scores them,
+                             ``--labels pred:OUT/labels`` fuses them again
+    OUT/mesh.ply             the map's mesh in NYU40 colours
+    OUT/confidence.ply       viridis: dark = uncertain, yellow = certain, grey = no evidence
+    OUT/preview.png          three frames: image, ground truth, pseudo-label
+    OUT/summary.json         frames fused, rendered and skipped (with reasons), timings, map
+                             size, agreement with ground truth, the data problems counted
+
+``labels/`` is written under a temporary name and appears complete; ``summary.json`` comes last.
+An ``OUT`` that holds an earlier result is refused (frames of two runs would mix): pick a new or
+empty folder, or delete the old result.
 """
 
 from __future__ import annotations
 
-import json
 import logging
+import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,11 +45,15 @@ from scenecl.benchmark.config import MappingConfig, load_config
 from scenecl.benchmark.data.scannet import ScanNetScene
 from scenecl.benchmark.errors import BadFrameError, ConfigError, UserError
 from scenecl.benchmark.evaluate import read_prediction
+from scenecl.benchmark.files import write_json_atomic
 from scenecl.benchmark.pipeline.labelling import Observation, fuse
 from scenecl.benchmark.report.figures import label_grid
 from scenecl.mapping import PseudoLabelRenderer, apply_fallback, scale_intrinsics
 
 log = logging.getLogger(__name__)
+
+LABELS = "labels"  # OUT/labels/<frame>.png
+EXTRAS = ("summary.json", "mesh.ply", "confidence.ply", "preview.png")
 
 
 @dataclass(frozen=True)
@@ -52,6 +70,10 @@ class LabelSource:
             d = Path(spec[5:])
             if not d.is_dir():
                 raise UserError(f"--labels {spec}: {d} is not a folder of <frame>.png predictions")
+            if (d / LABELS).is_dir() and (d / "summary.json").is_file() \
+                    and not any(p.stem.isdigit() for p in d.glob("*.png")):
+                raise UserError(f"--labels {spec}: {d} is a `scenecl pseudo-label` output; its "
+                                f"frame PNGs are in {d / LABELS}: pass pred:{d / LABELS}")
             return cls(d)
         raise UserError(f"--labels {spec!r}: use 'gt' or 'pred:DIR'")
 
@@ -81,6 +103,42 @@ def mapping_section(cfg_mapping: MappingConfig, **flags) -> MappingConfig:
         raise ConfigError(f"invalid mapping option: {errs}") from None
 
 
+def check_out_dir(out: Path) -> None:
+    """Refuse an output folder that holds an earlier result (or is not a folder)."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; pick a folder for the output")
+    if not out.is_dir():
+        return
+    found = [n for n in (LABELS, *EXTRAS) if (out / n).exists()]
+    found += sorted(p.name for p in out.glob("*.png") if p.stem.isdigit())[:3]  # older layout
+    if found:
+        raise UserError(f"--out {out} holds an earlier result ({', '.join(found[:4])}); its frames "
+                        "would mix with this run's: pick a new or empty folder, or delete the "
+                        "old result")
+
+
+def _nothing_fused(scene: ScanNetScene, skipped: dict[str, str], mapping: MappingConfig,
+                   what: str) -> str:
+    """Why no frame of ``scene`` could be fused, counted by reason."""
+    reasons: dict[str, int] = {}
+    for r in skipped.values():
+        key = r if r in ("invalid pose", "no valid depth") else "unreadable"
+        reasons[key] = reasons.get(key, 0) + 1
+    parts = []
+    if reasons.get("invalid pose"):
+        parts.append(f"{reasons['invalid pose']} have an invalid (-inf) pose")
+    if reasons.get("no valid depth"):
+        eight = scene.issues.get("depth_8bit_frames", 0)
+        parts.append(f"{reasons['no valid depth']} have no depth reading within "
+                     f"[{mapping.depth_min}, {mapping.depth_max}] m (mapping.depth_min/max)"
+                     + (f", {eight} of them 8-bit depth PNGs (ScanNet depth is uint16 "
+                        "millimetres)" if eight else ""))
+    if reasons.get("unreadable"):
+        first = next(r for r in skipped.values() if r not in ("invalid pose", "no valid depth"))
+        parts.append(f"{reasons['unreadable']} were skipped as unreadable (e.g. {first})")
+    return f"{scene.dir}: {what}: of its {len(scene.frames)} frames, " + "; ".join(parts)
+
+
 def pseudo_label_scene(
     scene: ScanNetScene,
     source: LabelSource,
@@ -89,8 +147,10 @@ def pseudo_label_scene(
     on_bad_frame: str = "error",
     progress: bool = True,
 ) -> dict:
-    """Fuse, mesh and render one scene; writes the outputs and returns the summary."""
+    """Fuse, mesh and render one scene; writes the outputs (layout: module docstring) and
+    returns the summary."""
     out = Path(out_dir)
+    check_out_dir(out)
     out.mkdir(parents=True, exist_ok=True)
     K_depth, K_color = scene.intrinsic_depth, scene.intrinsic_color
     color_size = scene.color_size
@@ -116,7 +176,8 @@ def pseudo_label_scene(
             poses[name] = pose
 
     if not poses:
-        raise UserError(f"{scene.dir}: no frame has a valid pose; nothing to map")
+        raise UserError(_nothing_fused(scene, skipped, mapping, "no frame has a valid pose, "
+                                       "nothing to map"))
     predicted: set[str] = set()  # frames whose prediction could be read: the fallback
 
     def observations():
@@ -134,10 +195,29 @@ def pseudo_label_scene(
 
     fusion = fuse(observations(), mapping, desc=f"fusing {scene.name}", progress=progress,
                   total=len(poses))
-    volume = fusion.volume
     skipped.update({name: "no valid depth" for name in fusion.empty})
     if not fusion.fused:
-        raise UserError(f"{scene.dir}: no frame could be fused (see the skipped frames above)")
+        raise UserError(_nothing_fused(scene, skipped, mapping, "no frame could be fused"))
+    labels_dir = out / f".{LABELS}.{os.getpid()}.tmp"  # appears as OUT/labels when complete
+    shutil.rmtree(labels_dir, ignore_errors=True)
+    labels_dir.mkdir()
+    try:
+        summary = _render(scene, source, out, labels_dir, poses, predicted, fusion, mapping,
+                          skipped, progress)
+        os.replace(labels_dir, out / LABELS)
+    finally:
+        shutil.rmtree(labels_dir, ignore_errors=True)
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+def _render(scene: ScanNetScene, source: LabelSource, out: Path, labels_dir: Path,
+            poses: dict[str, np.ndarray], predicted: set[str], fusion, mapping: MappingConfig,
+            skipped: dict[str, str], progress: bool) -> dict:
+    """Mesh and render the fused map at every pose into ``labels_dir``; write the extras into
+    ``out``; return the summary."""
+    K_color, color_size = scene.intrinsic_color, scene.color_size
+    volume = fusion.volume
     t0 = time.perf_counter()
     renderer = PseudoLabelRenderer(volume, min_confidence=mapping.min_confidence)
     mesh_s = time.perf_counter() - t0
@@ -157,7 +237,7 @@ def pseudo_label_scene(
             agreement += _agreement(scene, name, labels)
         if fallback == "prediction" and name in predicted:
             labels = apply_fallback(labels, source.read(scene, name), "prediction")
-        Image.fromarray(labels).save(out / f"{name}.png")
+        Image.fromarray(labels).save(labels_dir / f"{name}.png")
         if name in shown:
             preview += _preview_frame(scene, name, labels)
 
@@ -170,9 +250,10 @@ def pseudo_label_scene(
                    title=f"{scene.name}: {what} fused in 3D and rendered back")
     renderer.mesh.save(out / "mesh.ply", colors="labels")
     renderer.mesh.save(out / "confidence.ply", colors="confidence")
-    summary = {
+    return {
         "scene": scene.name,
         "labels": "gt" if source.is_gt else f"pred:{source.pred_dir}",
+        "labels_dir": LABELS,
         "frames": len(scene.frames),
         "frames_integrated": len(fusion.fused),
         "frames_rendered": len(render_ms),
@@ -194,9 +275,8 @@ def pseudo_label_scene(
         "mesh_vertices": len(renderer.mesh.vertices),
         "mesh_triangles": len(renderer.mesh),
         "mapping": mapping.model_dump(mode="json"),
+        "data_issues": scene.warn_issues(),  # counts: scenecl.benchmark.data.scannet.ISSUE_KEYS
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
 
 
 def _preview_frame(scene: ScanNetScene, name: str, labels: np.ndarray) -> list[tuple]:
@@ -253,9 +333,11 @@ def cli(args) -> int:
             f"against ground truth: {s['gt_defined_fraction']:.1%} of labelled pixels defined, "
             f"{s['gt_accuracy_defined']:.1%} of those correct"
         )
+    out = Path(args.out)
     lines.append(
-        f"wrote {s['frames_rendered']} pseudo-label PNGs, mesh.ply, confidence.ply and "
-        f"summary.json to {args.out}"
+        f"wrote {s['frames_rendered']} pseudo-label PNGs to {out / LABELS} (score them with "
+        f"`scenecl evaluate --pred {out / LABELS} --scene {scene.dir}`); mesh.ply, "
+        f"confidence.ply, preview.png and summary.json to {out}"
     )
     print("\n".join(lines))
     return 0

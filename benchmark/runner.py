@@ -12,32 +12,40 @@ everything. ``results/<run>/metrics.csv`` is rebuilt from the records, then the 
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import json
 import logging
+import os
+import socket
+import time
 from pathlib import Path
 
 import yaml
 
 from scenecl.benchmark.config import Config, load_config, save_config
 from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.files import atomic_open, save_npz_atomic, write_json_atomic
+from scenecl.benchmark.files import (
+    atomic_open,
+    save_npz_atomic,
+    sweep_temp_files,
+    write_json_atomic,
+)
 from scenecl.benchmark.pipeline.job import (
     Job,
-    JobEnv,
     JobInputs,
     JobOutputs,
     JobResult,
     dependency,
     plan,
-    run_job,
 )
 from scenecl.benchmark.pipeline.measurement import COLUMNS, PRED, Measurement
 from scenecl.benchmark.tracking import (
     Tracker,
+    TrackingError,
     check_reachable,
     local_artifacts,
-    make_avalanche_logger,
     measurement_metrics,
     tracking_uri,
 )
@@ -57,9 +65,43 @@ def cli(args) -> int:
 
 
 def read_record(path: Path) -> dict | None:
+    """A job's record, or None if it has none; a damaged one (a torn or edited file) is None
+    too: the job is redone."""
     if not path.is_file():
         return None
-    return json.loads(path.read_text())
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        log.warning("job record %s is damaged (%s): the job is redone", path, e)
+        return None
+    if not isinstance(rec, dict) or not isinstance(rec.get("rows"), list):
+        log.warning("job record %s is damaged (no rows): the job is redone", path)
+        return None
+    return rec
+
+
+@contextlib.contextmanager
+def run_lock(path: Path, run_name: str):
+    """One ``scenecl run`` per run name at a time: a second one is refused, naming the first."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise UserError(f"run {run_name!r} is in progress ({holder}); wait for it to end, "
+                            "or pick another --run-name") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"PID {os.getpid()} on {socket.gethostname()}")
+        f.flush()
+        try:
+            yield
+        finally:
+            f.seek(0)
+            f.truncate()
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 class Runner:
@@ -73,12 +115,12 @@ class Runner:
         self.results_dir = Path(cfg.results_dir) / run_name
         self.tracking_uri = tracking_uri
         self.jobs = plan(cfg, self.specs)
-        self._check_same_config()
+        self.tracker: Tracker | None = None
 
     # -- bookkeeping ----------------------------------------------------------------------
     def _check_same_config(self) -> None:
         path = self.run_dir / "config.yaml"
-        if path.is_file() and not self.force:
+        if path.is_file():
             old = yaml.safe_load(path.read_text())
             if old != self.cfg.to_dict():
                 raise UserError(
@@ -88,6 +130,17 @@ class Runner:
                 )
         save_config(self.cfg, path)
         save_config(self.cfg, self.results_dir / "config.yaml")
+
+    def _move_aside(self) -> None:
+        """``--force``: the earlier run (files and MLflow runs) is kept under another name."""
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        aside = f"{self.run_name}.replaced-{stamp}"
+        for folder in (self.run_dir, self.results_dir):
+            if folder.exists():
+                folder.rename(folder.with_name(aside))
+                print(f"--force: moved the earlier {folder} to {folder.with_name(aside)}",
+                      flush=True)
+        self.tracker.retire(aside)
 
     def record_path(self, job: Job) -> Path:
         return self.run_dir / "jobs" / f"{job.id}.json"
@@ -99,43 +152,68 @@ class Runner:
         return self.run_dir / "memory" / f"{job.id}.npz"
 
     def done(self, job: Job) -> bool:
-        """Finished earlier with this config (a record of another config is redone)."""
-        if self.force:
-            return False
+        """Finished earlier with this config, and its checkpoint is intact (a record of another
+        config, or a job whose checkpoint is damaged, is redone)."""
         rec = read_record(self.record_path(job))
-        return rec is not None and rec.get("config_hash") == self.cfg.hash()
+        if rec is None or rec.get("config_hash") != self.cfg.hash():
+            return False
+        if job.is_reference:
+            return True
+        from scenecl.benchmark.checkpoint import CorruptCheckpointError, load_checkpoint
+
+        path = self.ckpt_path(job)
+        try:  # non-finite weights are not redone: the same job would make them again
+            load_checkpoint(path) if path.is_file() else None
+        except CorruptCheckpointError as e:
+            log.warning("job %s is redone: its checkpoint is damaged (%s)", job.id, e)
+            return False
+        if not path.is_file():
+            log.warning("job %s is redone: its checkpoint %s is missing", job.id, path)
+            return False
+        return True
 
     # -- the run --------------------------------------------------------------------------
     def run(self) -> Path:
-        from tqdm import tqdm
+        """Run what is left of the plan, then write and log the results. Every step of the end
+        is redone by a rerun, so a run interrupted there is completed."""
+        with run_lock(self.run_dir.parent / f".{self.run_name}.lock", self.run_name):
+            self.tracker = Tracker(self.tracking_uri, self.run_name, self.cfg.tracking.experiment,
+                                   local_artifacts(self.tracking_uri, self.cfg.runs_dir))
+            try:
+                if self.force:
+                    self._move_aside()
+                self._check_same_config()
+                for folder in (self.run_dir, self.results_dir):
+                    sweep_temp_files(folder)
+                todo = [j for j in self.jobs if not self.done(j)]
+                log.info("run %s: %d jobs, %d to do", self.run_name, len(self.jobs), len(todo))
+                self.tracker.log_config(self.cfg.to_dict())
+                if todo:
+                    self._prepare()
+                    self._run_here(todo)
+                else:
+                    print(f"run {self.run_name}: all {len(self.jobs)} jobs finished earlier "
+                          "(--force redoes)")
+                self._log_untracked()
+                path = self.write_metrics()
+                self._log_results(self.write_report())
+            except BaseException as e:
+                status = "KILLED" if isinstance(e, KeyboardInterrupt) else "FAILED"
+                with contextlib.suppress(TrackingError):
+                    self.tracker.end(status)
+                raise
+            self.tracker.end()
+        return path
 
-        todo = [j for j in self.jobs if not self.done(j)]
-        log.info("run %s: %d jobs, %d to do", self.run_name, len(self.jobs), len(todo))
-        if not todo:
-            print(f"run {self.run_name}: all {len(self.jobs)} jobs finished earlier "
-                  "(--force redoes)")
-            path = self.write_metrics()
-            self.write_report()
-            return path
-        env = self._setup()
-        try:
-            for job in tqdm(todo, desc=f"run {self.run_name}", unit="job"):
-                self._run_job(job, env)
-        except BaseException:
-            self.tracker.end("KILLED")
-            raise
-        path = self.write_metrics()
+    def _log_results(self, report_files: list[Path]) -> None:
         parent = self.tracker.parent_id
         for name in ("metrics.csv", "sequential.csv", "config.yaml"):
             if (self.results_dir / name).is_file():
                 self.tracker.log_artifact(parent, self.results_dir / name)
         if (self.run_dir / "figures_data").is_dir():  # lets `scenecl report --tracking-uri` draw
-            self.tracker.client.log_artifacts(parent, str(self.run_dir / "figures_data"),
-                                              "figures_data")
-        for f in self.write_report():
+            self.tracker.log_artifacts(parent, self.run_dir / "figures_data", "figures_data")
+        for f in report_files:
             self.tracker.log_artifact(parent, f, "report")
-        self.tracker.end()
-        return path
 
     def write_report(self) -> list[Path]:
         """Tables, statistics and figures of the run into results/<run> (``scenecl report``)."""
@@ -147,23 +225,22 @@ class Runner:
         print(f"report: {len(report.files)} files in {report.out}")
         return report.files
 
-    def _setup(self) -> JobEnv:
+    def _prepare(self) -> None:
+        """What every job needs, before the first: the data (generated if synthetic), every
+        scene present, the pre-trained network (trained if not cached)."""
         from scenecl.benchmark.checkpoint import load_checkpoint
-        from scenecl.benchmark.data.frames import FrameStore
         from scenecl.benchmark.data.prepare import ensure_dataset
-        from scenecl.benchmark.device import configure_threads, resolve_device
+        from scenecl.benchmark.data.splits import adaptation_split
+        from scenecl.benchmark.device import configure_threads
         from scenecl.benchmark.pretrain import ensure_pretrained
 
         configure_threads()
-        device = resolve_device(self.cfg.device)
         ensure_dataset(self.cfg)
+        for scene in self.cfg.data.scenes:
+            adaptation_split(self.cfg, scene)
         self.pretrained = ensure_pretrained(self.cfg)
-        self.tracker = Tracker(self.tracking_uri, self.run_name, self.cfg.tracking.experiment,
-                               local_artifacts(self.tracking_uri, self.cfg.runs_dir))
-        self.tracker.log_config(self.cfg.to_dict())
         extra = load_checkpoint(self.pretrained).get("extra") or {}
         self.tracker.link_pretraining(extra.get("mlflow_run_id"))
-        return JobEnv(device=device, frames=FrameStore(self.cfg))
 
     def inputs(self, job: Job) -> JobInputs:
         """The job's input checkpoints: the one it starts from, and the scene memories that
@@ -180,27 +257,77 @@ class Runner:
                          start=self.pretrained if prev is None else self.ckpt_path(prev),
                          scene_memory=memory)
 
-    def _run_job(self, job: Job, env: JobEnv) -> None:
+    def _tags(self, job: Job) -> dict[str, str]:
         spec = self.specs.get(job.strategy)
         selections = spec.selections if spec else ("last",)
-        tags = {**job.tags, "protocol": self.cfg.protocol, "run": self.run_name,
-                "kind": PRED, "selection": selections[0]}
-        run_id = self.tracker.start_run(job.id, tags, params=self.cfg.to_dict())
-        env.loggers = [make_avalanche_logger(self.tracker, run_id)]
-        try:
-            result = run_job(self.cfg, job, self.inputs(job),
-                             JobOutputs(self.ckpt_path(job), self.memory_path(job)), env)
-            self._log(job, run_id, result, tags)
-        except BaseException:
-            self.tracker.end_run(run_id, "FAILED")
-            raise
+        return {**job.tags, "protocol": self.cfg.protocol, "run": self.run_name, "kind": PRED,
+                "selection": selections[0]}
+
+    def _run_here(self, todo: list[Job]) -> None:
+        """Run the jobs one after another in this process (in plan order: each after the job
+        it starts from)."""
+        from tqdm import tqdm
+
+        from scenecl.benchmark.data.frames import FrameStore
+        from scenecl.benchmark.device import resolve_device
+        from scenecl.benchmark.pipeline.job import JobEnv, run_job
+        from scenecl.benchmark.tracking import make_avalanche_logger
+
+        env = JobEnv(device=resolve_device(self.cfg.device), frames=FrameStore(self.cfg))
+        for job in tqdm(todo, desc=f"run {self.run_name}", unit="job"):
+            run_id, tags = self.start_job(job)
+            env.loggers = [make_avalanche_logger(self.tracker, run_id)]
+            try:
+                result = run_job(self.cfg, job, self.inputs(job), self.outputs(job), env)
+            except BaseException as e:
+                self.fail_job(run_id, "KILLED" if isinstance(e, KeyboardInterrupt) else "FAILED",
+                              error=f"{type(e).__name__}: {e}")
+                raise
+            self.record_job(job, run_id, tags, result)
+
+    def outputs(self, job: Job) -> JobOutputs:
+        return JobOutputs(self.ckpt_path(job), self.memory_path(job))
+
+    def start_job(self, job: Job) -> tuple[str, dict]:
+        """The job's MLflow run (id, tags), before it runs."""
+        tags = self._tags(job)
+        return self.tracker.start_run(job.id, tags, params=self.cfg.to_dict()), tags
+
+    def fail_job(self, run_id: str, status: str = "FAILED", **tags: str) -> None:
+        with contextlib.suppress(TrackingError):
+            for k, v in tags.items():
+                self.tracker.client.set_tag(run_id, f"scenecl.{k}", v[:5000])
+            self.tracker.end_run(run_id, status)
+
+    def record_job(self, job: Job, run_id: str, tags: dict, result: JobResult) -> None:
+        """Keep what a finished job returned: figure data, its record (first, whatever MLflow
+        does next), then its MLflow run."""
         self._save_figure_data(job, result.figures)
         rows = [m.row(run=self.run_name, protocol=self.cfg.protocol, job=job.id, seed=job.seed,
                       scene=job.scene) for m in result.measurements]
-        write_json_atomic(self.record_path(job), {
-            "job": job.tags, "config_hash": self.cfg.hash(), "rows": rows,
-            "pseudo_labels_from": result.labelled_by})  # fmt: skip
+        record = {"job": job.tags, "config_hash": self.cfg.hash(), "rows": rows,
+                  "pseudo_labels_from": result.labelled_by, "data_issues": result.data_issues,
+                  "tracked": False}
+        write_json_atomic(self.record_path(job), record)
+        self._log(job, run_id, result, tags)
         self.tracker.end_run(run_id)
+        write_json_atomic(self.record_path(job), {**record, "tracked": True})
+
+    def _log_untracked(self) -> None:
+        """Log the jobs whose records MLflow never received (the server was lost after the job
+        finished): from their records, without redoing them."""
+        for job in self.jobs:
+            path = self.record_path(job)
+            rec = read_record(path)
+            if rec is None or rec.get("tracked", True):
+                continue
+            tags = self._tags(job)
+            run_id = self.tracker.start_run(job.id, tags, params=self.cfg.to_dict())
+            result = JobResult([Measurement.from_row(r) for r in rec["rows"]])
+            self._log(job, run_id, result, tags)
+            self.tracker.end_run(run_id)
+            write_json_atomic(path, {**rec, "tracked": True})
+            log.info("logged job %s to MLflow from its record", job.id)
 
     def _log(self, job: Job, run_id: str, result: JobResult, tags: dict) -> None:
         """Measurements into the job's run; a network of another checkpoint selection into a

@@ -40,9 +40,39 @@ def tracking_uri(cfg, override: str | None = None) -> str:
     return override or cfg.tracking.uri or default_tracking_uri(cfg.runs_dir)
 
 
+class TrackingError(UserError):
+    """The tracking store failed (after retries); finished jobs are kept."""
+
+
+SCHEMES = ("http", "https", "sqlite", "file", "postgresql", "mysql", "mssql", "databricks")
+RETRIES = 3  # attempts of each tracking call before giving up
+RETRY_WAIT_S = 1.0  # doubled after every failed attempt
+
+
+def _check_local_store(uri: str, path: Path) -> None:
+    """A SQLite or file store must be creatable where the URI points."""
+    folder = path if uri.startswith("file:") else path.parent
+    existing = next((p for p in (folder, *folder.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise UserError(f"tracking URI {uri}: {existing} is a file, not a folder; point "
+                        "--tracking-uri (or tracking.uri) elsewhere")
+    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(f"tracking URI {uri}: {existing} is not writable; point --tracking-uri "
+                        "(or tracking.uri) to a writable location")
+
+
 def check_reachable(uri: str, timeout: float = 5.0) -> None:
-    """Fail fast, before any work starts, if an HTTP tracking server does not answer."""
+    """Fail fast, before any work starts, if the tracking URI cannot work: an unknown scheme, a
+    local store that cannot be created, an HTTP server that does not answer."""
     parsed = urlparse(uri)
+    if parsed.scheme not in SCHEMES:
+        raise UserError(
+            f"tracking URI {uri!r}: unknown scheme {parsed.scheme or '(none)'!r}; use "
+            "sqlite:///path/mlflow.db, http://host:port (an `mlflow server`) or file:///path"
+        )
+    if parsed.scheme in ("sqlite", "file"):
+        _check_local_store(uri, Path(urlparse(uri).path))
+        return
     if parsed.scheme not in ("http", "https"):
         return
     url = uri.rstrip("/") + "/health"
@@ -146,23 +176,57 @@ def measurement_metrics(measurements, job_scene: str) -> list[tuple[dict[str, fl
 
 
 class Tracker:
-    """The MLflow side of one ``scenecl run``: its parent run and the nested runs of its jobs."""
+    """The MLflow side of one ``scenecl run``: its parent run and the nested runs of its jobs.
+
+    Every call is retried :data:`RETRIES` times; then a :class:`TrackingError` says which server
+    failed at what (the run's job records keep everything: a rerun logs what is missing)."""
 
     def __init__(self, uri: str, run_name: str, experiment: str | None = None,
                  artifacts: str | Path | None = None):
         self.uri = uri
         self.client = client(uri)
-        self.experiment_id = experiment_id(self.client, experiment or EXPERIMENT, artifacts)
         self.run_name = run_name
-        self.parent_id = self._parent()
+        self.experiment_id = self._retry("open the experiment", experiment_id, self.client,
+                                         experiment or EXPERIMENT, artifacts)
+        self.parent_id = self._retry("find or create the run", self._parent)
+
+    def _retry(self, what: str, fn, *args, **kwargs):
+        wait = RETRY_WAIT_S
+        for attempt in range(RETRIES):
+            try:
+                return fn(*args, **kwargs)
+            except Exception as e:  # noqa: BLE001 - any store failure: retried, then reported
+                if attempt == RETRIES - 1:
+                    reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else \
+                        type(e).__name__
+                    raise TrackingError(
+                        f"MLflow tracking at {self.uri} failed to {what} ({reason}); the "
+                        "finished jobs are saved: rerun the same command to resume"
+                    ) from None
+                time.sleep(wait)
+                wait *= 2
 
     def _search(self, filter_string: str):
-        return self.client.search_runs([self.experiment_id], filter_string, max_results=1000)
+        scoped = f"tags.`{RUN_NAME_TAG}` = '{self.run_name}' and {filter_string}"
+        return self.client.search_runs([self.experiment_id], scoped, max_results=1000)
+
+    def retire(self, new_name: str) -> int:
+        """Rename this run's MLflow runs (``--force`` keeps them under ``new_name``); the next
+        parent run of this name is a new one. Returns how many were renamed."""
+        def rename():
+            runs = self.client.search_runs(
+                [self.experiment_id], f"tags.`{RUN_NAME_TAG}` = '{self.run_name}'",
+                max_results=50_000)
+            for r in runs:
+                self.client.set_tag(r.info.run_id, RUN_NAME_TAG, new_name)
+            return len(runs)
+
+        n = self._retry("rename the earlier runs", rename)
+        self.parent_id = self._retry("create the run", self._parent)
+        return n
 
     def _parent(self) -> str:
-        found = self._search(
-            f"tags.`{RUN_NAME_TAG}` = '{self.run_name}' and tags.`{KIND_TAG}` = 'parent'"
-        )
+        found = self._search(f"tags.`{KIND_TAG}` = 'parent'")
         if found:
             run_id = found[0].info.run_id
             self.client.update_run(run_id, status="RUNNING")
@@ -174,40 +238,51 @@ class Tracker:
         return run.info.run_id
 
     def log_config(self, config: dict) -> None:
-        existing = set(self.client.get_run(self.parent_id).data.params)  # resumed: logged
-        log_params(self.client, self.parent_id, config, skip=existing)
+        def log():
+            existing = set(self.client.get_run(self.parent_id).data.params)  # resumed: logged
+            log_params(self.client, self.parent_id, config, skip=existing)
+
+        self._retry("log the config", log)
 
     def link_pretraining(self, pretrain_run_id: str | None) -> None:
         if pretrain_run_id:
-            self.client.set_tag(self.parent_id, PRETRAIN_RUN_TAG, pretrain_run_id)
+            self._retry("tag the run", self.client.set_tag, self.parent_id, PRETRAIN_RUN_TAG,
+                        pretrain_run_id)
 
     def start_run(self, name: str, tags: dict[str, str], parent: str | None = None,
                   params: dict | None = None) -> str:
         """A nested run (under ``parent``, default the run's parent). A run of the same name left
         RUNNING by a killed process is marked KILLED."""
-        for old in self._search(f"tags.`{JOB_TAG}` = '{name}'"):
-            if old.info.status == "RUNNING":
-                self.client.set_terminated(old.info.run_id, status="KILLED")
-        run = self.client.create_run(
-            self.experiment_id, run_name=name,
-            tags={"mlflow.parentRunId": parent or self.parent_id, RUN_NAME_TAG: self.run_name,
-                  JOB_TAG: name, KIND_TAG: "job", **source_tags("scenecl run"), **tags},
-        )  # fmt: skip
-        if params:
-            log_params(self.client, run.info.run_id, params)
-        return run.info.run_id
+        def start():
+            for old in self._search(f"tags.`{JOB_TAG}` = '{name}'"):
+                if old.info.status == "RUNNING":
+                    self.client.set_terminated(old.info.run_id, status="KILLED")
+            run = self.client.create_run(
+                self.experiment_id, run_name=name,
+                tags={"mlflow.parentRunId": parent or self.parent_id,
+                      RUN_NAME_TAG: self.run_name, JOB_TAG: name, KIND_TAG: "job",
+                      **source_tags("scenecl run"), **tags},
+            )  # fmt: skip
+            if params:
+                log_params(self.client, run.info.run_id, params)
+            return run.info.run_id
+
+        return self._retry(f"start the run of {name}", start)
 
     def log_metrics(self, run_id: str, metrics: dict[str, float], step: int = 0) -> None:
-        log_metrics(self.client, run_id, metrics, step)
+        self._retry("log metrics", log_metrics, self.client, run_id, metrics, step)
 
     def log_artifact(self, run_id: str, path: str | Path, subdir: str | None = None) -> None:
-        self.client.log_artifact(run_id, str(path), subdir)
+        self._retry(f"log {Path(path).name}", self.client.log_artifact, run_id, str(path), subdir)
+
+    def log_artifacts(self, run_id: str, folder: str | Path, subdir: str | None = None) -> None:
+        self._retry(f"log {folder}", self.client.log_artifacts, run_id, str(folder), subdir)
 
     def end_run(self, run_id: str, status: str = "FINISHED") -> None:
-        self.client.set_terminated(run_id, status=status)
+        self._retry("close a run", self.client.set_terminated, run_id, status=status)
 
     def end(self, status: str = "FINISHED") -> None:
-        self.client.set_terminated(self.parent_id, status=status)
+        self.end_run(self.parent_id, status)
 
 
 def make_avalanche_logger(tracker: Tracker, run_id: str):

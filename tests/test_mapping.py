@@ -423,9 +423,9 @@ def test_gt_pse_reproduces_ground_truth(smoke_scenes, tmp_path, noise, min_acc, 
     assert s["frames_integrated"] == len(valid) and s["frames_rendered"] == len(valid)
     for key in ("integrate_ms_median", "render_ms_median", "map_bytes", "voxels"):
         assert s[key] > 0
-    png = np.asarray(Image.open(tmp_path / f"{valid[0]}.png"))
+    png = np.asarray(Image.open(tmp_path / "labels" / f"{valid[0]}.png"))
     assert png.dtype == np.uint8 and png.shape == scene.color_size
-    assert not (tmp_path / f"{invalid[0]}.png").exists()
+    assert not (tmp_path / "labels" / f"{invalid[0]}.png").exists()
     for ply in ("mesh.ply", "confidence.ply"):
         assert o3d.io.read_triangle_mesh(str(tmp_path / ply)).has_vertex_colors()
 
@@ -449,8 +449,8 @@ def test_pseudo_label_from_predictions_with_fallback(smoke_scenes, tmp_path):
     fill = _pseudo_label(scene.dir, tmp_path / "fill", "--labels", f"pred:{pred_dir}",
                          "--fallback", "prediction", "--min-confidence", "0.3")
     assert ignore["fallback"] == "ignore" and fill["mapping"]["min_confidence"] == 0.3
-    a = np.asarray(Image.open(tmp_path / "ignore" / f"{valid[3]}.png"))
-    b = np.asarray(Image.open(tmp_path / "fill" / f"{valid[3]}.png"))
+    a = np.asarray(Image.open(tmp_path / "ignore" / "labels" / f"{valid[3]}.png"))
+    b = np.asarray(Image.open(tmp_path / "fill" / "labels" / f"{valid[3]}.png"))
     assert a.shape == b.shape == scene.color_size
     assert (b > 0).mean() > (a > 0).mean() and (b > 0).mean() > 0.99
     # Where the pseudo-label was undefined, the fallback is the prediction (upsampled).
@@ -472,7 +472,7 @@ def test_bad_frames_error_or_skip(smoke_scenes, tmp_path):
     assert main([*args, "--out", str(tmp_path / "a")]) == 2  # BadFrameError, clear message
     s = _pseudo_label(scene_dir, tmp_path / "b", "--labels", "gt", "data.on_bad_frame=skip")
     assert "3" in s["frames_skipped"] and "corrupt" in s["skip_reasons"]["3"]
-    assert (tmp_path / "b" / "3.png").exists()  # its pose is fine: it is still rendered
+    assert (tmp_path / "b" / "labels" / "3.png").exists()  # its pose is fine: it is still rendered
     assert main([*args, "--out", str(tmp_path / "c"), "--voxel-size", "-1"]) == 2
     assert main(["pseudo-label", "--scene", str(scene_dir), "--labels", "pred:/nonexistent",
                  "--out", str(tmp_path / "d")]) == 2

@@ -2,6 +2,7 @@
 figures and the CLI, on small hand-made metrics tables whose numbers can be checked by hand."""
 
 import re
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -15,16 +16,27 @@ from scenecl.benchmark.report import cost, paper, plots, sequential, stats, tabl
 from scenecl.benchmark.report.sources import RunData, from_results
 
 # the paper's LaTeX source, next to the repository: <repo root>/../shared/paper/
-PAPER_TEX = (
-    Path(__file__).resolve().parents[1] / ".." / "shared" / "paper"
-    / "frey2022_continual_adaptation_2d3d.tex"
-).resolve()  # fmt: skip
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = Path("shared") / "paper" / "frey2022_continual_adaptation_2d3d.tex"
+
+
+def paper_candidates() -> list[Path]:
+    """``../shared`` beside the project root; for a clone of a local checkout (a CI-style fresh
+    clone), also beside the checkout it was cloned from."""
+    found = [(ROOT / ".." / PAPER).resolve()]
+    origin = subprocess.run(["git", "-C", str(ROOT), "remote", "get-url", "origin"],
+                            capture_output=True, text=True, timeout=10).stdout.strip()
+    if origin and Path(origin).is_dir():
+        found.append((Path(origin) / ".." / PAPER).resolve())
+    return found
 
 
 def read_paper_tex() -> str:
-    if not PAPER_TEX.is_file():
-        pytest.fail(f"the paper's LaTeX source is missing: looked for {PAPER_TEX}")
-    return PAPER_TEX.read_text()
+    for path in paper_candidates():
+        if path.is_file():
+            return path.read_text()
+    looked = ", ".join(map(str, paper_candidates()))
+    pytest.fail(f"the paper's LaTeX source is missing: looked for {looked}")
 
 
 # method → (strategy, round, selection, {(stream, scene): (acc seed 0, acc seed 1)}); mIoU = acc/2

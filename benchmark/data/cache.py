@@ -3,6 +3,11 @@
 Epochs then read memory-mapped uint8 arrays instead of re-decoding JPEGs. The cache key is a hash
 of the frame list, each file's size and modification time, and the resolution, so edited or
 re-exported frames are decoded again.
+
+Tolerated data problems of the decoded frames (label ids the tsv does not list, 8-bit depth,
+extension case, skipped bad frames: :data:`scenecl.benchmark.data.scannet.ISSUE_KEYS`) are
+counted per sequence in :attr:`FrameArrays.issues`, kept beside the arrays (``issues.json``) and
+warned about once per sequence and process, also when the frames come from the cache.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ import logging
 import os
 import shutil
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
@@ -22,7 +27,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from scenecl.benchmark.data.scannet import ScanNetScene
+from scenecl.benchmark.data.scannet import ScanNetScene, add_issues, describe_issues
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import BadFrameError
 from scenecl.benchmark.files import temp_path
@@ -30,18 +35,45 @@ from scenecl.mapping.camera import resize_labels
 
 log = logging.getLogger(__name__)
 
+CACHE_VERSION = "2"  # 2: depth in the key, issues.json
+MAX_WARNING_LINES = 5  # sequences warned about one by one; more are summed up in one line
+_warned: set[str] = set()  # warnings already given in this process
+
 
 @dataclass
 class FrameArrays:
-    """Frames at training resolution. ``labels`` are NYU40 ids (0 where a scene has none)."""
+    """Frames at training resolution. ``labels`` are NYU40 ids (0 where a scene has none).
+
+    ``issues``: per sequence (``scene0000_00``) with any, the counts of tolerated data problems
+    (keys: :data:`scenecl.benchmark.data.scannet.ISSUE_KEYS`), e.g.
+    ``{"scene0000_00": {"label_frames_unmapped": 3, "label_pixels_unmapped": 5120}}``;
+    :attr:`issue_counts` sums them over sequences."""
 
     images: np.ndarray  # (N, H, W, 3) uint8
     labels: np.ndarray  # (N, H, W) uint8
     poses: np.ndarray  # (N, 4, 4) float64 camera-to-world
     refs: list[FrameRef]
+    issues: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.refs)
+
+    @property
+    def issue_counts(self) -> dict[str, int]:
+        total: dict[str, int] = {}
+        for counts in self.issues.values():
+            add_issues(total, counts)
+        return total
+
+
+def merge_issues(*arrays: FrameArrays) -> dict[str, dict[str, int]]:
+    """The :attr:`FrameArrays.issues` of several frame sets (a scene's adapt and test splits)
+    summed per sequence, e.g. for a job's record."""
+    out: dict[str, dict[str, int]] = {}
+    for a in arrays:
+        for seq, counts in a.issues.items():
+            add_issues(out.setdefault(seq, {}), counts)
+    return out
 
 
 @lru_cache(maxsize=256)
@@ -50,11 +82,11 @@ def open_scene(scene_dir: str) -> ScanNetScene:
 
 
 def _fingerprint(refs: list[FrameRef], size: tuple[int, int]) -> str:
-    h = hashlib.sha256(json.dumps(list(size)).encode())
+    h = hashlib.sha256(json.dumps([CACHE_VERSION, *size]).encode())
     for r in refs:
         scene = open_scene(r.scene_dir)
         h.update(f"{r.scene_dir}/{r.name}".encode())
-        for kind in ("color", "label-filt", "pose"):
+        for kind in ("color", "depth", "label-filt", "pose"):
             p = scene.path(kind, r.name)
             try:
                 st = p.stat()
@@ -77,6 +109,7 @@ def _decode(ref: FrameRef, size: tuple[int, int]):
     if pose is None:
         raise BadFrameError(f"{scene.path('pose', ref.name)}: pose is invalid (-inf)")
     image = resize_image(scene.color(ref.name), size)
+    scene.check_depth(ref.name)  # read later by the mapping: missing or 8-bit depth shows now
     if scene.has_labels:
         labels = resize_labels(scene.label(ref.name), size)
     else:
@@ -99,11 +132,14 @@ def load_frames(
     folder = Path(cache_dir) / "frames" / key
     if (folder / "refs.json").is_file():
         kept = [FrameRef(*r) for r in json.loads((folder / "refs.json").read_text())]
+        report = _read_issues(folder)
+        _warn(report["warnings"])
         return FrameArrays(
             images=np.load(folder / "images.npy", mmap_mode="r"),
             labels=np.load(folder / "labels.npy", mmap_mode="r"),
             poses=np.load(folder / "poses.npy"),
             refs=kept,
+            issues=report["issues"],
         )
 
     images = np.empty((len(refs), *size, 3), np.uint8)
@@ -124,7 +160,9 @@ def load_frames(
         for _ in tqdm(pool.map(work, range(len(refs))), total=len(refs), desc=desc, leave=False):
             pass
     kept = [r for r, k in zip(refs, ok, strict=True) if k]
-    arrays = FrameArrays(images[ok], labels[ok], poses[ok], kept)
+    issues, warnings = _issues(refs, ok, desc)
+    _warn(warnings)
+    arrays = FrameArrays(images[ok], labels[ok], poses[ok], kept, issues)
 
     # A whole folder appears at once (atomic_path replaces single files only).
     tmp = temp_path(folder)
@@ -134,9 +172,51 @@ def load_frames(
         np.save(tmp / "images.npy", arrays.images)
         np.save(tmp / "labels.npy", arrays.labels)
         np.save(tmp / "poses.npy", arrays.poses)
+        (tmp / "issues.json").write_text(json.dumps({"issues": issues, "warnings": warnings}))
         (tmp / "refs.json").write_text(json.dumps([[r.scene_dir, r.name] for r in kept]))
         with contextlib.suppress(OSError):  # another process finished the same cache first
             os.replace(tmp, folder)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return arrays
+
+
+def _issues(refs: list[FrameRef], ok: np.ndarray, desc: str):
+    """(issue counts per sequence, warning lines) of the frames ``refs``; ``ok`` marks the ones
+    that were decoded (the others were skipped)."""
+    by_seq: dict[str, list[int]] = {}
+    for i, r in enumerate(refs):
+        by_seq.setdefault(r.scene_dir, []).append(i)
+    issues: dict[str, dict[str, int]] = {}
+    lines: list[str] = []
+    for seq_dir, idx in by_seq.items():
+        scene = open_scene(seq_dir)
+        counts = scene.issues_of(refs[i].name for i in idx if ok[i])
+        add_issues(counts, {"frames_skipped": int((~ok[idx]).sum())})
+        if counts:
+            issues[scene.name] = counts
+            line = scene.describe_issues(counts, frames=len(idx))
+            if line:
+                lines.append(f"{desc}: {line}")
+    if len(lines) > MAX_WARNING_LINES:
+        total: dict[str, int] = {}
+        for counts in issues.values():
+            add_issues(total, counts)
+        summary = describe_issues(f"{desc}: {len(lines)} sequences", total, frames=len(refs))
+        lines = [f"{summary} (per sequence: issues.json in the frame cache)"]
+    return issues, lines
+
+
+def _read_issues(folder: Path) -> dict:
+    try:
+        report = json.loads((folder / "issues.json").read_text())
+        return {"issues": dict(report["issues"]), "warnings": list(report["warnings"])}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {"issues": {}, "warnings": []}
+
+
+def _warn(lines: list[str]) -> None:
+    for line in lines:
+        if line not in _warned:
+            _warned.add(line)
+            log.warning("%s", line)

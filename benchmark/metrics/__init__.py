@@ -4,6 +4,11 @@ Inputs are NYU40 ids: 0 in the target = unlabeled (ignored); 0 in the prediction
 (e.g. a pseudo-label the map could not render), which counts as wrong unless
 ``ignore_undefined=True`` excludes those pixels. Arrays may be numpy arrays or torch tensors; for
 tensors the counting runs on the tensor's device and only the small matrix is copied back.
+
+Scoring nothing: :meth:`ConfusionMatrix.compute` returns 0.0 scores over zero pixels (what a
+metric of a batch without labelled pixels needs); where a user asked for the scores (``scenecl
+evaluate``, a table cell), pass ``what=`` and zero scored pixels raise
+:class:`NothingToScoreError` naming it instead.
 """
 
 from __future__ import annotations
@@ -13,7 +18,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from scenecl.benchmark.errors import UserError
 from scenecl.mapping.nyu40 import NUM_CLASSES
+
+
+class NothingToScoreError(UserError):
+    """Scores were asked for over zero labelled (or, ignoring undefined predictions, zero
+    scored) pixels."""
 
 
 def _is_tensor(x) -> bool:
@@ -84,14 +95,32 @@ class ConfusionMatrix:
     def reset(self) -> None:
         self.mat[:] = 0
 
-    def compute(self, ignore_undefined: bool = False) -> dict:
-        """Scores as fractions in [0, 1]; 0.0 where nothing was labelled.
+    @property
+    def labelled_pixels(self) -> int:
+        """Pixels with a ground-truth label (target != 0)."""
+        return int(self.mat[1:].sum())
+
+    def scored_pixels(self, ignore_undefined: bool = False) -> int:
+        """Pixels the scores count: the labelled ones, less those predicted 0 if ignored."""
+        return int(self.mat[1:, 1:].sum() if ignore_undefined else self.mat[1:].sum())
+
+    def compute(self, ignore_undefined: bool = False, what: str | None = None) -> dict:
+        """Scores as fractions in [0, 1]; 0.0 where nothing was labelled, unless ``what`` (the
+        name of what was scored, for the message) is given: then zero scored pixels raise
+        :class:`NothingToScoreError`.
 
         ``accuracy`` = correct / scored pixels; ``miou`` = mean IoU over classes with at least
         one scored ground-truth pixel; ``per_class_iou`` / ``per_class_accuracy`` keyed by NYU40
         id (only those classes); ``coverage`` = labelled pixels with a defined (non-0)
         prediction / labelled pixels; ``pixels`` = number of scored pixels.
         """
+        if what is not None and not self.scored_pixels(ignore_undefined):
+            if self.labelled_pixels:
+                why = (f"all {self.labelled_pixels} labelled pixels are predicted 0 (undefined) "
+                       "and ignore_undefined leaves none; score them without it")
+            else:
+                why = "no pixel has a ground-truth label (all are 0 = unlabeled)"
+            raise NothingToScoreError(f"{what}: nothing to score: {why}")
         labelled = self.mat[1:]  # rows with target != 0
         scored = labelled[:, 1:] if ignore_undefined else labelled
         tp = np.diag(labelled[:, 1:]).astype(np.float64)

@@ -27,7 +27,8 @@ def evaluate(model, streams: list[EvalStream], *, strategy: str, round: int, sel
     stream."""
     return [
         Measurement(strategy, round, PRED, selection, s.stream, s.eval_scene,
-                    score_model(model, s.images, s.labels, device=device).compute(),
+                    score_model(model, s.images, s.labels, device=device).compute(
+                        what=f"the {s.stream} frames of {s.eval_scene}"),
                     dict(cost or {}), step)
         for s in streams
     ]  # fmt: skip

@@ -114,6 +114,7 @@ class JobResult:
     scene_memory: Path | None = None
     figures: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # npz → arrays
     summaries: dict = field(default_factory=dict)  # pseudo-label scores and mapping statistics
+    data_issues: dict = field(default_factory=dict)  # {sequence: {issue: count}} of its frames
 
 
 @dataclass
@@ -171,12 +172,15 @@ def label_with(cfg: Config, frames: SceneFrames, model, device) -> PseudoLabels:
 def run_job(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
             env: JobEnv) -> JobResult:
     """Run one job (seeded by its identity) and return what it measured and made."""
+    from scenecl.benchmark.data.cache import merge_issues
     from scenecl.benchmark.device import seed_everything
 
     t0 = time.perf_counter()
     seed_everything(job.seed_value)
     result = reference_job(cfg, job, inputs, env) if job.is_reference else \
         adapt_scene(cfg, job, inputs, outputs, env)
+    frames = env.frames.scene(job.scene)
+    result.data_issues = merge_issues(frames.adapt, frames.test)
     wall = round(time.perf_counter() - t0, 2)
     for i, m in enumerate(result.measurements):  # the job's wall time and peak memory
         cost = {"wall_s": wall, "peak_rss_mb": round(peak_rss_mb(), 1)} | m.cost
@@ -232,7 +236,6 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
     """One adaptation job, top to bottom: label the scene with the network it starts from,
     adapt on the pseudo-labels, score every checkpoint selection, save, label again."""
     from scenecl.benchmark.checkpoint import save_checkpoint
-    from scenecl.benchmark.evaluate import predict
     from scenecl.benchmark.pipeline.adaptation import adapt
     from scenecl.benchmark.scenario import scene_experience
     from scenecl.strategies.spec import resolve
@@ -240,42 +243,50 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
     spec = resolve(job.strategy)
     model = _load(cfg, inputs.start, env.device)
     frames = env.frames.scene(job.scene)
-    pl = label_with(cfg, frames, model, env.device)  # (r)-Pse: labels of the starting network
-    ms, figures = [], {}
-    if job.round > 1:
-        ms += pseudo_label_measurements(pl, strategy=job.strategy, round=job.round - 1,
-                                        scene=job.scene)
-        if job.round - 1 == 1:
-            figures["consistency"] = _consistency(pl, figure_frames(frames)[0], job.strategy, 1)
+    pl = label_with(cfg, frames, model, env.device)  # the labels of the starting network
+    ms = [] if job.round == 1 else pseudo_label_measurements(  # round 1: the reference job's
+        pl, strategy=job.strategy, round=job.round - 1, scene=job.scene)
     memory, memory_bytes = replay_memory(cfg, inputs, env)
     ctx = _context(cfg, job, env, memory if spec.needs_memory else None, memory)
     adapted = adapt(model, scene_experience(frames.adapt.images, pl.adapt, job.scene), spec,
                     ctx, oracle_frames=frames)
     cost = {**adapted.cost, "memory_bytes": memory_bytes if spec.needs_memory else 0,
             "train_frames": len(frames.adapt), "test_frames": len(frames.test)}
-    streams = eval_streams(cfg, job, env)
     step = cfg.data.scenes.index(job.scene) if cfg.protocol == "sequential" else 0
     for selection in spec.selections[::-1]:  # the saved (first) selection is evaluated last
         model.load_state_dict(adapted.states[selection])
-        ms += evaluate(model, streams, strategy=job.strategy, round=job.round,
-                       selection=selection, device=env.device, step=step, cost=cost)
-    if spec.primary and job.round == 1:
-        idx = figure_frames(frames)
-        figures["qualitative"] = {figure_key("pred", job.strategy, 1): predict(
-            model, frames.adapt.images[idx], 16, env.device)}
+        ms += evaluate(model, eval_streams(cfg, job, env), strategy=job.strategy,
+                       round=job.round, selection=selection, device=env.device, step=step,
+                       cost=cost)
     save_checkpoint(outputs.checkpoint, model, cfg.model, tuple(cfg.data.image_size),
                     config=cfg.to_dict(), epoch=job.round,
                     metrics={m.stream: m.scores["accuracy"] for m in ms})
     kept = keep_scene_memory(cfg, job, spec, frames, pl, outputs.scene_memory)
+    final = None
     if spec.map_rounds and job.round == spec.rounds(cfg):  # (R+1)-Pse of the final network
         final = label_with(cfg, frames, model, env.device)
         ms += pseudo_label_measurements(final, strategy=job.strategy, round=job.round,
                                         scene=job.scene)
-        if job.round == 1:
-            figures["consistency"] = _consistency(final, figure_frames(frames)[0],
-                                                  job.strategy, 1)
     return JobResult(ms, labelled_by=pl.source, checkpoint=outputs.checkpoint,
-                     scene_memory=kept, figures=figures)
+                     scene_memory=kept, figures=_figures(job, spec, frames, model, pl, final,
+                                                         env.device))
+
+
+def _figures(job: Job, spec: StrategySpec, frames: SceneFrames, model, start: PseudoLabels,
+             final: PseudoLabels | None, device) -> dict:
+    """The figures' data of an adaptation job: the map fused from the round-1 network's
+    predictions (consistency), and the primary strategy's round-1 predictions (qualitative)."""
+    from scenecl.benchmark.evaluate import predict
+
+    figures = {}
+    idx = figure_frames(frames)
+    round1 = start if job.round == 2 else final if job.round == 1 else None
+    if round1 is not None:
+        figures["consistency"] = _consistency(round1, idx[0], job.strategy, 1)
+    if spec.primary and job.round == 1:
+        figures["qualitative"] = {figure_key("pred", job.strategy, 1): predict(
+            model, frames.adapt.images[idx], 16, device)}
+    return figures
 
 
 def _context(cfg: Config, job: Job, env: JobEnv, memory, pretrain_data):

@@ -74,10 +74,10 @@ class PseudoLabels:
     summary: dict  # mapping statistics (frames, voxels, map bytes, mean confidence)
 
 
-def _score(pred: np.ndarray, gt: np.ndarray) -> dict:
+def _score(pred: np.ndarray, gt: np.ndarray, what: str) -> dict:
     cm = ConfusionMatrix()
     cm.update(pred, gt)
-    return cm.compute()
+    return cm.compute(what=what)
 
 
 def cache_key(frames: SceneFrames, source: str, mapping: MappingConfig, size) -> str:
@@ -149,7 +149,9 @@ def label_scene(
             "voxels": volume.num_voxels,
             "mean_confidence": float(volume.mean_confidence()),
         }
-    scores = {"adapt": _score(adapt, frames.adapt.labels), "test": _score(test, frames.test.labels)}
+    scores = {split: _score(out, getattr(frames, split).labels,
+                            f"the pseudo-labels of the {split} frames of {frames.scene}")
+              for split, out in (("adapt", adapt), ("test", test))}
     voxel_confidence = np.concatenate(voxel_confidence).astype(np.float16)
     save_npz_atomic(
         path, adapt=adapt, test=test, confidence=confidence, voxel_confidence=voxel_confidence,

@@ -74,6 +74,39 @@ def method_order(methods, meta: Meta) -> list[str]:
     return sorted(set(methods), key=key)
 
 
+def _no_rows(source: str) -> str:
+    """What an empty metrics table means: from the run's job records when ``scenecl run`` wrote
+    it (``config.yaml`` beside it names the runs folder), else that no run filled it."""
+    import json
+
+    import yaml
+
+    path = Path(source)
+    config = path.parent / "config.yaml"
+    if not (path.is_file() and config.is_file()):
+        return (f"{source} has no rows: it was not written by a finished `scenecl run` (no "
+                "config.yaml beside it); run `scenecl run` to fill it")
+    try:
+        runs_dir = (yaml.safe_load(config.read_text()) or {}).get("runs_dir", "runs")
+    except (OSError, yaml.YAMLError):
+        runs_dir = "runs"
+    jobs = Path(runs_dir) / path.parent.name / "jobs"
+    records = sorted(jobs.glob("*.json"))
+    issues: dict[str, int] = {}
+    for r in records:
+        try:
+            for counts in (json.loads(r.read_text()).get("data_issues") or {}).values():
+                for k, v in counts.items():
+                    issues[k] = issues.get(k, 0) + int(v)
+        except (OSError, ValueError, AttributeError, TypeError):
+            continue
+    data = "; their data: " + ", ".join(f"{k} {v}" for k, v in sorted(issues.items())) \
+        if issues else ""
+    return (f"{source} has no rows although `scenecl run` wrote it: the run's {len(records)} job "
+            f"record(s) in {jobs} hold no measurement{data}. Rerun the same `scenecl run` "
+            "command with --force to redo its jobs")
+
+
 def check_metrics(df: pd.DataFrame, source: str = "metrics.csv") -> pd.DataFrame:
     """Validate and normalise a metrics table (types, string scene names)."""
     df = from_legacy(df)
@@ -85,7 +118,7 @@ def check_metrics(df: pd.DataFrame, source: str = "metrics.csv") -> pd.DataFrame
             "it with `scenecl run`"
         )
     if df.empty:
-        raise UserError(f"{source} has no rows; run `scenecl run` to fill it")
+        raise UserError(_no_rows(source))
     df = df.copy()
     df["round"] = pd.to_numeric(df["round"], errors="coerce")
     if df["round"].isna().any():

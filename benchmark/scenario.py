@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import logging
 
 import numpy as np
 import torch
@@ -40,8 +39,6 @@ from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
 from scenecl.benchmark.data.frames import FrameStore
 from scenecl.benchmark.pipeline.job import label_with
-
-log = logging.getLogger(__name__)
 
 
 def dominant_class(labels: np.ndarray) -> list[int]:

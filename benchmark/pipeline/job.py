@@ -120,7 +120,7 @@ class JobResult:
 @dataclass
 class JobEnv:
     """What a process lends its jobs: the device, the frames (memoised, read-only), and the
-    MLflow logger factory of the job's run (``None``: no tracking)."""
+    Avalanche loggers of the job's MLflow run (none: no tracking)."""
 
     device: object
     frames: FrameStore
@@ -246,8 +246,9 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
     pl = label_with(cfg, frames, model, env.device)  # the labels of the starting network
     ms = [] if job.round == 1 else pseudo_label_measurements(  # round 1: the reference job's
         pl, strategy=job.strategy, round=job.round - 1, scene=job.scene)
-    memory, memory_bytes = replay_memory(cfg, inputs, env)
-    ctx = _context(cfg, job, env, memory if spec.needs_memory else None, memory)
+    pretrain_data, pretrain_bytes = pretrain_memory(cfg, env)
+    memory, memory_bytes = replay_memory(cfg, inputs, pretrain_data, pretrain_bytes)
+    ctx = _context(cfg, job, env, memory if spec.needs_memory else None, pretrain_data)
     adapted = adapt(model, scene_experience(frames.adapt.images, pl.adapt, job.scene), spec,
                     ctx, oracle_frames=frames)
     cost = {**adapted.cost, "memory_bytes": memory_bytes if spec.needs_memory else 0,
@@ -311,14 +312,13 @@ def pretrain_memory(cfg: Config, env: JobEnv):
     return segmentation_dataset(images, labels), images.nbytes + labels.nbytes
 
 
-def replay_memory(cfg: Config, inputs: JobInputs, env: JobEnv):
-    """The pre-training memory plus, in the sequential protocol, up to
+def replay_memory(cfg: Config, inputs: JobInputs, memory, nbytes: int):
+    """The pre-training ``memory`` (of ``nbytes``) plus, in the sequential protocol, up to
     ``replay.scene_memory_size`` pseudo-labelled samples kept by earlier scenes' jobs."""
     from avalanche.benchmarks.utils import concat_datasets
 
     from scenecl.benchmark.scenario import segmentation_dataset
 
-    memory, nbytes = pretrain_memory(cfg, env)
     slots = cfg.adapt.replay.scene_memory_size
     if not inputs.scene_memory or not slots:
         return memory, nbytes

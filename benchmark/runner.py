@@ -200,7 +200,7 @@ class Runner:
             except BaseException as e:
                 status = "KILLED" if isinstance(e, KeyboardInterrupt) else "FAILED"
                 with contextlib.suppress(TrackingError):
-                    self.tracker.end(status)
+                    self.tracker.stop_all(status)
                 raise
             self.tracker.end()
         return path

@@ -284,6 +284,16 @@ class Tracker:
     def end(self, status: str = "FINISHED") -> None:
         self.end_run(self.parent_id, status)
 
+    def stop_all(self, status: str) -> None:
+        """A stopped run: its parent and every nested run still RUNNING get ``status``
+        (an interrupt may come between any two calls of a job's logging)."""
+        def stop():
+            for r in self._search("attributes.status = 'RUNNING'"):
+                self.client.set_terminated(r.info.run_id, status=status)
+            self.client.set_terminated(self.parent_id, status=status)
+
+        self._retry("mark the runs " + status, stop)
+
 
 def make_avalanche_logger(tracker: Tracker, run_id: str):
     """An Avalanche logger for ``EvaluationPlugin(..., loggers=[...])``: every scalar metric the

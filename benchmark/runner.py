@@ -309,6 +309,10 @@ class Runner:
                   "pseudo_labels_from": result.labelled_by, "data_issues": result.data_issues,
                   "tracked": False}
         write_json_atomic(self.record_path(job), record)
+        self._track(job, run_id, tags, result, record)
+
+    def _track(self, job: Job, run_id: str, tags: dict, result: JobResult, record: dict) -> None:
+        """Log a job's result into its MLflow run, end it, and mark its record as tracked."""
         self._log(job, run_id, result, tags)
         self.tracker.end_run(run_id)
         write_json_atomic(self.record_path(job), {**record, "tracked": True})
@@ -317,16 +321,12 @@ class Runner:
         """Log the jobs whose records MLflow never received (the server was lost after the job
         finished): from their records, without redoing them."""
         for job in self.jobs:
-            path = self.record_path(job)
-            rec = read_record(path)
+            rec = read_record(self.record_path(job))
             if rec is None or rec.get("tracked", True):
                 continue
-            tags = self._tags(job)
-            run_id = self.tracker.start_run(job.id, tags, params=self.cfg.to_dict())
+            run_id, tags = self.start_job(job)
             result = JobResult([Measurement.from_row(r) for r in rec["rows"]])
-            self._log(job, run_id, result, tags)
-            self.tracker.end_run(run_id)
-            write_json_atomic(path, {**rec, "tracked": True})
+            self._track(job, run_id, tags, result, rec)
             log.info("logged job %s to MLflow from its record", job.id)
 
     def _log(self, job: Job, run_id: str, result: JobResult, tags: dict) -> None:

@@ -9,7 +9,7 @@ CONFIG ?= configs/synthetic.yaml
 # Debian packages the stack needs at run time (open3d loads libusb-1.0).
 SYSTEM_LIBS := libusb-1.0-0
 
-.PHONY: setup system-libs run test lint clean
+.PHONY: setup system-libs run sweep test lint clean
 
 setup: system-libs $(STAMP)
 
@@ -35,6 +35,9 @@ $(STAMP): setup.cfg pyproject.toml
 
 run: setup
 	$(BIN)/scenecl run --config $(CONFIG)
+
+sweep: setup
+	$(BIN)/scenecl sweep --config $(CONFIG)
 
 test: setup
 	$(BIN)/python -m pytest -q

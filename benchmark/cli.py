@@ -22,6 +22,7 @@ COMMANDS = {
     "pseudo-label": "scenecl.benchmark.pseudo_labels:cli",
     "evaluate": "scenecl.benchmark.evaluate:cli",
     "run": "scenecl.benchmark.runner:cli",
+    "sweep": "scenecl.benchmark.sweep:cli",
     "report": "scenecl.benchmark.report:cli",
     "bench": "scenecl.benchmark.bench:cli",
 }
@@ -84,12 +85,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default: sqlite in the run dir)")
     p.add_argument("--force", action="store_true", help="redo finished jobs")
 
+    p = add("sweep", help="the benchmark under several domain shifts: when 3D fusion helps")
+    _config_args(p, required=True)
+    p.add_argument("--settings", nargs="+", metavar="SETTING",
+                   help="which settings (default: all): materials, view, both, default")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="adaptation seeds")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI (default: sqlite in the run dir)")
+
     p = add("report", help="tables and figures from a run")
     p.add_argument("--run", help="run name under results/")
     p.add_argument("--tracking-uri", help="read runs from this MLflow server")
     p.add_argument("--experiment", help="MLflow experiment name (with --tracking-uri)")
     p.add_argument("--out", help="output folder (default: results/<run>)")
     p.add_argument("--results-dir", default="results", help="where runs' metrics.csv live")
+    p.add_argument("--check", metavar="RESULTS_FOLDER", help="only say whether the results in "
+                   "RESULTS_FOLDER were made by the current commit (its provenance.json)")
 
     p = add("bench", help="reproducible speed benchmarks, ratios against a baseline")
     p.add_argument("target", choices=["mapping", "train"])

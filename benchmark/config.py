@@ -22,6 +22,27 @@ from scenecl.mapping.nyu40 import NUM_CLASSES
 from scenecl.strategies.settings import ReplayConfig, UrmaConfig
 
 
+class ShiftConfig(Section):
+    """The domain shift of the adaptation scenes from the pre-training rooms: named factors,
+    each a strength in [0, 1] (0 = as in pre-training). The default is 0.65 of every factor's
+    full strength (materials: 0.65 × 0.3); what each does, and how the default was chosen, is in
+    :mod:`scenecl.benchmark.data.synthetic.shift`."""
+
+    materials: float = Field(0.195, ge=0.0, le=1.0,
+                             description="share of materials drawn from the target-style variants")
+    illumination: float = Field(0.65, ge=0.0, le=1.0,
+                                description="lighting moved towards warm, dim evening light")
+    view_dependent: float = Field(0.65, ge=0.0, le=1.0,
+                                  description="glossy floors, furniture and screens: highlights")
+    sensor: float = Field(0.65, ge=0.0, le=1.0,
+                          description="more motion blur and noise, drifting exposure and white "
+                                      "balance")
+    viewpoint: float = Field(0.65, ge=0.0, le=1.0,
+                             description="close-ups, partial views, low and high cameras")
+    clutter: float = Field(0.65, ge=0.0, le=1.0,
+                           description="extra objects on the floor that occlude the furniture")
+
+
 class SyntheticConfig(Section):
     """The embedded benchmark written in ScanNet's layout by ``scenecl generate``."""
 
@@ -33,7 +54,11 @@ class SyntheticConfig(Section):
     frames_per_sequence: int = Field(60, ge=5)
     depth_size: Size = (240, 320)
     color_scale: int = Field(2, ge=1, description="colour resolution = depth resolution × this")
-    domain_shift: float = Field(1.0, ge=0.0, le=1.0, description="0 = same style as pre-training")
+    shift: ShiftConfig = Field(default_factory=ShiftConfig,
+                               description="the adaptation scenes' domain shift, by factor")
+    revisit: float = Field(0.25, ge=0.0, lt=1.0,
+                           description="share of each adaptation sequence that walks back along "
+                                       "its path (real scans return through the room)")
     invalid_pose_fraction: float = Field(0.02, ge=0.0, lt=0.5)
     noise: float = Field(1.0, ge=0.0, description="scales every sensor effect; 0 = clean")
     max_depth: float = Field(5.0, gt=0.0, description="depth sensor range (m); beyond = missing")
@@ -262,6 +287,10 @@ def _section_model(loc: tuple) -> type[BaseModel]:
     return model
 
 
+RENAMED = {"synthetic.domain_shift": "synthetic.shift.<factor> (materials, illumination, "
+                                     "view_dependent, sensor, viewpoint, clutter)"}
+
+
 def _format_error(err: ValidationError, source: str) -> str:
     lines = [f"invalid config {source}:"]
     for e in err.errors():
@@ -269,7 +298,9 @@ def _format_error(err: ValidationError, source: str) -> str:
         key = ".".join(str(p) for p in e["loc"]) or "<root>"
         if e["type"] == "extra_forbidden":
             valid = ", ".join(_section_model(loc[:-1]).model_fields)
-            lines.append(f"  unknown key {key!r}; valid keys here: {valid}")
+            moved = RENAMED.get(key)
+            lines.append(f"  unknown key {key!r}; " + (
+                f"it is now {moved}" if moved else f"valid keys here: {valid}"))
         else:
             got = e.get("input")
             shown = "" if isinstance(got, dict) else f" (got {got!r})"

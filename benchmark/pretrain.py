@@ -66,7 +66,14 @@ def pretrain_key(cfg: Config) -> str:
         pre.pop(k)
     key = {"data": data, "model": model, "pretrain": pre}
     if data["source"] == "synthetic":
-        key["synthetic"] = d["synthetic"]
+        from scenecl.benchmark.data.synthetic.generate import GENERATOR_VERSION
+
+        synthetic = dict(d["synthetic"])
+        # the adaptation scenes' settings leave the pool as it is; the generator's version not
+        for k in ("shift", "revisit", "sequences_per_scene", "frames_per_sequence", "workers"):
+            synthetic.pop(k)
+        key["synthetic"] = synthetic | {"generator_version": GENERATOR_VERSION}
+        data.pop("root")  # the generator's settings fix the pool's content wherever it is
     blob = json.dumps(key, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
 

@@ -1,30 +1,236 @@
-"""Where a result comes from: the git commit of the code that runs, and whether its tree was
-dirty."""
+"""Where a result comes from: the git commit of the code that ran (and its uncommitted changes),
+the package versions, the config and pre-trained weights hashes, and the machine.
+
+``scenecl run`` writes them as ``results/<run>/provenance.json`` (:func:`write_provenance`), the
+report renders them as ``provenance.md`` (:func:`to_markdown`), and ``scenecl report --check``
+says whether the results still match the code (:func:`check`).
+"""
 
 from __future__ import annotations
 
 import functools
+import json
+import logging
+import os
+import platform
 import subprocess
+import time
 from pathlib import Path
 
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.files import write_json_atomic
+
+log = logging.getLogger(__name__)
+
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the scenecl package (= repository) root
+# a run's own output and the docs are not code: changes to them do not change a result
+CODE = (".", ":(exclude)results", ":(exclude)*.md")
+VERSIONED = ("torch", "avalanche-lib", "open3d", "numpy", "mlflow", "pandas", "scenecl")
+LISTED = 20  # uncommitted files named, at most
+FILE = "provenance.json"
 
 
-def _git(*args: str) -> str | None:
+def _git(*args: str, repo: Path = PACKAGE_ROOT) -> str | None:
     try:
-        out = subprocess.run(["git", "-C", str(PACKAGE_ROOT), *args], capture_output=True,
-                             text=True, timeout=10, check=True)
+        out = subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True,
+                             timeout=10, check=True)
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip()
 
 
+def code_state(repo: Path = PACKAGE_ROOT) -> tuple[str | None, list[str]]:
+    """(HEAD commit, tracked code files (not results/ or docs) with uncommitted changes) of the
+    checkout rooted at ``repo``; (None, []) when it is not one (an installed wheel)."""
+    top = _git("rev-parse", "--show-toplevel", repo=repo)
+    if top is None or Path(top).resolve() != Path(repo).resolve():
+        return None, []
+    changed = _git("diff", "--name-only", "HEAD", "--", *CODE, repo=repo)
+    return _git("rev-parse", "HEAD", repo=repo), changed.splitlines() if changed else []
+
+
 @functools.cache
+def _running_code() -> tuple[str | None, list[str]]:
+    """The state of this process's code, taken once at first use (the runner's tracker asks
+    first): an edit or a commit made while a long run goes on is not the code that ran."""
+    return code_state()
+
+
 def git_commit() -> tuple[str | None, bool]:
-    """(commit of the code that runs, whether its tracked files have uncommitted changes);
-    (None, False) when the package is not a git checkout (an installed wheel)."""
-    if _git("rev-parse", "--show-toplevel") != str(PACKAGE_ROOT):
-        return None, False
-    commit = _git("rev-parse", "HEAD")
-    status = _git("status", "--porcelain", "--untracked-files=no")
-    return commit, bool(status)
+    """(commit of the code that runs, whether it has uncommitted changes outside results/)."""
+    commit, changed = _running_code()
+    return commit, bool(changed)
+
+
+def versions() -> dict[str, str | None]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for name in VERSIONED:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def machine(device) -> dict:
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in
+                   Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "logical_cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "device": str(device),
+            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+            "os": platform.platform()}  # fmt: skip
+
+
+def pretrained_weights(cfg) -> tuple[str, str | None]:
+    """(path, weights hash) of the run's pre-trained network: where ``ensure_pretrained`` finds
+    it, without training it; the hash is the one that names its pseudo-labels (None when the
+    checkpoint is gone or damaged)."""
+    from scenecl.benchmark.checkpoint import model_from_checkpoint
+    from scenecl.benchmark.pretrain import pretrain_dir
+    from scenecl.benchmark.scenario import weights_hash
+
+    path = Path(cfg.model.pretrained_checkpoint or pretrain_dir(cfg) / "model.pt")
+    try:
+        return str(path), weights_hash(model_from_checkpoint(path)[0])
+    except (OSError, UserError) as e:
+        log.warning("provenance: no weights hash of the pre-trained network %s (%s)", path, e)
+        return str(path), None
+
+
+def collect(cfg, jobs: tuple[int, int] = (0, 0)) -> dict:
+    """The provenance of a run of ``cfg`` made by this process; ``jobs``: (how many of the
+    run's jobs this process ran, how many it has)."""
+    from scenecl.benchmark.device import resolve_device
+
+    commit, changed = _running_code()
+    checkpoint, weights = pretrained_weights(cfg)
+    return {
+        "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "git": {"commit": commit, "dirty": bool(changed), "dirty_files": changed[:LISTED]},
+        "jobs": {"run": jobs[0], "total": jobs[1]},
+        "versions": versions(),
+        "config_hash": cfg.hash(),  # = the job records' config_hash
+        "weights_hash": weights,
+        "pretrained_checkpoint": checkpoint,
+        "machine": machine(resolve_device(cfg.device)),
+    }
+
+
+def write_provenance(cfg, folder: str | Path, jobs: tuple[int, int]) -> Path:
+    """``folder/provenance.json``. A rerun that ran no job keeps the one there: its results were
+    made by the process that ran the jobs."""
+    path = Path(folder) / FILE
+    if jobs[0] or not path.is_file():
+        write_json_atomic(path, collect(cfg, jobs))
+    return path
+
+
+def read_provenance(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"no {path}: `scenecl run` writes it with the results it makes; "
+                        "remake them with `scenecl run ... --force` (or, if the run did not "
+                        "finish, rerun it)")
+    try:
+        prov = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"cannot read {path} ({e}); rerun the run to write it again") from None
+    if not isinstance(prov, dict) or not all(isinstance(prov.get(k), dict)
+                                             for k in ("git", "jobs", "versions", "machine")):
+        raise UserError(f"{path} is not a scenecl provenance record; rerun the run to write it")
+    return prov
+
+
+def summary(prov: dict) -> list[str]:
+    """One line each: commit, jobs, config and weights hashes, versions, machine, date."""
+    git, jobs, m = prov["git"], prov["jobs"], prov["machine"]
+    tree = f"uncommitted changes to {_listed(git)}" if git.get("dirty") else "clean tree"
+    gpu = f" ({m['gpu']})" if m.get("gpu") else ""
+    return [
+        f"commit: `{git.get('commit')}` ({tree})",
+        f"jobs run by the process recorded: {jobs.get('run')} of {jobs.get('total')}",
+        f"config hash: `{prov.get('config_hash')}`",
+        f"pre-trained weights hash: `{prov.get('weights_hash')}` "
+        f"(`{prov.get('pretrained_checkpoint')}`)",
+        "versions: " + ", ".join(f"{k} {v or 'not installed'}"
+                                 for k, v in prov["versions"].items()),
+        f"machine: {m.get('cpu')}, {m.get('logical_cpus')} logical CPUs, "
+        f"{m.get('torch_threads')} torch threads, device {m.get('device')}{gpu}; {m.get('os')}",
+        f"written: {prov.get('written')}",
+    ]  # fmt: skip
+
+
+def to_markdown(prov: dict, title: str = "Provenance") -> str:
+    return f"## {title}\n\n" + "".join(f"- {line}\n" for line in summary(prov))
+
+
+def _listed(git: dict) -> str:
+    files = git.get("dirty_files") or []
+    return ", ".join(files) + (f" (the first {LISTED})" if len(files) >= LISTED else "")
+
+
+def _code_commits(repo: Path, since: str) -> list[tuple[str, list[str]]]:
+    """(``<sha> <subject>``, code files it touches) of each commit between ``since`` and HEAD
+    that touches code (both sides when ``since`` is not an ancestor of HEAD)."""
+    out = _git("log", "--format=%x00%h %s", "--name-only", f"{since}...HEAD", "--", *CODE,
+               repo=repo) or ""
+    blocks = [b.strip().splitlines() for b in out.split("\0")[1:]]
+    return [(b[0], [f for f in b[1:] if f]) for b in blocks]
+
+
+def check(folder: str | Path) -> int:
+    """``scenecl report --check``: whether the results in ``folder`` were made by the code of
+    HEAD of the checkout holding ``folder`` (else of the one holding this package). Prints the
+    verdict and the record; returns 0 (same code), 1 (the code changed since, or was not
+    committed) or raises UserError."""
+    path = Path(folder) / FILE
+    prov = read_provenance(path)
+    # results kept outside a checkout (results_dir elsewhere) were made by this package's code
+    top = (_git("rev-parse", "--show-toplevel", repo=Path(folder))
+           or _git("rev-parse", "--show-toplevel"))
+    if top is None:
+        raise UserError(f"neither {folder} nor the scenecl package is in a git checkout: --check "
+                        f"compares {path} with the code's history; run it in a clone")
+    rec, git, jobs = prov["git"].get("commit"), prov["git"], prov["jobs"]
+    if not rec:
+        raise UserError(f"{path} records no commit (the run's code was not a git checkout): "
+                        "there is no history to compare with")
+    if _git("cat-file", "-e", f"{rec}^{{commit}}", repo=Path(top)) is None:
+        raise UserError(f"{path} records commit {rec}, which the checkout {top} does not have "
+                        "(a shallow clone? `git fetch --unshallow`), so the code cannot be "
+                        "compared")
+    if not jobs.get("run"):
+        raise UserError(f"{path} was written by a rerun that ran none of the run's jobs: the "
+                        "code that made them is unknown; `scenecl run --force` remakes them")
+    head = _git("rev-parse", "HEAD", repo=Path(top))
+    lines, rc = [], 0
+    if rec == head:
+        lines.append(f"{folder}: made by the current commit {rec}")
+    elif commits := _code_commits(Path(top), rec):
+        rc = 1
+        lines.append(f"{folder}: made by commit {rec}; {len(commits)} commit(s) since change the "
+                     "code:")
+        for header, files in commits:
+            lines += [f"  {header}", *(f"      {f}" for f in files)]
+    else:
+        lines.append(f"{folder}: made by commit {rec}; the commits since change only results/ "
+                     f"and *.md docs: the same code as the current commit {head}")
+    if git.get("dirty"):
+        rc = 1
+        lines.append(f"{folder}: the results were made from uncommitted changes (to the "
+                     "files listed below), not from a commit")
+    if jobs["run"] < jobs.get("total", 0):  # a resumed run: the earlier processes left no record
+        lines.append(f"{folder}: {jobs['total'] - jobs['run']} of its {jobs['total']} jobs ran in "
+                     "an earlier process (a resumed run), whose code is not recorded")
+    print("\n".join(lines))
+    block = "".join(f"  {line}\n" for line in summary(prov)).replace("`", "")  # Markdown's
+    print(f"recorded in {path}:\n{block}", end="")
+    return rc

@@ -41,6 +41,7 @@ from scenecl.benchmark.pipeline.job import (
     plan,
 )
 from scenecl.benchmark.pipeline.measurement import COLUMNS, PRED, Measurement
+from scenecl.benchmark.provenance import write_provenance
 from scenecl.benchmark.tracking import (
     Tracker,
     TrackingError,
@@ -196,6 +197,8 @@ class Runner:
                           "(--force redoes)")
                 self._log_untracked()
                 path = self.write_metrics()
+                self.tracker.log_artifact(self.tracker.parent_id, write_provenance(
+                    self.cfg, self.results_dir, (len(todo), len(self.jobs))))
                 self._log_results(self.write_report())
             except BaseException as e:
                 status = "KILLED" if isinstance(e, KeyboardInterrupt) else "FAILED"

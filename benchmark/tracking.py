@@ -164,14 +164,14 @@ def _metric_key(name: str) -> str:
 def measurement_metrics(measurements, job_scene: str) -> list[tuple[dict[str, float], int]]:
     """(metrics, step) batches of measurements: ``<stream>/<prefix><metric>``, with the scene
     in the key when it is not the job's (``test/scene0001/accuracy``: the sequential matrix).
-    Pseudo-labels are logged at the step of their labelling round, networks at their step in
-    the sequential protocol (0 otherwise)."""
+    Labellings (pseudo-labels, the labelling network on the adaptation frames) are logged at
+    the step of their labelling round, networks at their step in the sequential protocol (0
+    otherwise): :attr:`Measurement.tracking_step`."""
     out = []
     for m in measurements:
         stream = m.stream if m.eval_scene in (job_scene, "pretrain") else \
             f"{m.stream}/{m.eval_scene}"
-        scores = {f"{stream}/{m.metric_prefix}{k}": m.scores[k] for k in ("accuracy", "miou")}
-        out.append((scores, m.round if m.kind == "pse" else m.step))
+        out.append(({f"{stream}/{k}": v for k, v in m.metrics.items()}, m.tracking_step))
     return out
 
 

@@ -19,7 +19,7 @@ synthetic:
   frames_per_sequence: 60
   depth_size: [240, 320]
   color_scale: 2
-  domain_shift: 1.0
+  # shift: the defaults of synthetic.shift (see benchmark/data/synthetic/shift.py)
 
 mapping:
   voxel_size: 0.03
@@ -31,7 +31,8 @@ pretrain:
   lr: 1.0e-3
 
 adapt:
-  strategies: [finetune, replay, urma]
+  # the oracles train on ground truth (GT-FT) and on GT-Pse (GT-Pse-FT): each scene's headroom
+  strategies: [finetune, replay, urma, supervised, supervised_gt_pse]
   rounds: {replay: 2}    # 2-Pred → 3-Pred; fine-tuning one round (2-FT), as in the paper
   epochs: 8              # scene0000 adapts as with 10 epochs (test accuracy within 0.5 points)
   batch_size: 8

@@ -7,9 +7,10 @@ counts ``n_c`` (uint16) and derive posterior, confidence and entropy on demand.
 
 Storage (:class:`ClassCounts`): only voxels that received a label get a row of 40 counts.
 An Open3D hash map keyed by 8x8x8-voxel blocks holds, per block, a table of 512 slot numbers
-(0 = no evidence); slot ``s`` is row ``s`` of a growing ``(slots, 40)`` uint16 array. Memory is
-about 88 bytes per labelled voxel (counts and an 8-byte scratch index) plus 2 KiB per block,
-instead of 80 bytes for every voxel of the TSDF's truncation band.
+(0 = no evidence); slot ``s`` is row ``s`` of a growing ``(slots, 40)`` uint16 array, and of a
+``(slots,)`` count of the frames that observed the voxel (multi-view consistency). Memory is
+about 92 bytes per labelled voxel (counts, frame count and an 8-byte scratch index) plus 2 KiB
+per block, instead of 80 bytes for every voxel of the TSDF's truncation band.
 """
 
 from __future__ import annotations
@@ -61,6 +62,14 @@ def entropy(counts: np.ndarray, measurement_prob: float) -> np.ndarray:
     return -(e / z * logp).sum(axis=-1)
 
 
+def majority_share(counts: np.ndarray) -> np.ndarray:
+    """Per voxel, the share of its votes that went to its majority class (float32; NaN for a
+    voxel without evidence): 1 = every view agreed."""
+    total = counts.sum(axis=-1, dtype=np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return counts.max(axis=-1).astype(np.float32) / total
+
+
 def argmax_label(counts: np.ndarray) -> np.ndarray:
     """NYU40 id of the majority class (ties: lowest id); 0 where there is no evidence."""
     label = counts.argmax(axis=-1).astype(np.uint8) + 1
@@ -88,6 +97,7 @@ class ClassCounts:
             o3c.Device("CPU:0"),
         )
         self._counts = np.zeros((max(int(slot_capacity), 16), NUM_CLASSES), np.uint16)
+        self._frames = np.zeros(len(self._counts), np.uint32)  # add calls (frames) per slot
         self._used = 1  # slot 0 means "no evidence"
         self._owner = np.empty(0, np.intp)  # scratch for grouping by slot
         self._arange = np.arange(0, dtype=np.intp)
@@ -106,7 +116,8 @@ class ClassCounts:
         """Bytes held: count rows and their grouping index (allocated), block slot tables and
         keys (hash capacity). Per-frame work arrays are not part of the map."""
         per_block = BLOCK_VOXELS * 4 + 3 * 4
-        return int(self._counts.nbytes + self._owner.nbytes + self._blocks.capacity() * per_block)
+        return int(self._counts.nbytes + self._frames.nbytes + self._owner.nbytes
+                   + self._blocks.capacity() * per_block)
 
     def _slot_table(self) -> np.ndarray:
         # Re-fetched after each activation: the buffer moves when the hash map grows.
@@ -119,6 +130,9 @@ class ClassCounts:
             grown = np.zeros((cap, NUM_CLASSES), np.uint16)
             grown[: self._used] = self._counts[: self._used]
             self._counts = grown
+            frames = np.zeros(cap, np.uint32)
+            frames[: self._used] = self._frames[: self._used]
+            self._frames = frames
 
     # -- voxel → slot ---------------------------------------------------------------------
     @staticmethod
@@ -196,7 +210,8 @@ class ClassCounts:
     # -- public operations ------------------------------------------------------------------
     def add(self, vox: np.ndarray, labels: np.ndarray, weights: np.ndarray | None = None) -> None:
         """Count ``weights[i]`` (default 1) observations of NYU40 id ``labels[i]`` (1..40) in
-        voxel ``vox[:, i]``.
+        voxel ``vox[:, i]``. One call is one frame: each voxel it touches counts one more
+        observing frame, however many pixels hit it.
 
         A voxel whose count would pass 65535 has all its counts halved first (keeps the
         majority; old evidence fades slightly, like a forgetting factor).
@@ -221,6 +236,7 @@ class ClassCounts:
         group -= 1
         group = group.take(rep)
         touched = slots.take(first)
+        self._frames[touched] += 1  # touched slots are distinct
         # Most voxels see one label per frame: add those sums with 1-D operations and keep the
         # full 40-class update for voxels with several labels or about to overflow.
         main_label = labels.take(first)
@@ -261,8 +277,9 @@ class ClassCounts:
         slots = self._slots(np.asarray(vox, np.int32), create=False)
         return self._counts[slots]  # slot 0 is the all-zero row
 
-    def voxels(self) -> tuple[np.ndarray, np.ndarray]:
-        """All labelled voxels: integer coordinates ``(M, 3)`` and their counts ``(M, 40)``."""
+    def voxels(self, with_frames: bool = False) -> tuple[np.ndarray, ...]:
+        """All labelled voxels: integer coordinates ``(M, 3)`` and their counts ``(M, 40)``;
+        ``with_frames``: also the number of frames that observed each ``(M,)``."""
         active = self._blocks.active_buf_indices().numpy().astype(np.int64)
         keys = self._blocks.key_tensor().numpy()[active]
         table = self._slot_table()[active]
@@ -270,4 +287,6 @@ class ClassCounts:
         m = BLOCK - 1
         local = np.stack([loc & m, (loc >> BLOCK_SHIFT) & m, loc >> (2 * BLOCK_SHIFT)], axis=1)
         coords = keys[b] * BLOCK + local
-        return coords.astype(np.int32), self._counts[table[b, loc]]
+        slots = table[b, loc]
+        out = coords.astype(np.int32), self._counts[slots]
+        return (*out, self._frames[slots]) if with_frames else out

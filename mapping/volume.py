@@ -250,10 +250,11 @@ class SemanticVolume:
         """Posterior entropy (nats) at world points; log(40) where no evidence."""
         return evidence.entropy(self.class_counts(points), self.measurement_prob)
 
-    def labelled_voxels(self) -> tuple[np.ndarray, np.ndarray]:
-        """Centres (m, ``(M, 3)`` float32) and counts ``(M, 40)`` of all labelled voxels."""
-        coords, counts = self.counts.voxels()
-        return coords.astype(np.float32) * np.float32(self.voxel_size), counts
+    def labelled_voxels(self, with_frames: bool = False) -> tuple[np.ndarray, ...]:
+        """Centres (m, ``(M, 3)`` float32) and counts ``(M, 40)`` of all labelled voxels;
+        ``with_frames``: also how many integrated frames voted in each ``(M,)``."""
+        coords, *rest = self.counts.voxels(with_frames)
+        return coords.astype(np.float32) * np.float32(self.voxel_size), *rest
 
     def tsdf_at(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Stored TSDF (normalised to [-1, 1]) and weight of the voxels nearest to world points

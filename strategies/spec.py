@@ -3,11 +3,12 @@
 The runner, the pipeline and the report read a strategy's behaviour from its spec, never from its
 name: the factory that builds the Avalanche template, its config section, whether map-labelling
 rounds apply, whether it needs the replay memory, which checkpoint selections are evaluated, and
-the stem of its column in the paper's table.
+the stem of its column in the paper's table, and what it trains on (``targets``).
 
 Three kinds of names are valid in ``adapt.strategies``:
 
-- a built-in: ``finetune``, ``replay``, ``urma`` (:data:`BUILTIN`);
+- a built-in: ``finetune``, ``replay``, ``urma``, and the oracles ``supervised`` and
+  ``supervised_gt_pse`` (:data:`BUILTIN`);
 - ``avalanche:<Name>``: any Avalanche plugin or strategy on the shared recipe;
 - ``package.module:attribute``: a user's own strategy, where the attribute is a
   :class:`StrategySpec`, or a factory ``(model, ctx) -> SupervisedTemplate``.
@@ -21,7 +22,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Literal, get_args
 
 from scenecl.benchmark.errors import ConfigError
 
@@ -29,6 +30,9 @@ AVALANCHE_PREFIX = "avalanche:"
 LAST = "last"
 ORACLE_BEST_EPOCH = "oracle-best-epoch"  # best epoch on the scene's test frames (the paper's URMA)
 SELECTIONS = (LAST, ORACLE_BEST_EPOCH)
+# what a job trains on: pseudo-labels fused from the network it starts from, the adaptation
+# frames' ground truth, or pseudo-labels fused from ground truth (GT-Pse)
+Targets = Literal["pseudo", "ground_truth", "gt_pseudo"]
 
 
 @dataclass(frozen=True)
@@ -43,6 +47,10 @@ class StrategySpec:
     ``selections``: checkpoint selections evaluated after training; the first is the network
     that is saved and that later rounds start from.
     ``primary``: the paper's method: its pseudo-labels are the plain ``k-Pse`` columns.
+    ``targets``: the training labels (:data:`Targets`); any but ``pseudo`` are fixed by ground
+    truth, so map rounds do not apply and the strategy is an ``oracle``.
+    ``oracle``: sees ground truth of the scene: an upper bound, marked in the report and kept
+    out of its comparisons of methods.
     ``validate``: checks the config before any job runs (raises :class:`ConfigError`).
     """
 
@@ -54,6 +62,8 @@ class StrategySpec:
     needs_memory: bool = False
     selections: tuple[str, ...] = (LAST,)
     primary: bool = False
+    targets: Targets = "pseudo"
+    oracle: bool = False
     validate: Callable[[Any], None] | None = field(default=None, compare=False)
 
     def __post_init__(self):
@@ -61,6 +71,13 @@ class StrategySpec:
         if bad or not self.selections:
             raise ValueError(f"strategy {self.name}: selections {self.selections}; "
                              f"each must be one of {SELECTIONS}")
+        if self.targets not in get_args(Targets):
+            raise ValueError(f"strategy {self.name}: targets {self.targets!r}; "
+                             f"one of {get_args(Targets)}")
+        fixed = self.targets != "pseudo"  # labels no network of the strategy made
+        if fixed and (self.map_rounds or not self.oracle or self.primary):
+            raise ValueError(f"strategy {self.name}: targets {self.targets!r} come from ground "
+                             "truth: it needs map_rounds=False, oracle=True, primary=False")
 
     def rounds(self, cfg) -> int:
         """Map-labelling rounds of this strategy in a run with config ``cfg``."""
@@ -90,16 +107,24 @@ def _check_replay(cfg) -> None:
     cfg.adapt.replay.memory_batch_size(cfg.adapt.batch_size)
 
 
+FINETUNE = "scenecl.strategies.finetune:make_finetune"  # the shared recipe, nothing added
 BUILTIN: dict[str, StrategySpec] = {
     s.name: s
     for s in (
-        StrategySpec("finetune", "scenecl.strategies.finetune:make_finetune", label="FT"),
+        StrategySpec("finetune", FINETUNE, label="FT"),
         StrategySpec("replay", "scenecl.strategies.replay:make_replay", label="Pred",
                      settings="replay", needs_memory=True, primary=True, validate=_check_replay),
         # URMA labels itself (per-frame self-training): map rounds do not apply. The paper
         # reports its best epoch on the test frames (an oracle); its last epoch is reported too.
         StrategySpec("urma", "scenecl.strategies.urma:make_urma", label="URMA", settings="urma",
                      map_rounds=False, selections=(ORACLE_BEST_EPOCH, LAST)),
+        # Supervised upper bounds, one round of the fine-tuning recipe: on ground truth (GT-FT,
+        # the scene's headroom) and on pseudo-labels fused from it (GT-Pse-FT, the headroom
+        # left by the mapping alone, with perfect per-frame labels).
+        StrategySpec("supervised", FINETUNE, label="GT-FT", map_rounds=False,
+                     targets="ground_truth", oracle=True),
+        StrategySpec("supervised_gt_pse", FINETUNE, label="GT-Pse-FT", map_rounds=False,
+                     targets="gt_pseudo", oracle=True),
     )
 }
 
@@ -127,18 +152,20 @@ def resolve(name: str, key: str = "adapt.strategies") -> StrategySpec:
 
 
 def resolve_all(cfg) -> dict[str, StrategySpec]:
-    """Every strategy of a run, resolved and validated: call before the first job runs."""
+    """Every strategy of a run, resolved and validated: call before the first job runs. None
+    (``adapt.strategies: []``) is a run of the reference jobs: 1-Pred, 1-Pse, GT-Pse and the
+    maps' diagnostics."""
     names = list(cfg.adapt.strategies)
-    if not names:
-        raise ConfigError("adapt.strategies is empty: name at least one strategy, e.g. [replay]")
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise ConfigError(f"adapt.strategies: {', '.join(dupes)} listed more than once")
     specs = {n: resolve(n) for n in names}
     if isinstance(cfg.adapt.rounds, dict):  # may name strategies this run leaves out
-        for n in cfg.adapt.rounds:
-            if n not in specs:
-                resolve(n, key="adapt.rounds")
+        for n, k in cfg.adapt.rounds.items():
+            spec = specs[n] if n in specs else resolve(n, key="adapt.rounds")
+            if k > 1 and not spec.map_rounds:  # it would run one round, silently
+                raise ConfigError(f"adapt.rounds: {n} has no map-labelling rounds (it runs "
+                                  f"one round), so {n}: {k} cannot apply; leave it out")
     stray = [k for k in cfg.adapt.plugin_args
              if k not in names and AVALANCHE_PREFIX + k not in names]
     if stray:

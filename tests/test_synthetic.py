@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from scenecl.benchmark.config import load_config
+from scenecl.benchmark.config import ShiftConfig, load_config
 from scenecl.benchmark.data.scannet import LABELS_TSV, ScanNetScene, read_label_map, scene_sequences
 from scenecl.benchmark.data.synthetic.generate import (
     generate_dataset,
@@ -216,17 +216,60 @@ def test_interrupted_generation_resumes(tmp_path, cfg):
         generate_dataset(_tiny(cfg, seed=1), tmp_path, workers=1, progress=False)
 
 
-def test_domain_shift_zero_draws_adaptation_from_pretraining_style(tmp_path, cfg):
-    def color(kind, shift, root):
-        c = _tiny(cfg, domain_shift=shift)
-        generate_scene(root, "scene0000_00", c, kind=kind, frames=5)
-        return np.asarray(Image.open(root / "scans" / "scene0000_00" / "color" / "2.jpg"))
+NO_SHIFT = dict.fromkeys(
+    ("materials", "illumination", "view_dependent", "sensor", "viewpoint", "clutter"), 0.0)
 
-    pretrain = color("pretrain", 1.0, tmp_path / "p")
-    same = color("adaptation", 0.0, tmp_path / "a0")
-    shifted = color("adaptation", 1.0, tmp_path / "a1")
-    assert np.array_equal(pretrain, same)
-    assert np.abs(pretrain.astype(int) - shifted).mean() > 5
+
+def _frame(cfg, root, kind="adaptation", revisit=0.0, frame="2", **factors):
+    c = _tiny(cfg, shift=ShiftConfig(**(NO_SHIFT | factors)), revisit=revisit)
+    generate_scene(root, "scene0000_00", c, kind=kind, frames=8)
+    folder = root / "scans" / "scene0000_00"
+    return (np.asarray(Image.open(folder / "color" / f"{frame}.jpg")).astype(int),
+            np.asarray(Image.open(folder / "label-filt" / f"{frame}.png")))
+
+
+def test_no_shift_draws_adaptation_from_pretraining_style(tmp_path, cfg):
+    pretrain = _frame(cfg, tmp_path / "p", kind="pretrain", materials=1.0)  # pool: never shifted
+    same = _frame(cfg, tmp_path / "a0")
+    assert np.array_equal(pretrain[0], same[0]) and np.array_equal(pretrain[1], same[1])
+
+
+@pytest.mark.parametrize("factor, moves_geometry", [
+    ("materials", False), ("illumination", False), ("view_dependent", False), ("sensor", False),
+    ("viewpoint", True), ("clutter", True)])
+def test_each_shift_factor_changes_the_images_and_only_its_own_part(tmp_path, cfg, factor,
+                                                                   moves_geometry):
+    """Appearance factors leave the labels as they are (the same random draws, the same room
+    and path); viewpoint and clutter change what is seen."""
+    base_color, base_label = _frame(cfg, tmp_path / "a0")
+    color, label = _frame(cfg, tmp_path / "a1", **{factor: 1.0})
+    assert np.abs(color - base_color).mean() > 2, factor
+    assert np.array_equal(label, base_label) != moves_geometry
+
+
+def test_revisit_walks_back_over_the_mapped_path(tmp_path, cfg):
+    """With revisit, the last frames stand where earlier frames stood."""
+    c = _tiny(cfg, shift=ShiftConfig(**NO_SHIFT), revisit=0.25)
+    generate_scene(tmp_path, "scene0000_00", c, kind="adaptation", frames=40)
+    scene = ScanNetScene(tmp_path / "scans" / "scene0000_00")
+    poses = [scene.pose(str(i)) for i in range(40)]  # None: a frame with lost tracking
+    pos = np.array([p[:3, 3] if p is not None else [np.nan] * 3 for p in poses])
+    ok = np.isfinite(pos).all(1)
+    look = np.array([p[:3, 2] if p is not None else [np.nan] * 3 for p in poses])
+    out, back = np.flatnonzero(ok[:30]), np.flatnonzero(ok)[np.flatnonzero(ok) >= 32]
+    dist = np.linalg.norm(pos[back][:, None] - pos[out][None], axis=2)
+    nearest = out[dist.argmin(1)]
+    assert dist.min(1).max() < 0.1  # every returning frame is within 10 cm of an outward one
+    angle = np.degrees(np.arccos(np.clip((look[back] * look[nearest]).sum(1), -1, 1)))
+    assert angle.max() < 45  # and looks about the same way: it sees what that frame mapped
+    assert np.linalg.norm(pos[39] - pos[29]) > 0.2  # and it does move back
+
+
+def test_renamed_domain_shift_key_says_where_it_went():
+    from scenecl.benchmark.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="synthetic.shift"):
+        load_config("configs/smoke.yaml", ["synthetic.domain_shift=1.0"])
 
 
 def test_cli_prints_summary(tmp_path, capsys):

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scenecl.benchmark.evaluate import score_model
-from scenecl.benchmark.pipeline.measurement import PRED, PSE, Measurement
+from scenecl.benchmark.pipeline.measurement import LABELLED, PRED, PSE, Measurement
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,14 @@ def evaluate(model, streams: list[EvalStream], *, strategy: str, round: int, sel
 
 def pseudo_label_measurements(pl, *, strategy: str, round: int, scene: str,
                               cost: dict | None = None) -> list[Measurement]:
-    """The scores of pseudo-labels against ground truth, on the test and adaptation frames."""
-    return [Measurement(strategy, round, PSE, "last", split, scene, pl.scores[split],
-                        dict(cost or {})) for split in ("test", "adapt")]  # fmt: skip
+    """The scores of pseudo-labels against ground truth, on the test and adaptation frames,
+    with their diagnostics (those of the split, and of the map); for a network's labelling
+    also the network's own scores on the adaptation frames (a ``pred`` row on that stream)."""
+    diag = pl.diagnostics
+    ms = [Measurement(strategy, round, PSE, "last", split, scene,
+                      {**pl.scores[split], **diag.get("map", {}), **diag.get(split, {})},
+                      dict(cost or {})) for split in ("test", "adapt")]  # fmt: skip
+    if "pred" in diag:
+        ms.append(Measurement(strategy, round, PRED, "last", LABELLED, scene,
+                              diag["pred"][LABELLED], dict(cost or {})))
+    return ms

@@ -169,6 +169,15 @@ def label_with(cfg: Config, frames: SceneFrames, model, device) -> PseudoLabels:
                        weights_hash(model))
 
 
+def training_labels(cfg: Config, spec: StrategySpec, frames: SceneFrames, model,
+                    device) -> PseudoLabels | None:
+    """The pseudo-labels a job trains on (:attr:`StrategySpec.targets`): fused from the network
+    it starts from, or from ground truth (GT-Pse); None: it trains on ground truth itself."""
+    if spec.targets == "ground_truth":
+        return None
+    return label_with(cfg, frames, model if spec.targets == "pseudo" else None, device)
+
+
 def run_job(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
             env: JobEnv) -> JobResult:
     """Run one job (seeded by its identity) and return what it measured and made."""
@@ -234,7 +243,8 @@ def _consistency(pl: PseudoLabels, view: int, strategy: str, round: int) -> dict
 def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
                 env: JobEnv) -> JobResult:
     """One adaptation job, top to bottom: label the scene with the network it starts from,
-    adapt on the pseudo-labels, score every checkpoint selection, save, label again."""
+    adapt on the pseudo-labels (an oracle: on its ground-truth targets), score every checkpoint
+    selection, save, label again."""
     from scenecl.benchmark.checkpoint import save_checkpoint
     from scenecl.benchmark.pipeline.adaptation import adapt
     from scenecl.benchmark.scenario import scene_experience
@@ -243,13 +253,13 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
     spec = resolve(job.strategy)
     model = _load(cfg, inputs.start, env.device)
     frames = env.frames.scene(job.scene)
-    pl = label_with(cfg, frames, model, env.device)  # the labels of the starting network
-    ms = [] if job.round == 1 else pseudo_label_measurements(  # round 1: the reference job's
-        pl, strategy=job.strategy, round=job.round - 1, scene=job.scene)
+    pl = training_labels(cfg, spec, frames, model, env.device)
+    targets = frames.adapt.labels if pl is None else pl.adapt
+    ms: list[Measurement] = []
     pretrain_data, pretrain_bytes = pretrain_memory(cfg, env)
     memory, memory_bytes = replay_memory(cfg, inputs, pretrain_data, pretrain_bytes)
     ctx = _context(cfg, job, env, memory if spec.needs_memory else None, pretrain_data)
-    adapted = adapt(model, scene_experience(frames.adapt.images, pl.adapt, job.scene), spec,
+    adapted = adapt(model, scene_experience(frames.adapt.images, targets, job.scene), spec,
                     ctx, oracle_frames=frames)
     cost = {**adapted.cost, "memory_bytes": memory_bytes if spec.needs_memory else 0,
             "train_frames": len(frames.adapt), "test_frames": len(frames.test)}
@@ -262,13 +272,16 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
     save_checkpoint(outputs.checkpoint, model, cfg.model, tuple(cfg.data.image_size),
                     config=cfg.to_dict(), epoch=job.round,
                     metrics={m.stream: m.scores["accuracy"] for m in ms})
-    kept = keep_scene_memory(cfg, job, spec, frames, pl, outputs.scene_memory)
+    if job.round > 1:  # round 1: the reference job's. After the networks' rows: the runner
+        ms += pseudo_label_measurements(  # reads a job's cost from its first network row
+            pl, strategy=job.strategy, round=job.round - 1, scene=job.scene)
+    kept = keep_scene_memory(cfg, job, spec, frames, targets, outputs.scene_memory)
     final = None
     if spec.map_rounds and job.round == spec.rounds(cfg):  # (R+1)-Pse of the final network
         final = label_with(cfg, frames, model, env.device)
         ms += pseudo_label_measurements(final, strategy=job.strategy, round=job.round,
                                         scene=job.scene)
-    return JobResult(ms, labelled_by=pl.source, checkpoint=outputs.checkpoint,
+    return JobResult(ms, labelled_by=pl.source if pl else None, checkpoint=outputs.checkpoint,
                      scene_memory=kept, figures=_figures(job, spec, frames, model, pl, final,
                                                          env.device))
 
@@ -333,9 +346,9 @@ def replay_memory(cfg: Config, inputs: JobInputs, memory, nbytes: int):
 
 
 def keep_scene_memory(cfg: Config, job: Job, spec: StrategySpec, frames: SceneFrames,
-                      pl: PseudoLabels, path: Path) -> Path | None:
-    """Sequential replay: keep a seeded random subset of this scene's pseudo-labelled samples
-    (any prefix is a random subset) for the scenes adapted later."""
+                      labels: np.ndarray, path: Path) -> Path | None:
+    """Sequential replay: keep a seeded random subset of this scene's samples with the
+    ``labels`` it trained on (any prefix is a random subset) for the scenes adapted later."""
     from scenecl.benchmark.files import save_npz_atomic
 
     slots = cfg.adapt.replay.scene_memory_size
@@ -345,5 +358,5 @@ def keep_scene_memory(cfg: Config, job: Job, spec: StrategySpec, frames: SceneFr
     rng = np.random.default_rng(job.seed_value)
     idx = rng.permutation(len(frames.adapt))[:slots]
     save_npz_atomic(path, compressed=False, images=frames.adapt.images[idx],
-                    labels=pl.adapt[idx])
+                    labels=labels[idx])
     return path

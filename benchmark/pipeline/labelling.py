@@ -23,8 +23,10 @@ from scenecl.benchmark.files import save_npz_atomic
 from scenecl.benchmark.metrics import ConfusionMatrix
 from scenecl.mapping import PseudoLabelRenderer, SemanticVolume, apply_fallback, scale_intrinsics
 from scenecl.mapping.evidence import confidence as evidence_confidence
+from scenecl.mapping.evidence import majority_share
 
 GROUND_TRUTH_SOURCE = "gt"
+MULTI_VIEW = 3  # frames that must observe a voxel for it to count as seen from several views
 
 
 @dataclass
@@ -72,12 +74,55 @@ class PseudoLabels:
     voxel_confidence: np.ndarray  # (V,) float16 confidence of every labelled voxel
     scores: dict  # {"adapt": metrics, "test": metrics}; metrics vs ground truth
     summary: dict  # mapping statistics (frames, voxels, map bytes, mean confidence)
+    # Why the pseudo-labels score as they do (shares in [0, 1], None where nothing to count):
+    # "map": majority_share, multi_view_share of the labelled voxels; per split ("adapt",
+    # "test"): mapped_share, and with a network corrected, broken (:func:`correction`);
+    # "pred" (a network only): its own metrics per split.
+    diagnostics: dict = field(default_factory=dict)
 
 
 def _score(pred: np.ndarray, gt: np.ndarray, what: str) -> dict:
     cm = ConfusionMatrix()
     cm.update(pred, gt)
     return cm.compute(what=what)
+
+
+def _share(part, whole) -> float | None:
+    return float(part) / float(whole) if whole else None
+
+
+def correction(pred: np.ndarray, pseudo: np.ndarray, gt: np.ndarray) -> dict:
+    """Of the labelled pixels (``gt > 0``) the network gets wrong, the share the pseudo-labels
+    get right (``corrected``); of those it gets right, the share the pseudo-labels give another
+    class (``broken``; an undefined pseudo-label, 0, trains nothing and breaks nothing)."""
+    labelled = gt > 0
+    right = (pred == gt) & labelled
+    wrong = labelled & ~right
+    pse_right = pseudo == gt
+    return {
+        "corrected": _share(np.count_nonzero(wrong & pse_right), np.count_nonzero(wrong)),
+        "broken": _share(np.count_nonzero(right & ~pse_right & (pseudo > 0)),
+                         np.count_nonzero(right)),
+    }
+
+
+def _diagnostics(frames: SceneFrames, pseudo: dict, pred: dict | None, mapped: dict,
+                 views: dict) -> dict:
+    """:attr:`PseudoLabels.diagnostics` from the per-split pseudo-labels and predictions, the
+    labelled pixels the map defined (``mapped``) and the voxel sums of the maps (``views``)."""
+    n = views["voxels"]
+    out: dict = {"map": {"majority_share": _share(views["majority"], n),
+                         "multi_view_share": _share(views["multi_view"], n)}}
+    for split, pse in pseudo.items():
+        gt = getattr(frames, split).labels
+        out[split] = {"mapped_share": _share(mapped[split], np.count_nonzero(gt))}
+        if pred is not None:
+            out[split] |= correction(pred[split], pse, gt)
+    if pred is not None:
+        out["pred"] = {split: _score(p, getattr(frames, split).labels,
+                                     f"the predictions on the {split} frames of {frames.scene}")
+                       for split, p in pred.items()}  # fmt: skip
+    return out
 
 
 def cache_key(frames: SceneFrames, source: str, mapping: MappingConfig, size) -> str:
@@ -98,7 +143,8 @@ def label_scene(
 ) -> PseudoLabels:
     """Fuse ``predict(images)`` of the scene's adaptation frames (ground truth when ``predict``
     is None) in one map per sequence, as in the paper, and render it at the adaptation and test
-    poses. The network's own predictions fill undefined pixels (``mapping.fallback``).
+    poses. The network's own predictions fill undefined pixels (``mapping.fallback``). Also
+    measures why the pseudo-labels score as they do (:attr:`PseudoLabels.diagnostics`).
 
     ``source`` names the label source (the network's weights hash) in the cache key: the result
     is cached in ``cache_dir`` by (source, frames, mapping config, size)."""
@@ -106,8 +152,10 @@ def label_scene(
     path = Path(cache_dir) / f"{frames.scene}-{cache_key(frames, source, mapping, size)}.npz"
     if path.is_file():
         with np.load(path) as z:
-            arrays = {k: z[k] for k in ("adapt", "test", "confidence", "voxel_confidence")}
-            return PseudoLabels(frames.scene, source, **arrays, **json.loads(str(z["meta"])))
+            meta = json.loads(str(z["meta"]))
+            if "diagnostics" in meta:  # else written before diagnostics: make it again
+                arrays = {k: z[k] for k in ("adapt", "test", "confidence", "voxel_confidence")}
+                return PseudoLabels(frames.scene, source, **arrays, **meta)
     gt_mode = predict is None
     fused = frames.adapt.labels if gt_mode else predict(frames.adapt.images)
     test_pred = None if gt_mode else predict(frames.test.images)
@@ -117,6 +165,8 @@ def label_scene(
     confidence = np.zeros(adapt.shape, np.float16)
     voxel_confidence = []
     summary = {"sequences": {}, "voxels": 0, "map_bytes": 0, "frames_integrated": 0}
+    mapped = {"adapt": 0, "test": 0}  # labelled pixels with a rendered label (before fallback)
+    views = {"voxels": 0, "majority": 0.0, "multi_view": 0}  # sums over the maps' voxels
     for seq in sorted({r.scene_dir for r in frames.adapt.refs}):
         scene = open_scene(seq)
         k_label = scale_intrinsics(scene.intrinsic_color, scene.color_size, size)
@@ -130,19 +180,24 @@ def label_scene(
         volume = fusion.volume
         summary["frames_integrated"] += len(fusion.fused)
         renderer = PseudoLabelRenderer(volume, min_confidence=mapping.min_confidence)
-        for arrays, out, pred, conf_out in (
-            (frames.adapt, adapt, fused, confidence),
-            (frames.test, test, test_pred, None),
+        for split, out, pred, conf_out in (
+            ("adapt", adapt, fused, confidence),
+            ("test", test, test_pred, None),
         ):
+            arrays = getattr(frames, split)
             for i, r in enumerate(arrays.refs):
                 if r.scene_dir != seq:
                     continue
                 lab, conf = renderer.render(arrays.poses[i], k_label, size)
+                mapped[split] += np.count_nonzero(lab[arrays.labels[i] > 0])
                 out[i] = lab if pred is None else apply_fallback(lab, pred[i], fallback)
                 if conf_out is not None:
                     conf_out[i] = conf
-        _, counts = volume.labelled_voxels()
+        _, counts, seen = volume.labelled_voxels(with_frames=True)
         voxel_confidence.append(evidence_confidence(counts, mapping.measurement_prob))
+        views["voxels"] += len(counts)
+        views["majority"] += float(majority_share(counts).sum(dtype=np.float64))
+        views["multi_view"] += int(np.count_nonzero(seen >= MULTI_VIEW))
         summary["voxels"] += volume.num_voxels
         summary["map_bytes"] += volume.memory_bytes()
         summary["sequences"][scene.name] = {
@@ -152,10 +207,15 @@ def label_scene(
     scores = {split: _score(out, getattr(frames, split).labels,
                             f"the pseudo-labels of the {split} frames of {frames.scene}")
               for split, out in (("adapt", adapt), ("test", test))}
+    diagnostics = _diagnostics(frames, {"adapt": adapt, "test": test},
+                               None if gt_mode else {"adapt": fused, "test": test_pred},
+                               mapped, views)  # fmt: skip
     voxel_confidence = np.concatenate(voxel_confidence).astype(np.float16)
+    meta = json.dumps({"scores": scores, "summary": summary, "diagnostics": diagnostics})
     save_npz_atomic(
         path, adapt=adapt, test=test, confidence=confidence, voxel_confidence=voxel_confidence,
-        meta=json.dumps({"scores": scores, "summary": summary}),
+        meta=meta,
     )  # fmt: skip
-    return PseudoLabels(frames.scene, source, adapt, test, confidence, voxel_confidence, scores,
-                        summary)
+    # from the saved meta: a cached result is the same (JSON keys are strings)
+    return PseudoLabels(frames.scene, source, adapt, test, confidence, voxel_confidence,
+                        **json.loads(meta))

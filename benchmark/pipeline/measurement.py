@@ -9,6 +9,10 @@ A measurement names what was scored by four fields, never by a display name:
 - ``kind``: ``pred`` (a network's predictions) or ``pse`` (pseudo-labels rendered from a map);
 - ``selection``: which checkpoint of training (``last``, ``oracle-best-epoch``).
 
+A labelling (the pseudo-labels of one label source) gives ``pse`` rows on streams ``test`` and
+``adapt`` and, for a network, a ``pred`` row on stream ``adapt``: the labelling network's own
+scores on the frames it labelled, with the same strategy and round as its ``pse`` rows.
+
 The paper's column names (2-Pred, URMA (last)) are made from these in the report
 (:mod:`scenecl.benchmark.report.names`).
 """
@@ -20,13 +24,21 @@ from dataclasses import asdict, dataclass, field
 PRETRAINED = "pretrained"
 GROUND_TRUTH = "ground_truth"
 PRED, PSE = "pred", "pse"
+LABELLED = "adapt"  # the stream of the frames a labelling labels (the adaptation frames)
+
+# The pseudo-label diagnostics (shares in [0, 1], of a labelling's pse rows; empty where they do
+# not apply; see labelling.PseudoLabels.diagnostics), the scores metrics.csv keeps, and those
+# logged to MLflow
+DIAGNOSTICS = ("corrected", "broken", "majority_share", "multi_view_share", "mapped_share")
+SCORES = ("accuracy", "miou", "mean_class_accuracy", "coverage", "pixels", *DIAGNOSTICS)
+TRACKED = ("accuracy", "miou", *DIAGNOSTICS)
 
 # metrics.csv columns, in order
 COLUMNS = [
     "run", "protocol", "job", "seed", "strategy", "scene", "round", "kind", "selection", "step",
     "stream", "eval_scene", "accuracy", "miou", "mean_class_accuracy", "coverage", "pixels",
     "train_frames", "test_frames", "wall_s", "grad_steps", "samples_seen", "peak_rss_mb",
-    "memory_bytes",
+    "memory_bytes", *DIAGNOSTICS,
 ]  # fmt: skip
 
 
@@ -35,9 +47,10 @@ class Measurement:
     """Scores of one network (or label source) on one stream of one scene.
 
     ``stream``: ``test`` (the scene's held-out frames), ``adapt`` (its adaptation frames: only
-    pseudo-labels) or ``pretrain_test`` (the pre-training test split: generalization).
+    labellings) or ``pretrain_test`` (the pre-training test split: generalization).
     ``step``: position in the sequential protocol (0 otherwise). ``scores``: accuracy, miou,
-    mean_class_accuracy, coverage, pixels. ``cost``: frames, time, steps, memory of the job."""
+    mean_class_accuracy, coverage, pixels (and, of a labelling, :data:`DIAGNOSTICS`).
+    ``cost``: frames, time, steps, memory of the job."""
 
     strategy: str
     round: int
@@ -53,13 +66,11 @@ class Measurement:
         """The metrics.csv row; ``context``: run, protocol, job (its id), seed, scene."""
         d = asdict(self)
         scores, cost = d.pop("scores"), d.pop("cost")
-        keep = ("accuracy", "miou", "mean_class_accuracy", "coverage", "pixels")
-        return {**context, **d, **{k: scores[k] for k in keep if k in scores}, **cost}
+        return {**context, **d, **{k: scores[k] for k in SCORES if k in scores}, **cost}
 
     @classmethod
     def from_row(cls, row: dict) -> Measurement:
-        scores = {k: row[k] for k in ("accuracy", "miou", "mean_class_accuracy", "coverage",
-                                      "pixels") if k in row}  # fmt: skip
+        scores = {k: row[k] for k in SCORES if k in row}
         fields = {"strategy", "round", "kind", "selection", "stream", "eval_scene", "step"}
         cost = {k: v for k, v in row.items() if k in COLUMNS and k not in fields
                 and k not in scores and k not in ("run", "protocol", "job", "seed", "scene")}
@@ -73,3 +84,22 @@ class Measurement:
         if self.kind == PRED:
             return ""
         return "gt_pseudo_label_" if self.strategy == GROUND_TRUTH else "pseudo_label_"
+
+    @property
+    def metrics(self) -> dict[str, float]:
+        """MLflow metrics ``<prefix><score>`` of the :data:`TRACKED` scores it has (a diagnostic
+        that does not apply is None: not logged)."""
+        return {f"{self.metric_prefix}{k}": self.scores[k] for k in TRACKED
+                if self.scores.get(k) is not None}
+
+    @property
+    def is_labelling(self) -> bool:
+        """Measures a labelling (pseudo-labels, or the labelling network on the frames it
+        labelled), not a network's evaluation."""
+        return self.kind == PSE or self.stream == LABELLED
+
+    @property
+    def tracking_step(self) -> int:
+        """MLflow step: a labelling's round (a job labels twice in its last round), else the
+        step in the sequential protocol."""
+        return self.round if self.is_labelling else self.step

@@ -7,8 +7,14 @@ Outputs, in ``<results-dir>/<run>/`` unless ``--out`` says otherwise:
   the pseudo-labels' quality on the adaptation frames;
 - ``stats.md`` / ``stats.csv``: paired comparisons over scene × seed (``stats``);
 - ``cost.md`` / ``cost.csv``: time, steps, samples, memory per strategy and round (``cost``);
+- ``diagnostics.md`` / ``diagnostics.csv``: per scene and label source, the labelling network
+  next to its pseudo-labels and the map's consistency (``diagnostics``; not for a metrics.csv
+  without the diagnostic columns);
 - ``sequential.md`` and ``sequential_accuracy.png`` when the run is sequential (``sequential``);
 - ``paper.md`` for ScanNet runs (``data.source: scannet``): ours next to the published numbers;
+- ``provenance.md``: the code, versions and machine of the run, from the ``provenance.json``
+  that ``scenecl run`` writes beside ``metrics.csv`` (``scenecl report --check`` compares it with
+  the code's history);
 - ``bars_accuracy.png`` / ``bars_miou.png`` and the figures of ``figures_data/*.npz``
   (``plots``).
 """
@@ -20,8 +26,9 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from scenecl.benchmark import provenance
 from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.report import cost, paper, plots, sequential, stats, tables
+from scenecl.benchmark.report import cost, diagnostics, paper, plots, sequential, stats, tables
 from scenecl.benchmark.report.sources import RunData, from_mlflow, from_results
 
 log = logging.getLogger(__name__)
@@ -69,6 +76,13 @@ def write_report(run: RunData, out: str | Path) -> Report:
         costs.to_csv(out / "cost.csv", index=False)
         files.append(out / "cost.csv")
 
+    diag = diagnostics.diagnostics_table(run.metrics, scenes=run.scenes)
+    if diag is not None:
+        write("diagnostics.md", f"## Pseudo-label diagnostics, run {run.name}\n\n"
+              + diagnostics.to_markdown(diag))  # fmt: skip
+        diag.round(4).to_csv(out / "diagnostics.csv", index=False)
+        files.append(out / "diagnostics.csv")
+
     seq = (
         sequential.matrix_rows(run.sequential) if run.sequential is not None
         else sequential.rows_from_metrics(run.metrics)
@@ -86,11 +100,26 @@ def write_report(run: RunData, out: str | Path) -> Report:
               + paper.comparison_markdown(table) + "\n## The published table\n\n"
               + tables.to_markdown(paper.paper_table()))  # fmt: skip
 
+    if (prov := _provenance(run)) is not None:
+        write("provenance.md", provenance.to_markdown(prov, f"Provenance, run {run.name}"))
+
     for metric in tables.METRICS:
         files.append(plots.bar_chart(table, metric, out / f"bars_{metric}.png"))
     if run.figures_data is not None:
         files += plots.figures_from_data(run.figures_data, out)
     return Report(out=out, table=table, markdown=markdown, files=files)
+
+
+def _provenance(run: RunData) -> dict | None:
+    """The provenance.json beside a results folder's metrics.csv (MLflow sources have none)."""
+    path = Path(run.source).with_name(provenance.FILE)
+    if run.mlflow is not None or Path(run.source).name != "metrics.csv" or not path.is_file():
+        return None
+    try:
+        return provenance.read_provenance(path)
+    except UserError as e:  # the tables do not depend on it
+        log.warning("no provenance.md: %s", e)
+        return None
 
 
 def _log_to_mlflow(run: RunData, report: Report) -> None:
@@ -103,6 +132,8 @@ def _log_to_mlflow(run: RunData, report: Report) -> None:
 
 
 def cli(args) -> int:
+    if args.check:
+        return provenance.check(args.check)
     if args.tracking_uri:
         with tempfile.TemporaryDirectory(prefix="scenecl-report-") as tmp:
             runs = from_mlflow(args.tracking_uri, args.experiment or "scenecl", args.run, Path(tmp))

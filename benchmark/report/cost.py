@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from scenecl.benchmark.pipeline.measurement import PSE
+from scenecl.benchmark.pipeline.measurement import LABELLED, PSE
 from scenecl.benchmark.report.tables import (
     check_metrics,
     markdown_table,
@@ -15,6 +15,12 @@ from scenecl.benchmark.report.tables import (
 )
 
 COST_COLUMNS = ("wall_s", "grad_steps", "samples_seen", "peak_rss_mb", "memory_bytes")
+
+
+def _made(df: pd.DataFrame) -> pd.Series:
+    """Rows that score a network a job made (not a labelling: its pseudo-labels, or the
+    labelling network on the frames it labelled)."""
+    return (df["kind"] != PSE) & (df["stream"] != LABELLED)
 
 
 def job_costs(df: pd.DataFrame) -> pd.DataFrame:
@@ -27,7 +33,7 @@ def job_costs(df: pd.DataFrame) -> pd.DataFrame:
         d[c] = pd.to_numeric(d[c], errors="coerce") if c in d.columns else np.nan
     costs = d.groupby("job", dropna=False)[list(COST_COLUMNS)].max()
     keys = ["strategy", "round", "scene", "seed"]
-    made = d[d["kind"] != PSE].drop_duplicates("job").set_index("job")[keys]
+    made = d[_made(d)].drop_duplicates("job").set_index("job")[keys]
     return made.join(costs, how="inner").reset_index().sort_values(keys, kind="stable")
 
 
@@ -39,7 +45,7 @@ def cost_table(df: pd.DataFrame) -> pd.DataFrame:
     if jobs.empty:
         return jobs
     g = jobs.groupby(["strategy", "round"], sort=True)
-    nets = df[(df["kind"] != PSE) & df["job"].isin(jobs["job"])]
+    nets = df[_made(df) & df["job"].isin(jobs["job"])]
     meta = method_meta(df)
     made = nets.groupby(["strategy", "round"])["method"].agg(
         lambda m: ", ".join(method_order(m, meta)))

@@ -4,7 +4,8 @@
 / ``k-Pse``: the paper's method (the primary strategy, replay) after k−1 rounds; other strategies
 ``k-<label>`` (2-FT, 2-LwF) with pseudo-labels ``k-Pse (<name>)``; strategies without map rounds
 by their label alone (URMA); a checkpoint selection other than the strategy's first gets a suffix
-(``URMA (last)``); ``GT-Pse``: ground truth fused and rendered back (the upper bound).
+(``URMA (last)``); ``GT-Pse``: ground truth fused and rendered back (the upper bound); a
+strategy that trains on ground truth (an oracle spec) is marked: ``GT-FT (oracle)``.
 
 This module, the report's, is the only place that makes these names.
 """
@@ -18,6 +19,7 @@ from scenecl.benchmark.pipeline.measurement import GROUND_TRUTH, PRED, PRETRAINE
 from scenecl.strategies.spec import AVALANCHE_PREFIX, BUILTIN, StrategySpec, resolve
 
 UPPER_BOUND = "GT-Pse"
+ORACLE = " (oracle)"  # suffix of an oracle strategy's networks: an upper bound, not a method
 
 
 def _spec(strategy: str) -> StrategySpec:
@@ -45,7 +47,13 @@ def display_name(strategy: str, round: int, kind: str, selection: str = "last") 
         suffix = "" if spec.primary else f" ({strategy.split(':')[-1]})"
         return f"{round + 1}-Pse{suffix}"
     name = f"{round + 1}-{spec.label}" if spec.map_rounds else spec.label
+    name += ORACLE if spec.oracle else ""
     return name if selection == spec.selections[0] else f"{name} ({selection})"
+
+
+def is_oracle(strategy: str) -> bool:
+    """The strategy sees ground truth of the scene (its spec's ``oracle``)."""
+    return strategy not in (PRETRAINED, GROUND_TRUTH) and _spec(strategy).oracle
 
 
 def primary_selection(strategy: str) -> str:
@@ -74,7 +82,7 @@ def from_legacy(df: pd.DataFrame) -> pd.DataFrame:
                             zip(df["strategy"], df["scene"], df["round"], df["seed"],
                                 strict=True)])  # fmt: skip
     method = df["method"].astype(str)
-    pse = method.str.contains("Pse", regex=False)
+    pse = method.str.match(rf"(\d+-Pse|{UPPER_BOUND}$)")  # not GT-Pse-FT: a network
     k = pd.to_numeric(method.str.extract(r"^(\d+)-Pse", expand=False), errors="coerce")
     return df.assign(kind=[PSE if p else PRED for p in pse],
                      strategy=df["strategy"].where(method != UPPER_BOUND, GROUND_TRUTH),

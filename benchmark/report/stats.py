@@ -138,12 +138,13 @@ def compare(table: ResultTable, a: str, b: str, block, metric: str) -> Compariso
 
 
 def default_comparisons(table: ResultTable) -> list[tuple[str, str, object]]:
-    """The fixed list, plus every other adapted network against 2-Pred in both blocks."""
+    """The fixed list, plus every other adapted network against 2-Pred in both blocks. Oracles
+    (trained with ground truth) are upper bounds, not methods to test against."""
     out = list(COMPARISONS)
     known = {x for c in COMPARISONS for x in c[:2]} | {"1-Pred", "URMA (last)", "3-FT"}
     for block in (ADAPTATION, GENERALIZATION):
         for m in table.methods(block):
-            if m not in known and not table.is_pse(m):
+            if m not in known and not table.is_pse(m) and m not in table.oracles:
                 out.append((m, "2-Pred", block))
     return out
 

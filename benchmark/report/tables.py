@@ -8,9 +8,9 @@ mean ± sample std over seeds; the AVG row averages the scenes per seed first, t
 
 Marks, per row and block, compared at the displayed precision (ties are all marked):
 **bold** = best network (Pred/FT/URMA/other strategies; in Generalization the un-adapted 1-Pred,
-the reference every adapted network is measured against, does not compete — as in the paper);
-underline = best pseudo-label (GT-Pse, the upper bound, does not compete). A mark needs at least
-two competitors.
+the reference every adapted network is measured against, does not compete — as in the paper;
+oracles trained with ground truth, e.g. GT-FT (oracle), never do); underline = best pseudo-label
+(GT-Pse, the upper bound, does not compete). A mark needs at least two competitors.
 """
 
 from __future__ import annotations
@@ -24,7 +24,12 @@ import pandas as pd
 
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.pipeline.measurement import PRETRAINED, PSE
-from scenecl.benchmark.report.names import UPPER_BOUND, from_legacy, with_display_names
+from scenecl.benchmark.report.names import (
+    UPPER_BOUND,
+    from_legacy,
+    is_oracle,
+    with_display_names,
+)
 
 
 @dataclass(frozen=True)
@@ -37,12 +42,14 @@ class Block:
 
 ADAPTATION = Block("Adaptation", "test")
 GENERALIZATION = Block("Generalization", "pretrain_test", short="Gen.", bold_excludes=("1-Pred",))
+# with the labelling networks (k-Pred) next to their pseudo-labels (k-Pse)
 PSEUDO_LABELS = Block("Pseudo-labels on the adaptation frames", "adapt")
 PAPER_BLOCKS = (ADAPTATION, GENERALIZATION)
 
 METRICS = {"accuracy": "accuracy", "miou": "mIoU"}  # metrics.csv column → the paper's label
 AVG = "AVG"
-# The paper's column order; other methods follow (by round, networks first), GT-Pse comes last.
+# The paper's column order; other methods follow (by round, networks first), then the oracles
+# (upper bounds, trained on ground truth) and GT-Pse last.
 PAPER_ORDER = (
     "1-Pred", "1-Pse", "URMA", "URMA (last)", "2-FT", "3-FT", "2-Pred", "2-Pse", "3-Pred", "3-Pse",
 )  # fmt: skip
@@ -59,12 +66,14 @@ def method_meta(df: pd.DataFrame) -> Meta:
     return {str(m): (int(r), str(k)) for m, r, k in d.itertuples(index=False, name=None)}
 
 
-def method_order(methods, meta: Meta) -> list[str]:
-    """The paper's columns in its order, then the others by round (networks first), GT-Pse
-    last."""
+def method_order(methods, meta: Meta, oracles=()) -> list[str]:
+    """The paper's columns in its order, then the others by round (networks first), the
+    ``oracles`` after them, GT-Pse last."""
 
     def key(m: str):
         if m == UPPER_BOUND:
+            return (3, 0, 0, m)
+        if m in oracles:
             return (2, 0, 0, m)
         if m in PAPER_ORDER:
             return (0, PAPER_ORDER.index(m), 0, m)
@@ -153,6 +162,7 @@ class ResultTable:
     frames: dict[str, tuple[float, float]] = field(default_factory=dict)
     display: dict[str, str] = field(default_factory=dict)  # method → header text
     meta: Meta = field(default_factory=dict)
+    oracles: frozenset[str] = frozenset()  # networks trained on ground truth: no competitors
     notes: list[str] = field(default_factory=list)
     title: str = "results"
     cells: pd.DataFrame = field(init=False)
@@ -160,7 +170,7 @@ class ResultTable:
     def __post_init__(self):
         g = self.values.groupby(["block", "metric", "method", "row"], sort=False)["value"]
         cells = g.agg(mean="mean", std="std", n="count").reset_index()
-        cells["mark"] = _marks(cells, self.blocks, self.is_pse)
+        cells["mark"] = _marks(cells, self.blocks, self.is_pse, self.oracles)
         self.cells = cells.set_index(["metric", "block", "method", "row"]).sort_index()
 
     @property
@@ -177,7 +187,7 @@ class ResultTable:
 
     def methods(self, block: Block) -> list[str]:
         return method_order(self.values.loc[self.values["block"] == block.name, "method"],
-                            self.meta)
+                            self.meta, self.oracles)
 
     @property
     def columns(self) -> list[tuple[Block, str]]:
@@ -196,11 +206,13 @@ class ResultTable:
         return self.display.get(method, method)
 
 
-def _marks(cells: pd.DataFrame, blocks: tuple[Block, ...], is_pse_method) -> pd.Series:
+def _marks(cells: pd.DataFrame, blocks: tuple[Block, ...], is_pse_method,
+           oracles=()) -> pd.Series:
     excluded = {(b.name, m) for b in blocks for m in b.bold_excludes}
     is_pse = pd.Series([is_pse_method(m) for m in cells["method"]], index=cells.index, dtype=bool)
     is_ref = pd.Series(
-        [(b, m) in excluded for b, m in zip(cells["block"], cells["method"], strict=True)],
+        [(b, m) in excluded or m in oracles
+         for b, m in zip(cells["block"], cells["method"], strict=True)],
         index=cells.index,
     )
     shown = cells["mean"].map(lambda v: float(f"{v:.{DIGITS}f}"))  # compare what is displayed
@@ -265,10 +277,16 @@ def build_table(
     avg = avg.drop(columns="n_scenes").assign(row=AVG)
     values = pd.concat([values, avg], ignore_index=True)
 
+    trained_on_gt = [s for s in df["strategy"].dropna().unique() if is_oracle(s)]
+    oracles = frozenset(df.loc[df["strategy"].isin(trained_on_gt), "method"].astype(str))
+    oracles &= set(values["method"])
+    for m in sorted(oracles):
+        notes.append(f"{m}: trained with the scene's ground truth, an upper bound rather than a "
+                     "competing method (never bold)")
     display = {}
     if "selection" in df.columns:
         oracle = df.loc[df["selection"].fillna("").str.startswith("oracle"), "method"]
-        for m in sorted(set(oracle.astype(str)) & set(values["method"])):
+        for m in sorted(set(oracle.astype(str)) & set(values["method"]) - oracles):
             display[m] = f"{m} (oracle)"
             notes.append(
                 f"{m} (oracle): the best of its epochs chosen on the test frames (as in the "
@@ -276,7 +294,7 @@ def build_table(
             )
     return ResultTable(
         values=values, scenes=order, blocks=blocks, frames=frame_counts(df), display=display,
-        meta=method_meta(df), notes=notes, title=title,
+        meta=method_meta(df), oracles=oracles, notes=notes, title=title,
     )  # fmt: skip
 
 
@@ -334,7 +352,8 @@ def legend(table: ResultTable) -> str:
         parts.append("Gen.: the pre-training test split.")
     pse = np.array([table.is_pse(m) for m in table.values["method"]], dtype=bool)
     if (~pse).any():
-        parts.append("**Bold**: best network per row (Gen.: best adapted network).")
+        parts.append("**Bold**: best network per row (Gen.: best adapted network"
+                     + ("; oracles excluded" if table.oracles else "") + ").")
     if pse.any():
         parts.append("<u>Underlined</u>: best pseudo-label (GT-Pse, the upper bound, excluded).")
     return " ".join(parts)

@@ -8,6 +8,11 @@ A trajectory is a centripetal Catmull-Rom spline through random waypoints that k
 furniture and walls, walked at a few centimetres per frame, at 1.2–1.7 m height. The view
 direction turns towards the room's interior with slow yaw sweeps (a few degrees per frame at
 most), looks slightly down, and carries small handheld jitter.
+
+The ``viewpoint`` shift factor (:mod:`.shift`) lets the path pass closer to furniture, widens
+the yaw sweeps and the range of heights and pitches. With ``revisit`` r, the last r of the
+frames walk back along the path (a little faster, looking about the same way), as real scans
+return through the room: the held-out end of a sequence sees surfaces that its start mapped.
 """
 
 from __future__ import annotations
@@ -22,6 +27,10 @@ FOCAL_PER_WIDTH = 0.9  # fx / width: ScanNet's depth camera has 577.6 px at 640 
 GRID = 0.05  # free-space map resolution, metres
 HEIGHT = (1.2, 1.7)
 MAX_TURN_PER_FRAME = np.deg2rad(3.0)
+# at viewpoint = 1: heights, pitch range (degrees), path clearance (m), yaw sweep (rad)
+VIEWPOINT_SHIFT = {"height": (0.6, 1.95), "pitch": (-40.0, 10.0), "clearance": 0.2,
+                   "sweep": 1.5}
+RETURN_SPEED = 1.5  # walking back covers 1.5 frames of the outward path per frame
 
 
 def intrinsics(depth_size: tuple[int, int], color_scale: int) -> tuple[np.ndarray, np.ndarray]:
@@ -119,24 +128,35 @@ def catmull_rom(points: np.ndarray, samples_per_segment: int = 40) -> tuple[np.n
     return np.concatenate(out), np.concatenate(idx)
 
 
-def trajectory(room: Room, n_frames: int, rng: np.random.Generator) -> np.ndarray:
+def _towards(base, shifted, strength: float):
+    return np.asarray(base, float) + strength * (np.asarray(shifted, float) - base)
+
+
+def trajectory(room: Room, n_frames: int, rng: np.random.Generator, viewpoint: float = 0.0,
+               revisit: float = 0.0) -> np.ndarray:
     """``n_frames`` camera-to-world poses (n, 4, 4) of one handheld sequence through ``room``."""
+    n_back = int(round(revisit * n_frames)) if n_frames >= 4 else 0
+    n_out = n_frames - n_back  # frames of the outward walk
+    v = VIEWPOINT_SHIFT
+    heights_range = _towards(HEIGHT, v["height"], viewpoint)
+    pitch_range = _towards((-20.0, 0.0), v["pitch"], viewpoint)
+    sweep = float(_towards(0.9, v["sweep"], viewpoint))
     dist = clearance_map(room)
     step = rng.uniform(0.03, 0.05)  # metres per frame
-    need = step * (n_frames - 1) + 0.5
+    need = step * (n_out - 1) + 0.5
     W, D, _ = room.size
     centre = np.array([W / 2, D / 2])
     for attempt in range(12):
-        clearance = max(0.2, 0.45 - 0.03 * attempt)
+        clearance = max(0.2, float(_towards(0.45, v["clearance"], viewpoint)) - 0.03 * attempt)
         way = _waypoints(dist, rng, need, clearance)
         n_way = len(way)
-        heights = rng.uniform(*HEIGHT, n_way)
+        heights = rng.uniform(*heights_range, n_way)
         # per waypoint: look towards the room's interior, swept up to ±50° around it
         target = centre + rng.uniform(-0.3, 0.3, (n_way, 2)) * [W, D]
         to_target = target - way
-        yaw = np.arctan2(to_target[:, 1], to_target[:, 0]) + rng.uniform(-0.9, 0.9, n_way)
+        yaw = np.arctan2(to_target[:, 1], to_target[:, 0]) + rng.uniform(-sweep, sweep, n_way)
         yaw = np.unwrap(yaw)
-        pitch = np.deg2rad(rng.uniform(-20, 0, n_way))
+        pitch = np.deg2rad(rng.uniform(*pitch_range, n_way))
         curve, knot = catmull_rom(np.column_stack([way, heights]))
         seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
         arc = np.concatenate([[0.0], np.cumsum(seg)])
@@ -145,7 +165,7 @@ def trajectory(room: Room, n_frames: int, rng: np.random.Generator) -> np.ndarra
         for i in range(1, n_way):
             limit = MAX_TURN_PER_FRAME * max(knot_arc[i] - knot_arc[i - 1], step) / step
             yaw[i] = yaw[i - 1] + np.clip(yaw[i] - yaw[i - 1], -limit, limit)
-        speed = 1 + 0.3 * np.sin(np.linspace(0, rng.uniform(1, 3) * np.pi, n_frames - 1)
+        speed = 1 + 0.3 * np.sin(np.linspace(0, rng.uniform(1, 3) * np.pi, n_out - 1)
                                  + rng.uniform(0, 2 * np.pi))
         s = np.concatenate([[0.0], np.cumsum(speed * step)])
         s = np.minimum(s, arc[-1])
@@ -159,6 +179,8 @@ def trajectory(room: Room, n_frames: int, rng: np.random.Generator) -> np.ndarra
     sigma = max(2.0, 0.25 / step)  # smooth the piecewise-linear angles over ~25 cm of path
     yaw_f = gaussian_filter1d(yaw_f, sigma, mode="nearest")
     pitch_f = gaussian_filter1d(pitch_f, sigma, mode="nearest")
+    if n_back:
+        pos, yaw_f, pitch_f = _walk_back(pos, yaw_f, pitch_f, n_back, sigma, rng)
     roll_f = gaussian_filter1d(rng.normal(0, np.deg2rad(4.0), n_frames), sigma, mode="nearest")
     jitter = gaussian_filter1d(rng.normal(0, 0.004, (n_frames, 3)), 1.5, axis=0)
     ang_jitter = gaussian_filter1d(rng.normal(0, np.deg2rad(0.4), (n_frames, 3)), 1.5, axis=0)
@@ -168,6 +190,26 @@ def trajectory(room: Room, n_frames: int, rng: np.random.Generator) -> np.ndarra
                                          roll_f[i] + ang_jitter[i, 2])
         poses[i, :3, 3] = pos[i] + jitter[i]
     return poses
+
+
+def _walk_back(pos, yaw, pitch, n_back: int, sigma: float, rng):
+    """Append ``n_back`` frames that return along the outward path at :data:`RETURN_SPEED`,
+    with their own slow look-around (10° yaw, 4° pitch RMS) and a smooth turn at the end."""
+    n_out = len(pos)
+    t_out = np.arange(n_out, dtype=float)
+    t = np.maximum(n_out - 1 - RETURN_SPEED * np.arange(1, n_back + 1), 0.0)
+    back_pos = np.column_stack([np.interp(t, t_out, pos[:, k]) for k in range(3)])
+    look = gaussian_filter1d(rng.normal(0, 1, (n_back, 2)), sigma, axis=0, mode="nearest")
+    # to an RMS of 10° / 4° (RMS, not std: over a short return the smoothed draw is mostly an
+    # offset)
+    look *= np.deg2rad([10.0, 4.0]) / np.maximum(np.sqrt((look**2).mean(0)), 1e-6)
+    back_yaw = np.interp(t, t_out, yaw) + look[:, 0]
+    back_pitch = np.interp(t, t_out, pitch) + look[:, 1]
+    # the turn from the last outward view to the first return view is spread over a few frames
+    ramp = np.clip(np.arange(n_back) / 4.0, 0, 1)
+    back_yaw = yaw[-1] + ramp * (back_yaw - yaw[-1])
+    return (np.concatenate([pos, back_pos]), np.concatenate([yaw, back_yaw]),
+            np.concatenate([pitch, back_pitch]))
 
 
 def interpolate_pose(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:

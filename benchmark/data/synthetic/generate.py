@@ -42,18 +42,19 @@ from tqdm import tqdm
 from scenecl.benchmark.config import SyntheticConfig, load_config
 from scenecl.benchmark.data.scannet import LABELS_TSV
 from scenecl.benchmark.data.synthetic.categories import RAW_ID, nyu40_lookup, write_label_tsv
+from scenecl.benchmark.data.synthetic.shift import CLUTTER_ITEMS, Shift
 from scenecl.benchmark.errors import UserError
 from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 3  # bump when output changes for the same settings (old output is redone)
+GENERATOR_VERSION = 4  # bump when output changes for the same settings (old output is redone)
 FIRST_PRETRAIN_SCENE = 10
 KINDS = ("adaptation", "pretrain")
 _NAME = re.compile(r"^scene(\d{4})_(\d{2})$")
 
 # random streams of a sequence
-_LAYOUT, _STYLE, _TRAJECTORY, _SENSOR, _INVALID = range(5)
+_LAYOUT, _STYLE, _TRAJECTORY, _SENSOR, _INVALID, _CLUTTER = range(6)
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,8 @@ class SequenceJob:
     name: str
     kind: str
     seed: int
-    shift: float
+    shift: Shift
+    revisit: float
     frames: int
     depth_size: tuple[int, int]
     color_scale: int
@@ -85,9 +87,14 @@ class SequenceJob:
         return np.random.default_rng(key)
 
     def fingerprint(self) -> dict:
-        d = asdict(self)
+        d = asdict(self)  # the shift as a dict of its factors
         d["depth_size"] = list(d["depth_size"])
         return d
+
+
+def target_shift(cfg: SyntheticConfig) -> Shift:
+    """The adaptation scenes' shift factors (the pre-training rooms have none)."""
+    return Shift(**cfg.shift.model_dump())
 
 
 def first_pretrain_scene(cfg: SyntheticConfig) -> int:
@@ -108,11 +115,11 @@ def plan(cfg: SyntheticConfig) -> list[SequenceJob]:
     jobs = []
     for i in range(cfg.adaptation_scenes):
         for s in range(sequences_of_scene(cfg, i)):
-            jobs.append(SequenceJob(f"scene{i:04d}_{s:02d}", "adaptation", shift=cfg.domain_shift,
-                                    frames=cfg.frames_per_sequence, **common))
+            jobs.append(SequenceJob(f"scene{i:04d}_{s:02d}", "adaptation", shift=target_shift(cfg),
+                                    revisit=cfg.revisit, frames=cfg.frames_per_sequence, **common))
     first = first_pretrain_scene(cfg)
     for i in range(first, first + cfg.pretrain_rooms):
-        jobs.append(SequenceJob(f"scene{i:04d}_00", "pretrain", shift=0.0,
+        jobs.append(SequenceJob(f"scene{i:04d}_00", "pretrain", shift=Shift(), revisit=0.0,
                                 frames=cfg.pretrain_frames_per_room, **common))
     return jobs
 
@@ -147,18 +154,21 @@ def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> di
     from scenecl.benchmark.data.synthetic.styles import assign_materials, sample_lighting
     from scenecl.benchmark.data.synthetic.writer import SequenceWriter
 
-    room = build_room(job.rng(_LAYOUT, per_sequence=False))
+    shift = job.shift
+    room = build_room(job.rng(_LAYOUT, per_sequence=False),
+                      clutter=int(round(shift.clutter * CLUTTER_ITEMS)),
+                      clutter_rng=job.rng(_CLUTTER, per_sequence=False))
     style = job.rng(_STYLE, per_sequence=False)
-    materials, part_materials = assign_materials(room, style, job.shift)
-    scene = build_scene(room, materials, part_materials, sample_lighting(style, job.shift), style,
-                        nthreads)
-    poses = trajectory(room, job.frames, job.rng(_TRAJECTORY))
+    materials, part_materials = assign_materials(room, style, shift)
+    scene = build_scene(room, materials, part_materials,
+                        sample_lighting(style, shift.illumination), style, nthreads)
+    poses = trajectory(room, job.frames, job.rng(_TRAJECTORY), shift.viewpoint, job.revisit)
     invalid = _invalid_frames(job)
 
     k_depth, k_color = intrinsics(job.depth_size, job.color_scale)
     grid = ViewGrid(k_depth, k_color, job.depth_size, job.color_scale)
     sensor_rng = job.rng(_SENSOR)
-    camera = ColorCamera(sensor_rng, job.noise, grid.color_size)
+    camera = ColorCamera(sensor_rng, job.noise, grid.color_size, shift.sensor)
     writer = SequenceWriter(root, job.name)
     writer.write_intrinsics(k_color, k_depth)
     pixels = np.zeros(NUM_CLASSES + 1, np.int64)
@@ -199,8 +209,9 @@ def _existing_stats(job: SequenceJob, root: Path) -> dict | None:
     stats = read_stats(final)
     want = job.fingerprint()
     have = (stats or {}).get("generator") or {}
-    if have != want and {**have, "version": None} == {**want, "version": None}:
-        # our own output from an older generator version, same settings: replace it
+    if have != want and have.get("version", 0) < want["version"]:
+        # our own output from an older generator version (whose settings may be named
+        # differently): the same settings give other output now, so replace it
         log.info("%s: regenerating (generator version %s -> %s)", final, have.get("version"),
                  want["version"])
         shutil.rmtree(final)
@@ -224,7 +235,8 @@ def _job_for(name: str, cfg: SyntheticConfig, kind, depth_size, frames, noise) -
         raise UserError(f"kind {kind!r} must be one of {KINDS}")
     adaptation = kind == "adaptation"
     return SequenceJob(
-        name=name, kind=kind, seed=cfg.seed, shift=cfg.domain_shift if adaptation else 0.0,
+        name=name, kind=kind, seed=cfg.seed, shift=target_shift(cfg) if adaptation else Shift(),
+        revisit=cfg.revisit if adaptation else 0.0,
         frames=frames or (cfg.frames_per_sequence if adaptation else cfg.pretrain_frames_per_room),
         depth_size=tuple(depth_size or cfg.depth_size), color_scale=cfg.color_scale,
         noise=cfg.noise if noise is None else noise,
@@ -334,7 +346,7 @@ def generate_dataset(cfg: SyntheticConfig, out, workers: int | None = None,
         from scenecl.benchmark.data.synthetic.preview import write_preview
 
         write_preview(root, [j.name for j in jobs if j.kind == "pretrain"],
-                      [j.name for j in jobs if j.kind == "adaptation"], cfg.domain_shift)
+                      [j.name for j in jobs if j.kind == "adaptation"], target_shift(cfg))
         (root / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 

@@ -20,7 +20,7 @@ def _pick(names: list[str], n: int) -> list[str]:
     return [names[i] for i in np.linspace(0, len(names) - 1, n).round().astype(int)]
 
 
-def write_preview(root: str | Path, pretrain: list[str], adaptation: list[str], shift: float,
+def write_preview(root: str | Path, pretrain: list[str], adaptation: list[str], shift,
                   rows: int = 3, path: str | Path | None = None) -> Path:
     """Rows of [colour | depth | labels] for pre-training rooms (left), adaptation (right)."""
     import matplotlib
@@ -31,7 +31,7 @@ def write_preview(root: str | Path, pretrain: list[str], adaptation: list[str], 
     root = Path(root)
     lut = read_label_map(root / "scannetv2-labels.combined.tsv")
     groups = [("pre-training pool", _pick(pretrain, rows)),
-              (f"adaptation scenes (domain_shift={shift:g})", _pick(adaptation, rows))]
+              ("adaptation scenes", _pick(adaptation, rows))]
     n_rows = max(len(g[1]) for g in groups)
     fig, axes = plt.subplots(n_rows, 6, figsize=(18, 2.9 * n_rows), squeeze=False)
     for ax in axes.ravel():
@@ -50,6 +50,7 @@ def write_preview(root: str | Path, pretrain: list[str], adaptation: list[str], 
             if r == 0:
                 cells[1].set_title(f"{title}\ndepth (0.3-5 m, white = missing)", fontsize=10)
                 cells[2].set_title("NYU40 labels", fontsize=9)
+    fig.suptitle(f"adaptation shift: {shift.describe()}", fontsize=10)
     fig.tight_layout()
     out = Path(path) if path else root / "preview.png"
     fig.savefig(out, dpi=80)

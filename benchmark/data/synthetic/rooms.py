@@ -789,8 +789,21 @@ def _furnish(planner: _Planner, rng, scene_type: str):
                         (0.25, 0.35), above_furniture=-1.0)
 
 
-def build_room(rng: np.random.Generator, scene_type: str | None = None) -> Room:
-    """A furnished room drawn from ``rng`` (its type too, unless given)."""
+def add_clutter(planner: _Planner, rng, items: int) -> None:
+    """``items`` extra boxes, chairs and plants standing free on the floor (the clutter shift
+    factor): they occlude furniture. Drawn from their own ``rng``, after the room is complete,
+    so the rest of the room does not change with the factor."""
+    planner.rng = rng
+    makers = (lambda: [storage_box(rng, 0, 0, 0)], lambda: [chair(rng)],
+              lambda: [plant(rng, 0, 0, 0, size=_u(rng, 0.8, 1.6))])
+    for _ in range(items):
+        planner.place_free(makers[int(rng.integers(len(makers)))](), margin=0.35)
+
+
+def build_room(rng: np.random.Generator, scene_type: str | None = None, clutter: int = 0,
+               clutter_rng: np.random.Generator | None = None) -> Room:
+    """A furnished room drawn from ``rng`` (its type too, unless given), with ``clutter``
+    extra floor objects drawn from ``clutter_rng``."""
     size = np.array([_u(rng, *ROOM_WIDTH), _u(rng, *ROOM_DEPTH), _u(rng, *ROOM_HEIGHT)])
     scene_type = scene_type or str(rng.choice(SCENE_TYPES))
     planner = _Planner(rng, size)
@@ -801,6 +814,8 @@ def build_room(rng: np.random.Generator, scene_type: str | None = None) -> Room:
     lamp_h = _u(rng, 0.05, 0.1)
     planner.objects.append(_obj("ceiling light", [
         (frustum(0.12, _u(rng, 0.18, 0.25), lamp_h, (lx, ly, H - lamp_h)), "light")]))
+    if clutter:
+        add_clutter(planner, clutter_rng, clutter)
     # the camera (held at 1.2-1.7 m by someone standing) keeps clear of everything up to 1.9 m
     boxes = [o.bounds() for o in planner.objects
              if o.category not in ("floor", "ceiling", "wall") and not o.flat]

@@ -9,7 +9,10 @@ glass and screens, on dark surfaces, at grazing angles, in the projector's shado
 foreground edges, and beyond the working range.
 
 ``noise`` scales every random effect; ``noise = 0`` gives a clean camera: no blur, drift or
-noise, and depth equal to the true z-depth wherever it is within range.
+noise, and depth equal to the true z-depth wherever it is within range. The ``sensor`` shift
+factor (:mod:`.shift`) makes the adaptation scenes' colour camera worse by up to
+:data:`SENSOR_SHIFT`: longer exposures (blur), more noise, slower and drifting auto exposure,
+drifting white balance that corrects less of the light's colour.
 """
 
 from __future__ import annotations
@@ -22,6 +25,10 @@ from scenecl.benchmark.data.synthetic.textures import linear_to_srgb
 DEPTH_MIN = 0.3  # metres; closer surfaces read as missing
 KINECT_FOCAL_BASELINE = 580.0 * 0.075  # px·m of a 640-wide structured-light sensor
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+# at sensor = 1: factors on blur, noise, exposure and white-balance drift; the exposure lag and
+# the share of the colour cast that white balance corrects (pre-training: 0.5, 0.7)
+SENSOR_SHIFT = {"blur": 3.0, "noise": 2.0, "exposure_drift": 3.0, "wb_drift": 3.0,
+                "exposure_step": 0.25, "wb_correction": 0.45}
 
 
 def image_motion(points: np.ndarray, pose: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -66,9 +73,21 @@ class ColorCamera:
     TONE = _tone_table()
     TONE_SCALE = (len(TONE) - 1) / np.sqrt(16.0)
 
-    def __init__(self, rng: np.random.Generator, noise: float, size: tuple[int, int]):
+    def __init__(self, rng: np.random.Generator, noise: float, size: tuple[int, int],
+                 shift: float = 0.0):
         self.rng = rng
         self.noise = noise
+        k = SENSOR_SHIFT
+
+        def towards(name: str, base: float) -> float:
+            return base + shift * (k[name] - base)
+
+        self.blur_gain = towards("blur", 1.0)
+        self.noise_gain = towards("noise", 1.0)
+        self.exposure_drift_gain = towards("exposure_drift", 1.0)
+        self.wb_drift_gain = towards("wb_drift", 1.0)
+        self.exposure_step = towards("exposure_step", 0.5)
+        self.wb_correction = towards("wb_correction", 0.7)
         self.log_exposure: float | None = None
         self.exposure_drift = 0.0
         self.wb_drift = np.zeros(3)
@@ -87,7 +106,7 @@ class ColorCamera:
         """Fraction of the inter-frame motion covered by the exposure (handheld: heavy tail)."""
         if self.noise <= 0:
             return 0.0
-        return float(min(0.5, self.noise * 0.05 * self.rng.lognormal(0.0, 0.8)))
+        return float(min(0.5, self.noise * self.blur_gain * 0.05 * self.rng.lognormal(0.0, 0.8)))
 
     def capture(self, view, flow: np.ndarray | None) -> np.ndarray:
         """Rendered view (+ image motion (H, W, 2) or None) → (H, W, 3) uint8 sRGB."""
@@ -98,12 +117,14 @@ class ColorCamera:
         target = np.log(0.18 / float(_LUMA @ mean_rgb))
         if self.log_exposure is None:
             self.log_exposure = target
-        self.log_exposure += 0.5 * (target - self.log_exposure)
-        self.exposure_drift = 0.85 * self.exposure_drift + self.rng.normal(0, 0.06 * self.noise)
+        self.log_exposure += self.exposure_step * (target - self.log_exposure)
+        self.exposure_drift = 0.85 * self.exposure_drift + self.rng.normal(
+            0, 0.06 * self.noise * self.exposure_drift_gain)
         gain = np.exp(self.log_exposure + self.exposure_drift)
-        # white balance: correct 70 % of the grey-world colour cast, plus drift
-        self.wb_drift = 0.9 * self.wb_drift + self.rng.normal(0, 0.015 * self.noise, 3)
-        wb = (mean_rgb[1] / mean_rgb) ** 0.7 * np.exp(self.wb_drift)
+        # white balance: correct part (70 %) of the grey-world colour cast, plus drift
+        self.wb_drift = 0.9 * self.wb_drift + self.rng.normal(
+            0, 0.015 * self.noise * self.wb_drift_gain, 3)
+        wb = (mean_rgb[1] / mean_rgb) ** self.wb_correction * np.exp(self.wb_drift)
         x = lin.T * (gain * wb).astype(np.float32)
         idx = (np.sqrt(np.clip(x, 0, 16.0)) * np.float32(self.TONE_SCALE)).astype(np.int32)
         img = view.compose(self.TONE[idx])
@@ -121,7 +142,8 @@ class ColorCamera:
         n = self.noise_pool[dy: dy + h, dx: dx + w]
         if self.rng.random() < 0.5:
             n = n[::-1]
-        sigma = np.float32(self.noise) * (np.float32(0.006) + np.float32(0.012) * np.sqrt(img))
+        sigma = np.float32(self.noise * self.noise_gain) * (
+            np.float32(0.006) + np.float32(0.012) * np.sqrt(img))
         return img + sigma * n
 
 

@@ -7,16 +7,15 @@ fabric sofa becomes a mustard one or brown leather, light oak turns to walnut, d
 warm evening lamps. Classes never swap appearance with each other, so shape and context stay
 informative and a pre-trained network is worse on the target style, not clueless.
 
-``domain_shift`` s ∈ [0, 1]: an adaptation material comes from the target variants with
-probability ``TARGET_SHARE`` · s (else from the source ones), and lighting parameters are
-interpolated by s. s = 0 draws adaptation scenes from the pre-training distribution.
+The shift factors that act here (:mod:`.shift`): ``materials`` is the probability that a
+material comes from the target variants (else from the source ones), ``illumination``
+interpolates the lighting parameters towards a target draw, and ``view_dependent`` adds gloss.
 
-The share was calibrated with Fast-SCNN trained (128×160, ~11 epochs) on 32 pool rooms and
-tested on five new rooms (pixel accuracy / mIoU; predicting "wall" everywhere scores 0.48):
-no shift 0.69 / 0.27; lighting alone 0.71 / 0.28 (auto exposure and white balance absorb
-it); share 0.3 + lighting 0.61 / 0.22; share 0.5 without lighting 0.52 / 0.16; share 1 +
-lighting 0.47 / 0.10 (all 13 adaptation sequences), no better than chance in accuracy.
-0.3 makes the adaptation scenes clearly harder while shape and context still carry over.
+Calibration of the materials share, with Fast-SCNN trained (128×160, ~11 epochs) on 32 pool
+rooms and tested on five new rooms (pixel accuracy / mIoU; "wall" everywhere scores 0.48): no
+shift 0.69 / 0.27; lighting alone 0.71 / 0.28 (auto exposure and white balance absorb it); share
+0.3 + lighting 0.61 / 0.22; share 0.5 without lighting 0.52 / 0.16; share 1 + lighting 0.47 /
+0.10, no better than chance in accuracy. Beyond about 0.3 the scenes stop being the same task.
 """
 
 from __future__ import annotations
@@ -27,9 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from scenecl.benchmark.data.synthetic.rooms import Room
+from scenecl.benchmark.data.synthetic.shift import BROAD_SHININESS, GLOSS, Shift
 from scenecl.benchmark.data.synthetic.textures import Material, srgb_to_linear
-
-TARGET_SHARE = 0.3  # share of target-style materials at domain_shift = 1
 
 
 @dataclass(frozen=True)
@@ -183,13 +181,14 @@ def _jitter(srgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.array(colorsys.hsv_to_rgb(h, s, v))
 
 
-def sample_material(family: str, rng: np.random.Generator, shift: float) -> Material:
-    """One material of ``family``: a target variant with probability TARGET_SHARE·``shift``."""
+def sample_material(family: str, rng: np.random.Generator, shift: Shift) -> Material:
+    """One material of ``family``: a target variant with probability ``shift.materials``,
+    glossier by ``shift.view_dependent``."""
     try:
         source, target = FAMILIES[family]
     except KeyError:
         raise KeyError(f"unknown material family {family!r}") from None
-    pool = target if rng.random() < TARGET_SHARE * shift else source
+    pool = target if rng.random() < shift.materials else source
     v = pool[rng.integers(len(pool))]
     c1 = _jitter(_hex(v.colors[rng.integers(len(v.colors))]), rng)
     if isinstance(v.color2, tuple):
@@ -197,6 +196,7 @@ def sample_material(family: str, rng: np.random.Generator, shift: float) -> Mate
     else:
         c2 = c1 * v.color2
     lin1 = srgb_to_linear(c1)
+    g = shift.view_dependent if family in GLOSS else 0.0
     axis = np.zeros(3)
     axis[rng.integers(2)] = 1.0
     return Material(
@@ -206,8 +206,8 @@ def sample_material(family: str, rng: np.random.Generator, shift: float) -> Mate
         scale=float(rng.uniform(*v.scale)),
         axis=axis,
         offset=rng.uniform(0, 50, 3),
-        specular=float(rng.uniform(*v.specular)),
-        shininess=v.shininess,
+        specular=float(rng.uniform(*v.specular)) + g * GLOSS.get(family, 0.0),
+        shininess=float(v.shininess ** (1 - g) * min(v.shininess, BROAD_SHININESS) ** g),
         emission=lin1 * v.emission,
         depth_dropout=v.depth_dropout,
     )
@@ -250,7 +250,8 @@ def _lighting_params(rng: np.random.Generator, target: bool) -> np.ndarray:
 
 
 def sample_lighting(rng: np.random.Generator, shift: float) -> Lighting:
-    """Source lighting interpolated towards a target draw by ``shift`` (colour in mireds)."""
+    """Source lighting interpolated towards a target draw by ``shift`` (the illumination
+    factor; colour in mireds)."""
     p = (1 - shift) * _lighting_params(rng, False) + shift * _lighting_params(rng, True)
     return Lighting(
         main_color=blackbody_rgb(1e6 / p[0]),
@@ -262,7 +263,7 @@ def sample_lighting(rng: np.random.Generator, shift: float) -> Lighting:
     )
 
 
-def assign_materials(room: Room, rng: np.random.Generator, shift: float
+def assign_materials(room: Room, rng: np.random.Generator, shift: Shift
                      ) -> tuple[list[Material], list[list[int]]]:
     """Materials of a room: one per (family, object or style key, part group).
 

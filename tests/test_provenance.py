@@ -1,0 +1,175 @@
+"""Provenance of a run's results, and `scenecl report --check` against the code's history (in a
+git repository of the test's own)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from scenecl.benchmark import provenance
+from scenecl.benchmark.checkpoint import model_from_checkpoint, save_checkpoint
+from scenecl.benchmark.cli import main
+from scenecl.benchmark.config import load_config
+from scenecl.benchmark.models import build_model
+from scenecl.benchmark.pretrain import pretrain_dir
+from scenecl.benchmark.report import _provenance
+from scenecl.benchmark.report.sources import RunData
+from scenecl.benchmark.scenario import weights_hash
+
+
+def git(repo: Path, *args: str) -> str:
+    return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True,
+                          check=True).stdout.strip()
+
+
+def commit(repo: Path, message: str, files: dict[str, str]) -> str:
+    """Write ``files`` (path → text) and commit them; returns the commit."""
+    for name, text in files.items():
+        path = repo / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    git(repo, "add", "-A")
+    git(repo, "commit", "-q", "-m", message)
+    return git(repo, "rev-parse", "HEAD")
+
+
+def record(repo: Path, folder: Path) -> dict:
+    """A provenance record of the code as ``repo`` has it now, written into ``folder``."""
+    sha, changed = provenance.code_state(repo)
+    prov = {"written": "2026-01-01T00:00:00Z",
+            "git": {"commit": sha, "dirty": bool(changed), "dirty_files": changed},
+            "jobs": {"run": 3, "total": 3}, "versions": {"python": "3.11.7", "torch": "2.3.1"},
+            "config_hash": "c0ffee123456", "weights_hash": "feed0123456789ab",
+            "pretrained_checkpoint": "cache/pretrain/k/model.pt",
+            "machine": {"cpu": "Some CPU", "logical_cpus": 2, "torch_threads": 2,
+                        "device": "cpu", "gpu": None, "os": "Linux"}}  # fmt: skip
+    (folder / provenance.FILE).write_text(json.dumps(prov))
+    return prov
+
+
+@pytest.fixture
+def repo(tmp_path):
+    """A repository with code, a doc and a run's results, and the run's provenance."""
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    git(repo, "init", "-q")
+    git(repo, "config", "user.email", "t@example.com")
+    git(repo, "config", "user.name", "t")
+    commit(repo, "first", {"code.py": "x = 1\n", "README.md": "# r\n",
+                           "results/r/metrics.csv": "a\n1\n"})
+    record(repo, repo / "results" / "r")
+    return repo
+
+
+def check(capsys, folder: Path) -> tuple[int, str, str]:
+    rc = main(["report", "--check", str(folder)])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_results_of_the_current_commit(repo, capsys):
+    rc, out, _ = check(capsys, repo / "results" / "r")
+    assert rc == 0
+    assert out.startswith(f"{repo / 'results' / 'r'}: made by the current commit "
+                          f"{git(repo, 'rev-parse', 'HEAD')}\n")
+    for shown in ("c0ffee123456", "feed0123456789ab", "Some CPU", "torch 2.3.1", "clean tree"):
+        assert shown in out
+
+
+def test_commits_to_results_and_docs_keep_the_code(repo, capsys):
+    commit(repo, "new numbers", {"results/r/metrics.csv": "a\n2\n"})
+    commit(repo, "docs", {"README.md": "# r, explained\n", "docs/notes.md": "more\n"})
+    rc, out, _ = check(capsys, repo / "results" / "r")
+    assert rc == 0 and "change only results/ and *.md docs" in out
+
+
+def test_a_commit_to_the_code_is_listed(repo, capsys):
+    commit(repo, "docs", {"README.md": "# r, explained\n"})
+    sha = commit(repo, "faster code", {"code.py": "x = 2\n", "README.md": "# again\n"})
+    rc, out, _ = check(capsys, repo / "results" / "r")
+    assert rc == 1
+    assert "1 commit(s) since change the code" in out
+    assert f"  {sha[:7]} faster code\n      code.py\n" in out
+    assert "README.md" not in out.split("recorded in")[0]  # only the code files it touches
+
+
+def test_results_of_uncommitted_changes(repo, capsys):
+    (repo / "code.py").write_text("x = 3\n")
+    (repo / "results" / "r" / "metrics.csv").write_text("a\n3\n")  # the run's output: not code
+    prov = record(repo, repo / "results" / "r")
+    assert prov["git"]["dirty_files"] == ["code.py"]
+    rc, out, _ = check(capsys, repo / "results" / "r")
+    assert rc == 1 and "made from uncommitted changes" in out
+    assert "commit: " + prov["git"]["commit"] + " (uncommitted changes to code.py)" in out
+
+
+def one_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_what_cannot_be_checked_is_one_line(repo, tmp_path, capsys):
+    folder = repo / "results" / "r"
+    path = folder / provenance.FILE
+    prov = json.loads(path.read_text())
+    path.unlink()
+    rc, _, err = check(capsys, folder)
+    assert rc == 2 and str(path) in one_line(err) and "--force" in err
+    path.write_text(json.dumps({**prov, "git": {**prov["git"], "commit": "ab" * 20}}))
+    rc, _, err = check(capsys, folder)  # e.g. a shallow clone
+    assert rc == 2 and "ab" * 20 in one_line(err) and "--unshallow" in err
+    path.write_text(json.dumps({**prov, "jobs": {"run": 0, "total": 3}}))
+    rc, _, err = check(capsys, folder)  # a rerun of finished jobs wrote it: the code is unknown
+    assert rc == 2 and "none of the run's jobs" in one_line(err)
+    path.write_text("{")
+    rc, _, err = check(capsys, folder)
+    assert rc == 2 and str(path) in one_line(err)
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / provenance.FILE).write_text(json.dumps(prov))
+    rc, _, err = check(capsys, outside)  # compared with the package's own checkout
+    assert rc == 2 and str(provenance.PACKAGE_ROOT) in one_line(err)
+
+
+def test_collect_and_render(tmp_path):
+    cfg = load_config("smoke", [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu"])
+    prov = provenance.collect(cfg, jobs=(2, 5))
+    assert set(prov) == {"written", "git", "jobs", "versions", "config_hash", "weights_hash",
+                         "pretrained_checkpoint", "machine"}
+    sha, dirty = provenance.git_commit()  # the same state as the MLflow runs' tags
+    assert prov["git"]["commit"] == sha and re.fullmatch(r"[0-9a-f]{40}", sha)
+    assert prov["git"]["dirty"] is dirty and len(prov["git"]["dirty_files"]) <= provenance.LISTED
+    assert not any(f.startswith("results/") for f in prov["git"]["dirty_files"])
+    assert prov["jobs"] == {"run": 2, "total": 5} and prov["config_hash"] == cfg.hash()
+    assert {"python", "torch", "avalanche-lib", "numpy", "scenecl"} <= set(prov["versions"])
+    assert prov["versions"]["torch"] and prov["versions"]["scenecl"]
+    m = prov["machine"]
+    assert m["cpu"] and m["logical_cpus"] >= 1 and m["torch_threads"] >= 1
+    assert m["device"] == "cpu" and m["gpu"] is None and m["os"]
+    assert prov["weights_hash"] is None  # not pre-trained yet
+    json.dumps(prov)  # plain data
+
+    model = build_model(cfg.model)
+    path = save_checkpoint(pretrain_dir(cfg) / "model.pt", model, cfg.model, cfg.data.image_size)
+    prov = provenance.collect(cfg)
+    assert prov["pretrained_checkpoint"] == str(path)
+    # the hash that names the network's pseudo-labels
+    assert prov["weights_hash"] == weights_hash(model_from_checkpoint(path)[0])
+
+    folder = tmp_path / "results" / "run"
+    written = provenance.write_provenance(cfg, folder, (1, 1))
+    assert json.loads(written.read_text())["jobs"] == {"run": 1, "total": 1}
+    provenance.write_provenance(cfg, folder, (0, 1))  # a rerun of finished jobs keeps it
+    assert json.loads(written.read_text())["jobs"] == {"run": 1, "total": 1}
+
+    run = RunData(name="run", metrics=pd.DataFrame(), source=str(folder / "metrics.csv"))
+    md = provenance.to_markdown(_provenance(run), "Provenance, run run")
+    assert md.startswith("## Provenance, run run\n\n- commit: `")
+    for shown in (sha, cfg.hash(), prov["weights_hash"], "logical CPUs", "torch "):
+        assert shown in md

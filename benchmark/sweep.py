@@ -48,7 +48,7 @@ def setting_config(path, overrides: list[str], setting: str, seeds: list[int]) -
     shift = [] if factors is None else [
         f"synthetic.shift.{k}={factors.get(k, 0.0)}" for k in FACTORS]
     root = base.data.root if factors is None else f"{base.data.root}-shift-{setting}"
-    sweep = [f"adapt.strategies={STRATEGIES}", "adapt.rounds={}", f"seeds={list(seeds)}",
+    sweep = [f"adapt.strategies={STRATEGIES}", "adapt.rounds=1", f"seeds={list(seeds)}",
              f"results_dir={Path(base.results_dir) / sweep_name(base)}"]
     return load_config(path, [*sweep, *overrides, *shift, f"name=shift-{setting}",
                               f"data.root={root}"])

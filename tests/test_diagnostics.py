@@ -208,3 +208,25 @@ def test_label_scene_diagnostics_on_a_smoke_scene(smoke_cfg, tmp_path):
     for split in ("adapt", "test"):
         assert gt.diagnostics[split]["mapped_share"] == pytest.approx(gt.scores[split]["coverage"])
     assert gt.diagnostics["map"]["majority_share"] > d["map"]["majority_share"]
+
+
+def test_pseudo_label_cache_is_keyed_by_the_data_not_its_path(smoke_cfg):
+    """Data regenerated in the same folder (other settings) must not hit the old labels."""
+    import os
+
+    from scenecl.benchmark.data.cache import open_scene
+    from scenecl.benchmark.data.frames import FrameStore
+    from scenecl.benchmark.pipeline.labelling import cache_key
+
+    frames = FrameStore(smoke_cfg).scene("scene0000")
+    size = frames.adapt.images.shape[1:3]
+    before = cache_key(frames, "net", smoke_cfg.mapping, size)
+    ref = frames.adapt.refs[0]
+    depth = open_scene(ref.scene_dir).path("depth", ref.name)
+    st = depth.stat()
+    try:
+        os.utime(depth, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+        assert cache_key(frames, "net", smoke_cfg.mapping, size) != before
+    finally:
+        os.utime(depth, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert cache_key(frames, "net", smoke_cfg.mapping, size) == before

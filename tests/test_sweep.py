@@ -24,6 +24,7 @@ def test_a_setting_is_the_base_config_with_its_factors_run_name_and_data_root():
     shift = cfg.synthetic.shift.model_dump()
     assert shift == {k: SETTINGS["view"].get(k, 0.0) for k in FACTORS}
     assert cfg.data.root.endswith("-shift-view") and cfg.results_dir.endswith("smoke-shift-sweep")
+    assert setting_config("synthetic", [], "view", [0]).adapt.rounds_of("replay") == 1
     default = setting_config("smoke", [], "default", [0])
     base = setting_config("smoke", [], "default", [0]).synthetic.shift
     assert default.data.root == ".cache/smoke-data" and base == default.synthetic.shift

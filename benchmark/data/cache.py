@@ -81,7 +81,9 @@ def open_scene(scene_dir: str) -> ScanNetScene:
     return ScanNetScene(scene_dir)
 
 
-def _fingerprint(refs: list[FrameRef], size: tuple[int, int]) -> str:
+def fingerprint(refs: list[FrameRef], size: tuple[int, int]) -> str:
+    """Hash of the frames' files (path, size, modification time of colour, depth, labels and
+    pose) at ``size``: regenerated or edited data gets another key."""
     h = hashlib.sha256(json.dumps([CACHE_VERSION, *size]).encode())
     for r in refs:
         scene = open_scene(r.scene_dir)
@@ -128,7 +130,7 @@ def load_frames(
     :class:`BadFrameError` naming the file, or are skipped (and logged) with
     ``on_bad_frame=skip``."""
     size = tuple(size)
-    key = _fingerprint(refs, size)
+    key = fingerprint(refs, size)
     folder = Path(cache_dir) / "frames" / key
     if (folder / "refs.json").is_file():
         kept = [FrameRef(*r) for r in json.loads((folder / "refs.json").read_text())]

@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from scenecl.benchmark.config import MappingConfig
-from scenecl.benchmark.data.cache import open_scene
+from scenecl.benchmark.data.cache import fingerprint, open_scene
 from scenecl.benchmark.data.frames import SceneFrames
 from scenecl.benchmark.files import save_npz_atomic
 from scenecl.benchmark.metrics import ConfusionMatrix
@@ -126,9 +126,10 @@ def _diagnostics(frames: SceneFrames, pseudo: dict, pred: dict | None, mapped: d
 
 
 def cache_key(frames: SceneFrames, source: str, mapping: MappingConfig, size) -> str:
+    """Label source, the frames' files (their content: regenerated data in the same place is
+    other data), mapping config and size."""
     blob = json.dumps([
-        source, frames.scene,
-        [[r.scene_dir, r.name] for r in frames.adapt.refs + frames.test.refs],
+        source, frames.scene, fingerprint(frames.adapt.refs + frames.test.refs, tuple(size)),
         mapping.model_dump(mode="json"), list(size),
     ])  # fmt: skip
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

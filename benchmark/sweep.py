@@ -220,7 +220,7 @@ def cli(args) -> int:
         if SETTINGS[setting] is not None and Path(base.data.root).is_dir():
             (Path(cfg.data.root) / "scans").mkdir(parents=True, exist_ok=True)
             link_pool(Path(base.data.root), Path(cfg.data.root))
-        runs[setting] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run()
+        runs[setting] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run().parent
     out = write_sweep_report(Path(cfgs[settings[0]].results_dir), runs)
     print("shift sweep report: " + ", ".join(str(p) for p in out))
     return 0

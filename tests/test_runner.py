@@ -61,7 +61,8 @@ def test_run_produces_every_table_column(full_run):
     # peak resident memory bounds every job's
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     for r in rows:
-        if r["strategy"] in cfg.adapt.strategies and r["kind"] == "pred":
+        # (a pred row on stream adapt scores the labelling network, which this job did not train)
+        if r["strategy"] in cfg.adapt.strategies and r["kind"] == "pred" and r["stream"] != "adapt":
             assert int(r["grad_steps"]) >= 1 and float(r["wall_s"]) > 0
             assert int(r["samples_seen"]) >= int(r["grad_steps"])
             assert 0 < float(r["peak_rss_mb"]) <= peak_mb + 1

@@ -84,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-name", help="results go to results/<run name> (default: config name)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default: sqlite in the run dir)")
     p.add_argument("--force", action="store_true", help="redo finished jobs")
+    p.add_argument("--executor", choices=["local", "ray"],
+                   help="where the jobs run (default: executor.kind, local)")
+    p.add_argument("--ray-address", help="Ray cluster to join: auto or HOST:PORT (default: "
+                   "executor.address; none starts Ray on this machine)")
 
     p = add("sweep", help="the benchmark under several domain shifts: when 3D fusion helps")
     _config_args(p, required=True)
@@ -102,7 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "RESULTS_FOLDER were made by the current commit (its provenance.json)")
 
     p = add("bench", help="reproducible speed benchmarks, ratios against a baseline")
-    p.add_argument("target", choices=["mapping", "train"])
+    p.add_argument("target", choices=["mapping", "train", "executor"])
+    p.add_argument("--repeats", type=int, help="executor: interleaved runs of each side (2)")
     p.add_argument("--json", help="also write the figures to this JSON file")
     _config_args(p)
     return parser

@@ -211,6 +211,25 @@ class TrackingConfig(Section):
     experiment: str | None = None
 
 
+class ExecutorConfig(Section):
+    """Where the jobs run. Not part of the run's identity: the numbers do not depend on it
+    (with the same threads per job: ``cpus_per_job`` on Ray, ``SCENECL_THREADS`` locally)."""
+
+    kind: Literal["local", "ray"] = Field("local", description="local: one after another here")
+    address: str | None = Field(
+        None, description="Ray cluster: auto, HOST:PORT, or None = start one on this machine")
+    cpus_per_job: int = Field(1, ge=1, description="CPU cores (torch threads) of each job")
+    gpus_per_job: float = Field(0.0, ge=0.0, description="GPUs of each job (Ray assigns them)")
+    max_retries: int = Field(2, ge=0, description="reruns of a job whose worker process died")
+    on_error: Literal["stop", "continue"] = Field(
+        "stop", description="a job that raised: stop the run, or run every job that does not "
+        "depend on it, then stop")
+
+
+# sections that say how a run is executed, not what it computes
+EXECUTION_SECTIONS = ("executor",)
+
+
 class Config(Section):
     name: str = "synthetic"
     seeds: list[int] = Field([0], min_length=1, description="every job runs once per seed")
@@ -225,14 +244,21 @@ class Config(Section):
     pretrain: PretrainConfig = PretrainConfig()
     adapt: AdaptConfig = AdaptConfig()
     tracking: TrackingConfig = TrackingConfig()
+    executor: ExecutorConfig = ExecutorConfig()
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")
 
+    def identity(self) -> dict[str, Any]:
+        """What the run computes: the config without how it is executed."""
+        return {k: v for k, v in self.to_dict().items() if k not in EXECUTION_SECTIONS}
+
     def hash(self, *sections: str) -> str:
-        """Short content hash of the named sections (all when none): cache keys."""
-        d = self.to_dict()
+        """Short content hash of the named sections (all but the execution ones when none):
+        cache keys, job records."""
+        d = self.identity()
         if sections:
+            d = self.to_dict()
             d = {s: d[s] for s in sections}
         blob = json.dumps(d, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:12]

@@ -1,24 +1,44 @@
 """Atomic file writes: a temp file beside the target, then ``os.replace``.
 
 A killed process never leaves a torn file, and a failed write leaves no temp file behind. Temp
-names start with ``.`` and contain ``.tmp`` so that :func:`sweep_temp_files` can remove the ones a
-killed process left.
+names start with ``.`` and contain ``.tmp`` and the writer's host and PID, so that
+:func:`sweep_temp_files` can remove the ones a killed process left and two machines writing to
+a shared folder never share one. :func:`file_lock` lets one process build a shared cache entry
+while the others wait for it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
+
+HOST = socket.gethostname().split(".")[0]
 
 
 def temp_path(path: str | Path) -> Path:
     """A temp name beside ``path`` that keeps its suffix (numpy appends ``.npz`` otherwise)."""
     path = Path(path)
-    return path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    return path.with_name(f".{path.stem}.{HOST}-{os.getpid()}.tmp{path.suffix}")
+
+
+@contextlib.contextmanager
+def file_lock(path: str | Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``<path>.lock`` (an advisory ``flock``, which NFS v4 and Lustre
+    honour across machines): one process builds a cache entry, the others wait, then read it."""
+    lock = Path(path).with_name(Path(path).name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 @contextlib.contextmanager
@@ -76,7 +96,9 @@ def sweep_temp_files(folder: str | Path) -> int:
         return 0
     n = 0
     for p in folder.rglob(".*.tmp*"):
-        pid = p.name.split(".tmp")[0].rsplit(".", 1)[-1]
+        host, _, pid = p.name.split(".tmp")[0].rsplit(".", 1)[-1].rpartition("-")
+        if host and host != HOST:  # another machine's: it may be alive
+            continue
         if p.is_file() and pid.isdigit() and not _alive(int(pid)):
             with contextlib.suppress(OSError):
                 p.unlink()

@@ -270,18 +270,25 @@ def _exclusive(folder: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def pretrained_path(cfg: Config) -> Path:
+    """Where the pre-trained network of ``cfg`` is (or will be, once trained)."""
+    if cfg.model.pretrained_checkpoint:
+        return Path(cfg.model.pretrained_checkpoint)
+    return pretrain_dir(cfg) / "model.pt"
+
+
 def ensure_pretrained(cfg: Config, force: bool = False) -> Path:
     """Path of the pre-trained checkpoint for ``cfg``: ``model.pretrained_checkpoint`` if set
     (checked against the config), else the cached result, training it first if missing."""
     if cfg.model.pretrained_checkpoint:
-        path = Path(cfg.model.pretrained_checkpoint)
+        path = pretrained_path(cfg)
         if force:
             raise UserError("--force retrains the cached network; model.pretrained_checkpoint "
                             f"is set to {path}: unset it to pre-train")
         check_compatible(load_checkpoint(path), path, cfg.model, cfg.data.image_size)
         return path
-    out = pretrain_dir(cfg)
-    model = out / "model.pt"
+    model = pretrained_path(cfg)
+    out = model.parent
     with _exclusive(out):
         if force:
             model.unlink(missing_ok=True)

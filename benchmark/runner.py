@@ -24,9 +24,10 @@ from pathlib import Path
 
 import yaml
 
-from scenecl.benchmark.config import Config, load_config, save_config
+from scenecl.benchmark.config import EXECUTION_SECTIONS, Config, load_config, save_config
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import (
+    HOST,
     atomic_open,
     save_npz_atomic,
     sweep_temp_files,
@@ -56,8 +57,15 @@ log = logging.getLogger(__name__)
 
 
 def cli(args) -> int:
-    cfg = load_config(args.config, args.overrides)
+    executor = [f"executor.kind={args.executor}"] if args.executor else []
+    if args.ray_address:
+        executor.append(f"executor.address={args.ray_address}")
+    cfg = load_config(args.config, [*args.overrides, *executor])
     specs = resolve_all(cfg)  # every strategy and its settings, before any work
+    if cfg.executor.kind == "ray":
+        from scenecl.benchmark.ray_executor import import_ray
+
+        import_ray()  # installed?
     uri = tracking_uri(cfg, args.tracking_uri)
     check_reachable(uri)
     print(f"MLflow tracking: {uri}")
@@ -123,7 +131,8 @@ class Runner:
         path = self.run_dir / "config.yaml"
         if path.is_file():
             old = yaml.safe_load(path.read_text())
-            if old != self.cfg.to_dict():
+            old = {k: v for k, v in old.items() if k not in EXECUTION_SECTIONS}
+            if old != self.cfg.identity():
                 raise UserError(
                     f"run {self.run_name!r} in {self.run_dir} was made with another config "
                     f"({path}). Its results are kept: pick another --run-name, or pass --force "
@@ -142,6 +151,12 @@ class Runner:
                 print(f"--force: moved the earlier {folder} to {folder.with_name(aside)}",
                       flush=True)
         self.tracker.retire(aside)
+
+    @property
+    def pretrained(self) -> Path:
+        from scenecl.benchmark.pretrain import pretrained_path
+
+        return pretrained_path(self.cfg)
 
     def record_path(self, job: Job) -> Path:
         return self.run_dir / "jobs" / f"{job.id}.json"
@@ -189,7 +204,11 @@ class Runner:
                 todo = [j for j in self.jobs if not self.done(j)]
                 log.info("run %s: %d jobs, %d to do", self.run_name, len(self.jobs), len(todo))
                 self.tracker.log_config(self.cfg.to_dict())
-                if todo:
+                if todo and self.cfg.executor.kind == "ray":
+                    from scenecl.benchmark.ray_executor import RayExecutor
+
+                    RayExecutor(self).run(todo)
+                elif todo:
                     self._prepare()
                     self._run_here(todo)
                 else:
@@ -229,20 +248,16 @@ class Runner:
         return report.files
 
     def _prepare(self) -> None:
-        """What every job needs, before the first: the data (generated if synthetic), every
-        scene present, the pre-trained network (trained if not cached)."""
-        from scenecl.benchmark.checkpoint import load_checkpoint
-        from scenecl.benchmark.data.prepare import ensure_dataset
-        from scenecl.benchmark.data.splits import adaptation_split
         from scenecl.benchmark.device import configure_threads
-        from scenecl.benchmark.pretrain import ensure_pretrained
 
         configure_threads()
-        ensure_dataset(self.cfg)
-        for scene in self.cfg.data.scenes:
-            adaptation_split(self.cfg, scene)
-        self.pretrained = ensure_pretrained(self.cfg)
-        extra = load_checkpoint(self.pretrained).get("extra") or {}
+        self.link_pretraining(prepare_run(self.cfg))
+
+    def link_pretraining(self, pretrained: Path) -> None:
+        """Tag the run with the MLflow run that trained its network."""
+        from scenecl.benchmark.checkpoint import load_checkpoint
+
+        extra = load_checkpoint(pretrained).get("extra") or {}
         self.tracker.link_pretraining(extra.get("mlflow_run_id"))
 
     def inputs(self, job: Job) -> JobInputs:
@@ -260,7 +275,7 @@ class Runner:
                          start=self.pretrained if prev is None else self.ckpt_path(prev),
                          scene_memory=memory)
 
-    def _tags(self, job: Job) -> dict[str, str]:
+    def job_tags(self, job: Job) -> dict[str, str]:
         spec = self.specs.get(job.strategy)
         selections = spec.selections if spec else ("last",)
         return {**job.tags, "protocol": self.cfg.protocol, "run": self.run_name, "kind": PRED,
@@ -277,23 +292,51 @@ class Runner:
         from scenecl.benchmark.tracking import make_avalanche_logger
 
         env = JobEnv(device=resolve_device(self.cfg.device), frames=FrameStore(self.cfg))
+        failed: dict[Job, str] = {}
         for job in tqdm(todo, desc=f"run {self.run_name}", unit="job"):
+            if self.after_failure(job, failed):
+                continue
             run_id, tags = self.start_job(job)
             env.loggers = [make_avalanche_logger(self.tracker, run_id)]
             try:
                 result = run_job(self.cfg, job, self.inputs(job), self.outputs(job), env)
-            except BaseException as e:
-                self.fail_job(run_id, "KILLED" if isinstance(e, KeyboardInterrupt) else "FAILED",
-                              error=f"{type(e).__name__}: {e}")
+            except KeyboardInterrupt:
+                self.fail_job(run_id, "KILLED", error="interrupted")
                 raise
+            except Exception as e:
+                error = f"{type(e).__name__}: {e}"
+                self.fail_job(run_id, "FAILED", error=error, node=HOST)
+                if self.cfg.executor.on_error == "stop":
+                    raise
+                log.error("job %s failed on %s: %s", job.id, HOST, error)
+                failed[job] = error
+                continue
             self.record_job(job, run_id, tags, result)
+        self.raise_failures(failed)
+
+    def after_failure(self, job: Job, failed: dict[Job, str]) -> bool:
+        """A job that starts from a failed job's checkpoint is not run (``on_error: continue``);
+        True when ``job`` is one."""
+        prev = dependency(self.cfg, self.specs, job)
+        if prev in failed:
+            failed[job] = f"not run: it starts from {prev.id}, which failed"
+            log.error("job %s %s", job.id, failed[job])
+        return prev in failed
+
+    def raise_failures(self, failed: dict[Job, str]) -> None:
+        if failed:
+            first = next(iter(failed.items()))
+            raise UserError(
+                f"run {self.run_name}: {len(failed)} job(s) did not finish, first {first[0].id} "
+                f"({first[1]}); the others finished and are kept. See the log and their MLflow "
+                "runs (FAILED), fix the cause and rerun the same command to finish")
 
     def outputs(self, job: Job) -> JobOutputs:
         return JobOutputs(self.ckpt_path(job), self.memory_path(job))
 
     def start_job(self, job: Job) -> tuple[str, dict]:
         """The job's MLflow run (id, tags), before it runs."""
-        tags = self._tags(job)
+        tags = self.job_tags(job)
         return self.tracker.start_run(job.id, tags, params=self.cfg.to_dict()), tags
 
     def fail_job(self, run_id: str, status: str = "FAILED", **tags: str) -> None:
@@ -389,6 +432,19 @@ class Runner:
             write_sequential(self.cfg, self.specs, rows, self.results_dir / "sequential.csv")
         print(f"results: {path}")
         return path
+
+
+def prepare_run(cfg: Config) -> Path:
+    """What every job needs, before the first: the data (generated if synthetic), every scene's
+    split, the pre-trained network (trained if not cached). Returns the network's path."""
+    from scenecl.benchmark.data.prepare import ensure_dataset
+    from scenecl.benchmark.data.splits import adaptation_split
+    from scenecl.benchmark.pretrain import ensure_pretrained
+
+    ensure_dataset(cfg)
+    for scene in cfg.data.scenes:
+        adaptation_split(cfg, scene)
+    return ensure_pretrained(cfg)
 
 
 SEQUENTIAL_COLUMNS = [

@@ -14,9 +14,11 @@ import time
 from pathlib import Path
 
 import pytest
+from servers import free_port, start_mlflow_server, stop
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
+from scenecl.benchmark.files import HOST
 from scenecl.benchmark.runner import run_lock
 
 TIMEOUT = 600
@@ -146,43 +148,6 @@ def test_sigterm_stops_cleanly_and_marks_the_runs_killed(cfg_file):
     assert [r.info.status for r in parent] == ["KILLED"]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_mlflow_server(store: Path, port: int) -> subprocess.Popen:
-    mlflow = Path(sys.executable).with_name("mlflow")
-    proc = subprocess.Popen(
-        [str(mlflow), "server", "--host", "127.0.0.1", "--port", str(port),
-         "--backend-store-uri", f"sqlite:///{store / 'mlflow.db'}",
-         "--default-artifact-root", str(store / "artifacts"), "--workers", "1"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-    )  # fmt: skip
-    import urllib.request
-
-    deadline = time.time() + 120
-    while True:
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
-                return proc
-        except OSError:
-            assert proc.poll() is None, "mlflow server exited"
-            assert time.time() < deadline, "mlflow server did not start"
-            time.sleep(0.5)
-
-
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)  # the server and its workers
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=30)
-
-
 def test_losing_the_tracking_server_is_one_line_and_the_rerun_resumes(cfg_file, tmp_path):
     from mlflow.tracking import MlflowClient
 
@@ -225,7 +190,7 @@ def test_damaged_records_and_checkpoints_are_redone(cfg_file, capsys):
     record.write_text('{"job": ')  # torn
     (ckpt,) = (run_dir / "checkpoints").glob("finetune__*.pt")
     ckpt.write_bytes(ckpt.read_bytes()[:1000])  # truncated
-    stale = run_dir / ".metrics.99999999.tmp.csv"
+    stale = run_dir / f".metrics.{HOST}-99999999.tmp.csv"
     stale.write_text("left by a killed process")
     capsys.readouterr()
     assert main(["run", "--config", str(path)]) == 0

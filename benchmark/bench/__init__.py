@@ -3,7 +3,11 @@ measured side by side in the same run."""
 
 import importlib
 
-TARGETS = {"mapping": "scenecl.benchmark.bench.mapping", "train": "scenecl.benchmark.bench.train"}
+TARGETS = {
+    "mapping": "scenecl.benchmark.bench.mapping",
+    "train": "scenecl.benchmark.bench.train",
+    "executor": "scenecl.benchmark.bench.executor",
+}
 
 
 def cli(args) -> int:

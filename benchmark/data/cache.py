@@ -30,7 +30,7 @@ from tqdm import tqdm
 from scenecl.benchmark.data.scannet import ScanNetScene, add_issues, describe_issues
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import BadFrameError
-from scenecl.benchmark.files import temp_path
+from scenecl.benchmark.files import file_lock, temp_path
 from scenecl.mapping.camera import resize_labels
 
 log = logging.getLogger(__name__)
@@ -130,20 +130,30 @@ def load_frames(
     :class:`BadFrameError` naming the file, or are skipped (and logged) with
     ``on_bad_frame=skip``."""
     size = tuple(size)
-    key = fingerprint(refs, size)
-    folder = Path(cache_dir) / "frames" / key
+    folder = Path(cache_dir) / "frames" / fingerprint(refs, size)
     if (folder / "refs.json").is_file():
-        kept = [FrameRef(*r) for r in json.loads((folder / "refs.json").read_text())]
-        report = _read_issues(folder)
-        _warn(report["warnings"])
-        return FrameArrays(
-            images=np.load(folder / "images.npy", mmap_mode="r"),
-            labels=np.load(folder / "labels.npy", mmap_mode="r"),
-            poses=np.load(folder / "poses.npy"),
-            refs=kept,
-            issues=report["issues"],
-        )
+        return _cached_frames(folder)
+    with file_lock(folder):  # jobs in parallel (the Ray executor) decode each entry once
+        if (folder / "refs.json").is_file():
+            return _cached_frames(folder)
+        return _decode_all(refs, size, folder, on_bad_frame, desc)
 
+
+def _cached_frames(folder: Path) -> FrameArrays:
+    kept = [FrameRef(*r) for r in json.loads((folder / "refs.json").read_text())]
+    report = _read_issues(folder)
+    _warn(report["warnings"])
+    return FrameArrays(
+        images=np.load(folder / "images.npy", mmap_mode="r"),
+        labels=np.load(folder / "labels.npy", mmap_mode="r"),
+        poses=np.load(folder / "poses.npy"),
+        refs=kept,
+        issues=report["issues"],
+    )
+
+
+def _decode_all(refs: list[FrameRef], size: tuple[int, int], folder: Path, on_bad_frame: str,
+                desc: str) -> FrameArrays:
     images = np.empty((len(refs), *size, 3), np.uint8)
     labels = np.empty((len(refs), *size), np.uint8)
     poses = np.empty((len(refs), 4, 4), np.float64)

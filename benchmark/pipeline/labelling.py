@@ -19,7 +19,7 @@ from tqdm import tqdm
 from scenecl.benchmark.config import MappingConfig
 from scenecl.benchmark.data.cache import fingerprint, open_scene
 from scenecl.benchmark.data.frames import SceneFrames
-from scenecl.benchmark.files import save_npz_atomic
+from scenecl.benchmark.files import file_lock, save_npz_atomic
 from scenecl.benchmark.metrics import ConfusionMatrix
 from scenecl.mapping import PseudoLabelRenderer, SemanticVolume, apply_fallback, scale_intrinsics
 from scenecl.mapping.evidence import confidence as evidence_confidence
@@ -54,7 +54,8 @@ def fuse(observations: Iterable[Observation], mapping: MappingConfig, desc: str 
          progress: bool = True, total: int | None = None) -> Fusion:
     """Integrate every observation into a new :class:`SemanticVolume`."""
     out = Fusion(SemanticVolume.from_config(mapping))
-    for ob in tqdm(observations, desc=desc, total=total, leave=False, disable=not progress):
+    quiet = {} if progress else {"disable": True}  # else TQDM_DISABLE decides (Ray workers)
+    for ob in tqdm(observations, desc=desc, total=total, leave=False, **quiet):
         t0 = time.perf_counter()
         ok = out.volume.integrate(ob.depth, ob.K_depth, ob.pose, ob.labels, ob.K_labels)
         out.integrate_ms.append((time.perf_counter() - t0) * 1e3)
@@ -151,12 +152,29 @@ def label_scene(
     is cached in ``cache_dir`` by (source, frames, mapping config, size)."""
     size = frames.adapt.images.shape[1:3]
     path = Path(cache_dir) / f"{frames.scene}-{cache_key(frames, source, mapping, size)}.npz"
-    if path.is_file():
-        with np.load(path) as z:
-            meta = json.loads(str(z["meta"]))
-            if "diagnostics" in meta:  # else written before diagnostics: make it again
-                arrays = {k: z[k] for k in ("adapt", "test", "confidence", "voxel_confidence")}
-                return PseudoLabels(frames.scene, source, **arrays, **meta)
+    cached = _cached_labels(path, frames.scene, source)
+    if cached is not None:
+        return cached
+    with file_lock(path):  # jobs in parallel (the Ray executor) build each entry once
+        cached = _cached_labels(path, frames.scene, source)
+        if cached is not None:
+            return cached
+        return _label_scene(frames, predict, mapping, path, source, size)
+
+
+def _cached_labels(path: Path, scene: str, source: str) -> PseudoLabels | None:
+    if not path.is_file():
+        return None
+    with np.load(path) as z:
+        meta = json.loads(str(z["meta"]))
+        if "diagnostics" not in meta:  # written before diagnostics: make it again
+            return None
+        arrays = {k: z[k] for k in ("adapt", "test", "confidence", "voxel_confidence")}
+    return PseudoLabels(scene, source, **arrays, **meta)
+
+
+def _label_scene(frames: SceneFrames, predict, mapping: MappingConfig, path: Path, source: str,
+                 size) -> PseudoLabels:
     gt_mode = predict is None
     fused = frames.adapt.labels if gt_mode else predict(frames.adapt.images)
     test_pred = None if gt_mode else predict(frames.test.images)

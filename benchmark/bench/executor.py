@@ -1,0 +1,111 @@
+"""``scenecl bench executor``: the job grid with the local executor and with Ray, side by side.
+
+On the config's grid (default: the smoke preset), after one untimed local run that fills the
+frame and pseudo-label caches (and pre-trains if needed), the local executor (one job at a time,
+every core) and the Ray executor (one worker per core, ``cpus_per_job: 1``, on a Ray instance
+started here once) each run the whole grid into fresh folders, interleaved (local, Ray, Ray,
+local, ...); figures are the best of the repeats. The per-job overhead is the round trip of an
+empty task that receives a real job's arguments (its config, inputs, outputs and tags) on warm
+workers: task start latency plus shipping the inputs.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from scenecl.benchmark.config import load_config
+
+OVERHEAD_CALLS = 20
+
+
+def _noop(*args) -> None:
+    return None
+
+
+def run(args) -> int:
+    from scenecl.benchmark.ray_executor import WORKER_ENV, import_ray
+    from scenecl.benchmark.runner import Runner, prepare_run
+    from scenecl.benchmark.tracking import default_tracking_uri
+    from scenecl.strategies.spec import resolve_all
+
+    ray = import_ray()
+    config = getattr(args, "config", None) or "smoke"
+    overrides = list(getattr(args, "overrides", None) or [])
+    repeats = max(1, getattr(args, "repeats", None) or 2)
+    load_before = os.getloadavg()[0]
+    cores = len(os.sched_getaffinity(0))
+    with tempfile.TemporaryDirectory(prefix="scenecl-bench-executor-") as tmp:
+        def grid(kind: str, tag: str) -> tuple[float, Runner]:
+            cfg = load_config(config, [*overrides, f"runs_dir={tmp}/{tag}/runs",
+                                       f"results_dir={tmp}/{tag}/results",
+                                       f"executor.kind={kind}", "executor.cpus_per_job=1"])
+            runner = Runner(cfg, cfg.name, default_tracking_uri(cfg.runs_dir), resolve_all(cfg))
+            t0 = time.perf_counter()
+            runner.run()
+            return time.perf_counter() - t0, runner
+
+        prepare_run(load_config(config, overrides))
+        _, warm = grid("local", "warmup")
+        t0 = time.perf_counter()
+        ray.init(address="local", num_cpus=cores, runtime_env={"env_vars": WORKER_ENV},
+                 logging_level=logging.WARNING)
+        ray_start = time.perf_counter() - t0
+        try:
+            walls: dict[str, list[float]] = {"local": [], "ray": []}
+            for i in range(repeats):
+                order = ("local", "ray") if i % 2 == 0 else ("ray", "local")
+                for kind in order:
+                    walls[kind].append(grid(kind, f"{kind}{i}")[0])
+            overhead = _task_overhead(ray, warm)
+        finally:
+            ray.shutdown()
+    local, ray_wall = min(walls["local"]), min(walls["ray"])
+    result = {
+        "local_wall_s": round(local, 2),
+        "ray_wall_s": round(ray_wall, 2),
+        "ray_ratio": round(ray_wall / local, 3),
+        "task_overhead_s": round(overhead, 4),
+        "ray_start_s": round(ray_start, 2),
+        "jobs": len(warm.jobs),
+        "repeats": repeats,
+        "walls_s": {k: [round(v, 2) for v in vs] for k, vs in walls.items()},
+        "workers": cores,
+        "config": str(config),
+        "ray": ray.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+    }
+    print(f"executor benchmark: {result['jobs']} jobs of {config}, {cores} cores, best of "
+          f"{repeats}, load average {result['load_average_1min'][0]}")
+    print(f"  local executor            {local:8.1f} s")
+    print(f"  Ray, one worker per core  {ray_wall:8.1f} s   ratio {result['ray_ratio']:.2f}x  "
+          "(target <= 1.2x)")
+    print(f"  per-job task overhead     {overhead:8.3f} s   (target <= 2 s)")
+    print(f"  Ray start                 {ray_start:8.1f} s   (once per run, not in the walls)")
+    if getattr(args, "json", None):
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def _task_overhead(ray, runner) -> float:
+    """Median round trip of an empty task given a real job's arguments, on warm workers."""
+    job = next(j for j in runner.jobs if not j.is_reference)
+    task = ray.remote(_noop).options(num_cpus=1)
+    args = (runner.cfg, os.getcwd(), runner.run_name, runner.tracking_uri, job,
+            runner.inputs(job), runner.outputs(job), runner.job_tags(job),
+            str(runner.pretrained))
+    ray.get([task.remote() for _ in range(4)])  # start the workers
+    times = []
+    for _ in range(OVERHEAD_CALLS):
+        t0 = time.perf_counter()
+        ray.get(task.remote(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)

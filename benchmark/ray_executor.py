@@ -1,0 +1,291 @@
+"""The Ray executor (``scenecl run --executor ray``): the plan as a DAG of Ray tasks.
+
+Pre-training (with the data and splits) is the first task; each job is a task that takes the
+ObjectRef of the task it starts from (:func:`~scenecl.benchmark.pipeline.job.dependency`) as an
+argument, so Ray runs it once that one has finished, on whichever node has the resources
+(``executor.cpus_per_job``, ``gpus_per_job``: Ray sets ``CUDA_VISIBLE_DEVICES`` and
+``device: auto`` picks the worker's GPU). Only files are shared between jobs, so every node
+must see the run's storage (:func:`check_storage`).
+
+The driver keeps every guarantee of the local executor: it alone writes job records,
+``metrics.csv`` and the report (:class:`~scenecl.benchmark.runner.Runner`); a job whose worker
+process died is run again from its start (``max_retries``); a job that raised is not retried:
+its MLflow run is FAILED with the error and the node, and the run stops or goes on
+(``on_error``). A job reads the config's relative paths from the driver's working directory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import secrets
+import signal
+import threading
+from pathlib import Path
+from urllib.parse import urlparse
+
+from scenecl.benchmark.config import Config
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.files import HOST
+from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, dependency
+
+log = logging.getLogger(__name__)
+
+INSTALL = "pip install 'scenecl[ray]' (`make setup` installs it)"
+STORAGE_CHECK = ".scenecl-storage-check"
+# the jobs' own progress bars stay on the workers: the driver shows one bar over jobs
+WORKER_ENV = {"TQDM_DISABLE": "1"}
+
+
+def import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise UserError(f"--executor ray needs Ray, which is not installed: {INSTALL}") from None
+    return ray
+
+
+class JobError(Exception):
+    """A job raised: not retried (the same inputs raise again). Carries where and what."""
+
+    def __init__(self, job: str, node: str, error: str):
+        super().__init__(job, node, error)  # the arguments are what a pickle keeps
+        self.job, self.node, self.error = job, node, error
+
+    def __str__(self) -> str:
+        return f"job {self.job} failed on {self.node}: {self.error}"
+
+
+# -- on a worker -------------------------------------------------------------------------------
+_WORKER: dict = {}  # per worker process: its frame store and MLflow tracker, reused by its jobs
+
+
+def _enter(project: str, cfg: Config) -> str:
+    """Run in the driver's working directory, with the job's threads; returns the node name."""
+    import ray
+    from scenecl.benchmark.device import configure_threads
+
+    try:
+        os.chdir(project)
+    except OSError:
+        raise UserError(f"node {HOST} cannot enter the run's working directory {project}: it "
+                        "must be on a file system every node mounts at the same path") from None
+    configure_threads(cfg.executor.cpus_per_job)
+    return f"{HOST} ({ray.get_runtime_context().get_node_id()[:8]})"
+
+
+def prepare_task(cfg: Config, project: str) -> str:
+    """The data, splits and pre-trained network (:func:`~scenecl.benchmark.runner.prepare_run`)."""
+    from scenecl.benchmark.runner import prepare_run
+
+    _enter(project, cfg)
+    return str(prepare_run(cfg))
+
+
+def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, inputs: JobInputs,
+             outputs: JobOutputs, tags: dict, pretrained: str, *after: str
+             ) -> tuple[str, tuple[str, str, JobResult]]:
+    """Run one job in its own MLflow run; ``pretrained`` and ``after`` (the job it starts from)
+    are ObjectRefs, resolved by Ray first. Returns two objects: the job's id, which its
+    dependents wait for, and (MLflow run id, node, result), which the driver records."""
+    from scenecl.benchmark.data.frames import FrameStore
+    from scenecl.benchmark.device import resolve_device
+    from scenecl.benchmark.pipeline.job import JobEnv, run_job
+    from scenecl.benchmark.tracking import Tracker, local_artifacts, make_avalanche_logger
+
+    node = _enter(project, cfg)
+    key = (cfg.hash(), run_name, uri)
+    if _WORKER.get("key") != key:
+        _WORKER.update(key=key, frames=FrameStore(cfg), tracker=Tracker(
+            uri, run_name, cfg.tracking.experiment, local_artifacts(uri, cfg.runs_dir)))
+    tracker = _WORKER["tracker"]
+    run_id = tracker.start_run(job.id, tags, params=cfg.to_dict())
+    tracker.client.set_tag(run_id, "scenecl.node", node)
+    env = JobEnv(device=resolve_device(cfg.device), frames=_WORKER["frames"],
+                 loggers=[make_avalanche_logger(tracker, run_id)])
+    try:
+        result = run_job(cfg, job, inputs, outputs, env)
+    except Exception as e:
+        error = f"{type(e).__name__}: {e}" if not isinstance(e, UserError) else str(e)
+        with contextlib.suppress(Exception):  # a tracking failure: the job's error matters more
+            tracker.client.set_tag(run_id, "scenecl.error", error[:5000])
+            tracker.end_run(run_id, "FAILED")
+        raise JobError(job.id, node, error) from None
+    return job.id, (run_id, node, result)
+
+
+def storage_task(roots: list[str], token: str, node_id: str) -> list[str]:
+    """On one node: write ``token`` under each storage root; returns the files written."""
+    written = []
+    for root in roots:
+        path = Path(root) / STORAGE_CHECK / f"{node_id}.token"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(token)
+        written.append(str(path))
+    return written
+
+
+# -- on the driver -----------------------------------------------------------------------------
+def storage_roots(cfg: Config, run_name: str) -> list[Path]:
+    """What every node reads and writes: the run's folder, the caches, the data (its parent
+    while a synthetic data set is still to be generated)."""
+    data = Path(cfg.data.root)
+    return [Path(cfg.runs_dir) / run_name, Path(cfg.data.cache_dir),
+            data if data.exists() else data.parent]
+
+
+def check_storage(ray, nodes: list[dict], roots: list[Path]) -> None:
+    """A task on each node writes a token under every root; the driver must read each back."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    for root in roots:
+        root.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_hex(8)
+    task = ray.remote(storage_task)
+    paths = [str(r.resolve()) for r in roots]
+    pin = {n["NodeID"]: NodeAffinitySchedulingStrategy(n["NodeID"], soft=False) for n in nodes}
+    refs = [task.options(num_cpus=0, scheduling_strategy=pin[i]).remote(paths, token, i)
+            for i in pin]
+    written = dict(zip(pin, ray.get(refs, timeout=120), strict=True))
+    try:
+        for n in nodes:
+            for root, path in zip(roots, written[n["NodeID"]], strict=True):
+                seen = Path(path).read_text() if Path(path).is_file() else None
+                if seen != token:
+                    raise UserError(
+                        f"storage root {root.resolve()} is not shared: node "
+                        f"{n['NodeManagerAddress']} wrote {path}, which the driver on {HOST} "
+                        "cannot read. Every node must see runs_dir, data.root and "
+                        "data.cache_dir at the same path (a shared file system: NFS, Lustre, "
+                        "...); see README, 'On a cluster'")
+    finally:
+        for root in roots:
+            for f in (root / STORAGE_CHECK).glob("*.token"):
+                f.unlink(missing_ok=True)
+
+
+def check_tracking(uri: str, nodes: list[dict]) -> None:
+    """Workers on several machines cannot share a local (SQLite or file) store."""
+    if len(nodes) > 1 and urlparse(uri).scheme in ("sqlite", "file", ""):
+        raise UserError(
+            f"the Ray cluster has {len(nodes)} nodes, and tracking store {uri} is local to one "
+            "machine. Start an MLflow server on the shared storage, e.g. `mlflow server --host "
+            "0.0.0.0 --port 5000 --backend-store-uri sqlite:///<shared>/mlflow.db "
+            "--artifacts-destination <shared>/mlartifacts`, and pass --tracking-uri "
+            "http://<that host>:5000")
+
+
+class RayExecutor:
+    """Run a :class:`~scenecl.benchmark.runner.Runner`'s jobs as Ray tasks."""
+
+    def __init__(self, runner):
+        self.runner = runner
+        self.cfg = runner.cfg
+        self.ray = import_ray()
+        self.owns_connection = False
+
+    def connect(self) -> list[dict]:
+        """Join (or start) the cluster; returns its live nodes."""
+        ray, ex = self.ray, self.cfg.executor
+        if not ray.is_initialized():
+            self.owns_connection = True
+            on_term = signal.getsignal(signal.SIGTERM)
+            try:
+                # "local": a new instance here, never one that `ray start` left on this machine
+                ctx = ray.init(address=ex.address or "local", runtime_env={"env_vars": WORKER_ENV},
+                               logging_level=logging.WARNING)
+            except (ConnectionError, RuntimeError, ValueError) as e:
+                raise UserError(f"cannot reach the Ray cluster at {ex.address} ({e}); start it "
+                                "with `ray start --head` or fix --ray-address") from None
+            if callable(on_term) and threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, on_term)  # Ray's core replaced the clean stop
+            if ctx.dashboard_url:
+                print(f"Ray dashboard: http://{ctx.dashboard_url}", flush=True)
+        nodes = [n for n in ray.nodes() if n["Alive"]]
+        print(f"Ray cluster: {len(nodes)} node(s), {ray.cluster_resources().get('CPU', 0):g} "
+              f"CPUs, {ray.cluster_resources().get('GPU', 0):g} GPUs", flush=True)
+        return nodes
+
+    def run(self, todo: list[Job]) -> None:
+        try:
+            self._run(todo)
+        finally:
+            if self.owns_connection:
+                self.ray.shutdown()
+
+    def _run(self, todo: list[Job]) -> None:
+        r, ray, ex = self.runner, self.ray, self.cfg.executor
+        nodes = self.connect()
+        check_tracking(r.tracking_uri, nodes)
+        check_storage(ray, nodes, storage_roots(self.cfg, r.run_name))
+        need = {"CPU": ex.cpus_per_job, "GPU": ex.gpus_per_job}
+        biggest = {k: max(n["Resources"].get(k, 0) for n in nodes) for k in need}
+        if any(need[k] > biggest[k] for k in need):
+            raise UserError(f"no Ray node has {need} for a job (the largest has {biggest}): "
+                            "lower executor.cpus_per_job / gpus_per_job")
+        opts = {"num_cpus": ex.cpus_per_job, "num_gpus": ex.gpus_per_job}
+        project = os.getcwd()
+        pretrained = ray.remote(prepare_task).options(
+            name="prepare", max_retries=ex.max_retries, **opts).remote(self.cfg, project)
+        task = ray.remote(job_task)
+        opts |= {"max_retries": ex.max_retries, "retry_exceptions": False, "num_returns": 2}
+        done: dict[Job, object] = {}  # job → the ref its dependents wait for
+        results: dict[Job, object] = {}
+        for job in todo:  # plan order: a job's dependency is submitted before it
+            prev = dependency(self.cfg, r.specs, job)
+            after = [done[prev]] if prev in done else []
+            done[job], results[job] = task.options(name=job.id, **opts).remote(
+                self.cfg, project, r.run_name, r.tracking_uri, job, r.inputs(job),
+                r.outputs(job), r.job_tags(job), pretrained, *after)
+        self._collect(pretrained, results)
+
+    def _collect(self, pretrained, refs: dict) -> None:
+        """Record each job as it finishes; on a failure stop, or go on (``on_error``)."""
+        from tqdm import tqdm
+
+        r, ray = self.runner, self.ray
+        pending = {ref: job for job, ref in refs.items()}
+        failed: dict[Job, str] = {}
+        try:
+            r.link_pretraining(Path(self._get(pretrained, "prepare")))
+            with tqdm(total=len(refs), desc=f"run {r.run_name} (ray)", unit="job") as bar:
+                while pending:
+                    ready, _ = ray.wait(list(pending), num_returns=1)
+                    job = pending.pop(ready[0])
+                    bar.update()
+                    if r.after_failure(job, failed):
+                        continue
+                    try:
+                        run_id, node, result = self._get(ready[0], job.id)
+                    except JobError as e:
+                        log.error("%s", e)
+                        if self.cfg.executor.on_error == "stop":
+                            raise UserError(f"{e}; the jobs that finished are kept: fix the "
+                                            "cause and rerun the same command") from None
+                        failed[job] = e.error
+                        continue
+                    r.record_job(job, run_id, r.job_tags(job), result)
+                    bar.write(f"{job.id}: done on {node}")
+        except BaseException:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+        r.raise_failures(failed)
+
+    def _get(self, ref, what: str):
+        """A task's value; its JobError, or a task that died every try, as a JobError."""
+        from ray.exceptions import RayError, RayTaskError
+
+        try:
+            return self.ray.get(ref)
+        except RayTaskError as e:
+            cause = getattr(e, "cause", None)
+            if isinstance(cause, JobError):
+                raise cause from None
+            if isinstance(cause, UserError):
+                raise cause from None
+            raise JobError(what, "?", f"{type(cause).__name__ if cause else 'RayTaskError'}: "
+                           f"{cause or e}") from None
+        except RayError as e:  # the worker died more often than max_retries allows
+            raise JobError(what, "?", f"{type(e).__name__}: {str(e).splitlines()[0]}") from None

@@ -1,0 +1,273 @@
+"""The Ray executor on a real local cluster of two nodes (``ray start`` processes on 127.0.0.1,
+stopped by PID), against the local executor on the same smoke grid: the same metrics, a worker
+killed mid-job retried, every nested run in a real ``mlflow server``, node-local storage and a
+local tracking store refused, Ray missing explained."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from servers import free_port, start_mlflow_server, stop
+
+from scenecl.benchmark.cli import main
+from scenecl.benchmark.config import save_config
+
+ray = pytest.importorskip("ray", reason="the Ray executor's tests need scenecl[ray]")
+
+TIMEOUT = 600
+HERE = Path(__file__).resolve().parent
+FAILING = "testlab.failing:make_failing"
+# what a job measures; its wall time, memory and run name are not compared
+SCORES = ["job", "strategy", "scene", "round", "seed", "kind", "selection", "stream",
+          "eval_scene", "step", "accuracy", "miou", "grad_steps"]
+
+
+def ray_cli() -> list[str]:
+    return [str(Path(sys.executable).with_name("ray"))]
+
+
+def start_node(args: list[str], prefix: list[str] = ()) -> subprocess.Popen:
+    """``ray start ... --block`` in its own process group (its raylet and workers with it);
+    its workers import the tests' own strategies."""
+    path = os.pathsep.join(filter(None, [str(HERE), os.environ.get("PYTHONPATH")]))
+    return subprocess.Popen(
+        [*prefix, *ray_cli(), "start", "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
+         "--disable-usage-stats", "--block", *args],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        env={**os.environ, "PYTHONPATH": path},
+    )  # fmt: skip
+
+
+def stop_node(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+
+
+def wait_nodes(address: str, n: int, timeout: float = 120) -> None:
+    deadline = time.time() + timeout
+    probe = ("import ray, sys; ray.init(address=sys.argv[1], logging_level='ERROR'); "
+             "print(sum(x['Alive'] for x in ray.nodes()))")
+    while True:
+        out = subprocess.run([sys.executable, "-c", probe, address], capture_output=True,
+                             text=True, timeout=timeout)
+        if out.stdout.strip() == str(n):
+            return
+        assert time.time() < deadline, f"the Ray cluster did not reach {n} nodes: {out.stderr}"
+        time.sleep(1)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A head and a second node, one CPU each (one worker per core)."""
+    port = free_port()
+    address = f"127.0.0.1:{port}"
+    head = start_node(["--head", "--port", str(port), "--include-dashboard=false"])
+    nodes = [head]
+    try:
+        wait_nodes(address, 1)
+        nodes.append(start_node(["--address", address]))
+        wait_nodes(address, 2)
+        yield address
+    finally:
+        for proc in reversed(nodes):
+            stop_node(proc)
+
+
+@pytest.fixture(scope="module")
+def mlflow_server(tmp_path_factory):
+    store, port = tmp_path_factory.mktemp("mlflow"), free_port()
+    proc = start_mlflow_server(store, port)
+    yield f"http://127.0.0.1:{port}"
+    stop(proc)
+
+
+def smoke_file(smoke_cfg, tmp_path: Path, name: str) -> Path:
+    """The smoke grid with its own runs and results folders."""
+    cfg = smoke_cfg.model_copy(update={"runs_dir": str(tmp_path / name / "runs"),
+                                       "results_dir": str(tmp_path / name / "results")})
+    path = tmp_path / f"{name}.yaml"
+    save_config(cfg, path)
+    return path
+
+
+def scores(path: Path) -> list[list[str]]:
+    with open(path, newline="") as f:
+        rows = [[r[k] for k in SCORES] for r in csv.DictReader(f)]
+    return sorted(rows)
+
+
+@pytest.fixture(scope="module")
+def local_scores(tmp_path_factory, smoke_root, smoke_cache):
+    """The smoke grid with the local executor, one thread per job as the Ray workers."""
+    from scenecl.benchmark.config import load_config
+
+    tmp = tmp_path_factory.mktemp("local")
+    cfg = load_config("configs/smoke.yaml", [f"data.root={smoke_root}",
+                                             f"data.cache_dir={smoke_cache}"])
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SCENECL_THREADS", "1")
+        assert main(["run", "--config", str(smoke_file(cfg, tmp, "local"))]) == 0
+    return scores(tmp / "local" / "results" / "smoke" / "metrics.csv")
+
+
+def test_two_nodes_give_the_local_metrics_and_log_every_run(cluster, mlflow_server, smoke_cfg,
+                                                            tmp_path, local_scores, capsys):
+    from mlflow.tracking import MlflowClient
+
+    path = smoke_file(smoke_cfg, tmp_path, "ray")
+    argv = ["run", "--config", str(path), "--executor", "ray", "--ray-address", cluster,
+            "--tracking-uri", mlflow_server]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "Ray cluster: 2 node(s)" in out and ": done on " in out
+    assert scores(tmp_path / "ray" / "results" / "smoke" / "metrics.csv") == local_scores
+
+    client = MlflowClient(mlflow_server)
+    exp = client.get_experiment_by_name("scenecl")
+    runs = client.search_runs([exp.experiment_id], "tags.`scenecl.kind` = 'job'",
+                              max_results=1000)
+    records = list((tmp_path / "ray" / "runs" / "smoke" / "jobs").glob("*.json"))
+    jobs = {r.data.tags["scenecl.job"] for r in runs if "/" not in r.data.tags["scenecl.job"]}
+    assert jobs == {p.stem for p in records}
+    assert {r.info.status for r in runs} == {"FINISHED"}
+    assert all(r.data.tags.get("scenecl.node") for r in runs
+               if "/" not in r.data.tags["scenecl.job"])  # where each job ran
+    parent = client.get_run(runs[0].data.tags["mlflow.parentRunId"])
+    assert parent.data.tags["scenecl.kind"] == "parent" and parent.info.status == "FINISHED"
+
+    # a rerun skips every finished job
+    assert main(argv) == 0
+    assert "all" in capsys.readouterr().out
+
+
+def test_a_worker_killed_mid_job_is_retried_and_the_metrics_are_the_same(
+        cluster, mlflow_server, smoke_cfg, tmp_path, local_scores):
+    """On the grid's fine-tuning jobs (jobs are pure functions: their rows are the full grid's)."""
+    cfg = smoke_cfg.model_copy(update={"adapt": smoke_cfg.adapt.model_copy(
+        update={"strategies": ["finetune"]})})
+    path = smoke_file(cfg, tmp_path, "killed")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", str(path),
+         "--executor", "ray", "--ray-address", cluster, "--tracking-uri", mlflow_server],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        victim = wait_for_worker("ray::finetune__", proc)
+        os.kill(victim, signal.SIGKILL)
+        _, err = proc.communicate(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    expected = [r for r in local_scores if r[0].startswith(("pretrained__", "finetune__"))]
+    assert scores(tmp_path / "killed" / "results" / "smoke" / "metrics.csv") == expected
+
+
+def wait_for_worker(title: str, proc: subprocess.Popen, timeout: float = TIMEOUT) -> int:
+    """The PID of a Ray worker running a task whose process title starts with ``title``, once
+    it has run for a second."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        assert proc.poll() is None, proc.stderr.read()
+        for pid in os.listdir("/proc"):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+            except OSError:
+                continue
+            if cmd.startswith(title):
+                time.sleep(1.0)
+                return int(pid)
+        time.sleep(0.2)
+    raise AssertionError(f"no worker ran {title}*")
+
+
+def failing_grid(smoke_cfg, tmp_path: Path, name: str) -> Path:
+    cfg = smoke_cfg.model_copy(update={
+        "adapt": smoke_cfg.adapt.model_copy(update={"strategies": [FAILING]}),
+        "executor": smoke_cfg.executor.model_copy(update={"on_error": "continue"})})
+    return smoke_file(cfg, tmp_path, name)
+
+
+def test_a_job_that_raises_is_not_retried_and_its_run_says_why(cluster, mlflow_server,
+                                                               smoke_cfg, tmp_path, capsys):
+    """``on_error: continue``: the reference jobs finish, each failing job is FAILED in MLflow
+    once (no retry) with its error and node, and the run ends with one line naming it."""
+    from mlflow.tracking import MlflowClient
+    from testlab.failing import MESSAGE
+
+    path = failing_grid(smoke_cfg, tmp_path, "failing")
+    assert main(["run", "--config", str(path), "--executor", "ray", "--ray-address", cluster,
+                 "--tracking-uri", mlflow_server]) == 2
+    err = capsys.readouterr().err
+    assert "job(s) did not finish" in err and MESSAGE in err and "Traceback" not in err
+    jobs = tmp_path / "failing" / "runs" / "smoke" / "jobs"
+    assert sorted(p.stem.split("__")[0] for p in jobs.glob("*.json")) == ["pretrained"] * 2
+
+    client = MlflowClient(mlflow_server)
+    exp = client.get_experiment_by_name("scenecl")
+    runs = client.search_runs([exp.experiment_id], "tags.`scenecl.job` LIKE 'testlab%'")
+    assert len(runs) == 2 and {r.info.status for r in runs} == {"FAILED"}  # once each
+    assert all(MESSAGE in r.data.tags["scenecl.error"] and r.data.tags["scenecl.node"]
+               for r in runs)
+
+
+def test_the_local_executor_goes_on_after_a_failed_job_too(smoke_cfg, tmp_path, capsys):
+    path = failing_grid(smoke_cfg, tmp_path, "failing-local")
+    assert main(["run", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "job(s) did not finish" in err and "Traceback" not in err
+    jobs = tmp_path / "failing-local" / "runs" / "smoke" / "jobs"
+    assert len(list(jobs.glob("pretrained__*.json"))) == 2
+
+
+def test_several_nodes_refuse_a_local_tracking_store(cluster, smoke_cfg, tmp_path, capsys):
+    path = smoke_file(smoke_cfg, tmp_path, "sqlite")
+    assert main(["run", "--config", str(path), "--executor", "ray",
+                 "--ray-address", cluster]) == 2
+    err = capsys.readouterr().err
+    assert "2 nodes" in err and "mlflow server" in err and "--tracking-uri http" in err
+    assert "Traceback" not in err
+
+
+def test_ray_missing_says_how_to_install_it(smoke_cfg, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    path = smoke_file(smoke_cfg, tmp_path, "noray")
+    assert main(["run", "--config", str(path), "--executor", "ray"]) == 2
+    err = capsys.readouterr().err
+    assert "pip install 'scenecl[ray]'" in err and "Traceback" not in err
+    assert not (tmp_path / "noray" / "runs").exists()  # refused before any work
+
+
+def test_a_node_that_cannot_see_the_storage_is_named(cluster, mlflow_server, smoke_cfg,
+                                                     tmp_path, capsys):
+    """A third node whose view of the runs folder is its own (a tmpfs mounted over it in a
+    mount namespace of its own): the driver cannot read its token. Last: it leaves the
+    cluster."""
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    private = ["unshare", "--mount", "--propagation", "private", "sh", "-c",
+               f'mount -t tmpfs tmpfs "{shared}" && exec "$0" "$@"']
+    if subprocess.run([*private, "true"], capture_output=True, timeout=60).returncode != 0:
+        pytest.skip("needs a mount namespace (unshare --mount: root or user namespaces)")
+    node = start_node(["--address", cluster], prefix=private)
+    try:
+        wait_nodes(cluster, 3)
+        cfg = smoke_cfg.model_copy(update={"runs_dir": str(shared / "runs")})
+        path = tmp_path / "cfg.yaml"
+        save_config(cfg, path)
+        assert main(["run", "--config", str(path), "--executor", "ray", "--ray-address",
+                     cluster, "--tracking-uri", mlflow_server]) == 2
+    finally:
+        stop_node(node)
+    err = capsys.readouterr().err
+    assert f"storage root {shared / 'runs' / 'smoke'} is not shared" in err
+    assert "Traceback" not in err

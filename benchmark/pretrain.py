@@ -42,6 +42,7 @@ from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.evaluate import score_model
 from scenecl.benchmark.models import build_model
 from scenecl.benchmark.models.inference import inference_copy
+from scenecl.benchmark.stage_clock import NO_CLOCK
 
 log = logging.getLogger(__name__)
 
@@ -156,25 +157,52 @@ def source_test_scores(model, frames: FrameArrays, device) -> dict:
 
 
 def train_epoch(model, loader, optimizer, cfg: Config, gen, device, first_step: int,
-                total_steps: int, desc: str) -> tuple[float, float]:
-    """One pass over ``loader`` with per-step poly lr; returns (mean loss, last lr)."""
+                total_steps: int, desc: str, clock=NO_CLOCK) -> tuple[float, float]:
+    """One pass over ``loader`` with per-step poly lr; returns (mean loss, last lr). ``clock``:
+    a :class:`~scenecl.benchmark.stage_clock.StageClock` to time its stages."""
     pc = cfg.pretrain
     model.train()
     losses = []
     bar = tqdm(loader, desc=desc, leave=False)
+    clock.start()
     for i, (images, targets) in enumerate(bar):
         lr = poly_lr(first_step + i, total_steps, pc.lr, pc.lr_end, pc.poly_power)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        images, targets = augment(images.to(device, non_blocking=True),
-                                  targets.to(device, non_blocking=True), pc.augment, gen)
+        images = images.to(device, non_blocking=True)
+        targets = targets.to(device, non_blocking=True)
+        clock.lap("data")
+        images, targets = augment(images, targets, pc.augment, gen)
+        clock.lap("augment")
         loss = segmentation_loss(model, images, targets, cfg.model.aux, cfg.model.aux_weight)
+        clock.lap("forward")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        clock.lap("backward")
         optimizer.step()
+        clock.lap("step")
         losses.append(loss.item())
         bar.set_postfix(loss=f"{losses[-1]:.3f}")
+        clock.lap("metrics")
+        clock.end_iteration()
     return float(np.mean(losses)), lr
+
+
+def pretrain_optimizer(model, cfg: Config) -> torch.optim.Optimizer:
+    pc = cfg.pretrain
+    # foreach: one fused update over all tensors (~1.5x faster step on CPU, CUDA's default)
+    return torch.optim.Adam(model.parameters(), lr=pc.lr, weight_decay=pc.weight_decay,
+                            foreach=True)
+
+
+def pretrain_loader(frames: FrameArrays, cfg: Config, gen, device) -> DataLoader:
+    pc = cfg.pretrain
+    # drop the last partial batch (a batch of 1 breaks batch norm) unless it is the only one
+    return DataLoader(
+        SegmentationDataset.from_frames(frames), batch_size=pc.batch_size, shuffle=True,
+        generator=gen, drop_last=len(frames) >= pc.batch_size, num_workers=pc.num_workers,
+        pin_memory=device.type == "cuda",
+    )
 
 
 def train(cfg: Config, out: Path) -> Path:
@@ -192,15 +220,8 @@ def train(cfg: Config, out: Path) -> Path:
 
     gen = seed_everything(pc.seed)
     model = build_model(cfg.model).to(device)
-    # foreach: one fused update over all tensors (~1.5x faster step on CPU, CUDA's default)
-    optimizer = torch.optim.Adam(model.parameters(), lr=pc.lr, weight_decay=pc.weight_decay,
-                                 foreach=True)
-    # drop the last partial batch (a batch of 1 breaks batch norm) unless it is the only one
-    loader = DataLoader(
-        SegmentationDataset.from_frames(train_set), batch_size=pc.batch_size, shuffle=True,
-        generator=gen, drop_last=len(train_set) >= pc.batch_size, num_workers=pc.num_workers,
-        pin_memory=device.type == "cuda",
-    )
+    optimizer = pretrain_optimizer(model, cfg)
+    loader = pretrain_loader(train_set, cfg, gen, device)
     steps_per_epoch = len(loader)
     total_steps = (pc.schedule_epochs or pc.epochs) * steps_per_epoch
 

@@ -19,8 +19,10 @@ of each setting is visible.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
+import os
 import time
 import warnings
 from contextlib import contextmanager
@@ -31,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
+from scenecl.benchmark.bench.train_pipeline import ADAPT_STRATEGIES, TrainLoops
 from scenecl.benchmark.config import Config, load_config
 from scenecl.benchmark.data.datasets import (
     IGNORE_INDEX,
@@ -188,6 +191,30 @@ def time_inference(model, images, batch, device, variant: str) -> float:
         model.to(memory_format=torch.channels_last)
 
 
+def bound_ratios(best: dict[str, dict]) -> dict:
+    """Each pipeline against the bare step of the same optimizer and batch; the adaptation
+    figure is the worse of fine-tuning and replay (URMA's extra heads are its own cost: it is
+    reported, not targeted)."""
+    bare_of = {"pretrain": "bare_step_pretrain", "finetune": "bare_step",
+               "replay": "bare_step_replay", "urma": "bare_step"}
+    rows = {}
+    for loop, bare in bare_of.items():
+        row, limit = best[f"pipeline_{loop}"], best[bare]["img_s"]
+        rows[loop] = {**row, "bare_img_s": limit, "ratio": round(row["img_s"] / limit, 4)}
+    adapt = min(("finetune", "replay"), key=lambda k: rows[k]["ratio"])
+    return {
+        "bare_step_img_s": best["bare_step"]["img_s"],
+        "bare_step_replay_img_s": best["bare_step_replay"]["img_s"],
+        "bare_step_pretrain_img_s": best["bare_step_pretrain"]["img_s"],
+        "pipeline_pretrain_img_s": rows["pretrain"]["img_s"],
+        "pipeline_pretrain_ratio": rows["pretrain"]["ratio"],
+        "pipeline_adapt_img_s": rows[adapt]["img_s"],
+        "pipeline_adapt_ratio": rows[adapt]["ratio"],
+        "pipeline_adapt_worst": adapt,
+        "pipeline": rows,
+    }
+
+
 def run(args) -> int:
     cfg = load_config(getattr(args, "config", None), getattr(args, "overrides", None))
     threads = configure_threads()
@@ -208,10 +235,28 @@ def run(args) -> int:
     loops = {"plain": time_plain, "avalanche": time_avalanche,
              "plain_interpolate": time_plain_interpolate}
     runs: dict[str, list[float]] = {name: [] for name in loops}
+    bounds = TrainLoops(cfg, device, WARMUP, ITERATIONS)
+    bounded = {"bare_step": bounds.bare_adapt,
+               "bare_step_replay": functools.partial(bounds.bare_adapt, bounds.replayed()),
+               "bare_step_pretrain": bounds.bare_pretrain,
+               "pipeline_pretrain": bounds.pipeline_pretrain,
+               **{f"pipeline_{s}": functools.partial(bounds.pipeline_adapt, s)
+                  for s in ADAPT_STRATEGIES}}
+    best: dict[str, dict] = {}
+    runs |= {name: [] for name in bounded}
+    os.environ["TQDM_DISABLE"] = "1"  # the real loops' progress bars
     for r in range(REPEATS):  # interleaved, so that background load hits all alike
         for name, fn in loops.items():
             runs[name].append(fn(cfg, images, labels, batch, device))
-            print(f"  train repeat {r + 1}: {name:9s} {runs[name][-1]:7.1f} img/s", flush=True)
+            print(f"  train repeat {r + 1}: {name:18s} {runs[name][-1]:7.1f} img/s", flush=True)
+        for name, fn in bounded.items():
+            out = fn()
+            out = out if isinstance(out, dict) else {"img_s": round(out, 2)}
+            runs[name].append(out["img_s"])
+            if out["img_s"] >= best.get(name, {}).get("img_s", 0.0):
+                best[name] = out
+            print(f"  train repeat {r + 1}: {name:18s} {out['img_s']:7.1f} img/s", flush=True)
+    results |= bound_ratios(best)
     plain, aval, interp = (max(runs[k]) for k in loops)
     results["train"] = {
         "plain_img_s": round(plain, 2), "avalanche_img_s": round(aval, 2),
@@ -220,6 +265,7 @@ def run(args) -> int:
         "matmul_resize_speedup": round(plain / interp, 4),
         "runs": runs,
     }
+    results["load_average_1min"] = round(os.getloadavg()[0], 2)
 
     model = _model(cfg, device)
     variants = ["nchw+no_grad+bn", "+inference_mode", "+channels_last", "predict"]
@@ -239,6 +285,11 @@ def run(args) -> int:
         results["inference"][f"{s[0]}x{s[1]}_runs"] = row
 
     t = results["train"]
+    print(f"\nthe training loops against the network's bare step (best of {REPEATS}):")
+    for name, row in results["pipeline"].items():
+        stages = "  ".join(f"{k} {v:.1f}" for k, v in row["stages_ms"].items() if v >= 0.05)
+        print(f"  {name:9s} {row['img_s']:7.1f} img/s = {row['ratio']:.2f} x bare "
+              f"{row['bare_img_s']:.1f}   ms/step: {stages}")
     print(f"\ntraining at {size[0]}x{size[1]}, batch {batch} (best of {REPEATS}):")
     print(f"  plain PyTorch loop   {t['plain_img_s']:7.1f} img/s")
     print(f"  Avalanche Naive      {t['avalanche_img_s']:7.1f} img/s   "

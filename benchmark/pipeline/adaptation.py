@@ -20,12 +20,13 @@ class Adapted:
 
 
 def adapt(model, experience, spec: StrategySpec, ctx: StrategyContext,
-          oracle_frames: SceneFrames | None = None) -> Adapted:
+          oracle_frames: SceneFrames | None = None, instrument=None) -> Adapted:
     """Train ``model`` in place on ``experience`` with the strategy of ``spec``, on full batches.
 
     Every selection of the spec gets its weights: ``last``, and ``oracle-best-epoch`` (scored
     after every epoch on ``oracle_frames.test``, the scene's test frames). The model is left
-    with the weights of the spec's first selection."""
+    with the weights of the spec's first selection. ``instrument``: called with the built
+    template before training (``scenecl bench train`` adds its timing plugins)."""
     meter = CostMeter()
     plugins = [meter]
     selection = None
@@ -36,6 +37,8 @@ def adapt(model, experience, spec: StrategySpec, ctx: StrategyContext,
         plugins.append(selection)
     ctx.plugins = [*ctx.plugins, *plugins]
     strategy = spec.build(model, ctx)
+    if instrument is not None:
+        instrument(strategy)
     strategy.train(experience, drop_last=True)
     states = {LAST: cpu_state(model)}
     if selection is not None:

@@ -281,9 +281,7 @@ class RayExecutor:
             return self.ray.get(ref)
         except RayTaskError as e:
             cause = getattr(e, "cause", None)
-            if isinstance(cause, JobError):
-                raise cause from None
-            if isinstance(cause, UserError):
+            if isinstance(cause, (JobError, UserError)):
                 raise cause from None
             raise JobError(what, "?", f"{type(cause).__name__ if cause else 'RayTaskError'}: "
                            f"{cause or e}") from None

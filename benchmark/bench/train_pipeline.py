@@ -31,11 +31,11 @@ from scenecl.benchmark.stage_clock import StageClock
 ADAPT_STRATEGIES = ("finetune", "replay", "urma")
 
 
-def _stamp(clock: StageClock, stage: str | None, end: bool = False):
+def _stamp(clock: StageClock, stage: str, end: bool = False):
+    """A training callback that laps ``stage`` (``end``: and closes the iteration)."""
     def callback(self, strategy, **kwargs):
-        if strategy.is_training:
-            if stage is not None:
-                clock.lap(stage)
+        if strategy.is_training:  # not the oracle selection's evaluations
+            clock.lap(stage)
             if end:
                 clock.end_iteration()
     return callback

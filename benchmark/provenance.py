@@ -8,6 +8,7 @@ says whether the results still match the code (:func:`check`).
 
 from __future__ import annotations
 
+import collections
 import functools
 import json
 import logging
@@ -75,6 +76,7 @@ def versions() -> dict[str, str | None]:
 
 
 def machine(device) -> dict:
+    """This process's machine: CPU model, cores, torch threads, device, OS."""
     import torch
 
     cpu = platform.processor() or platform.machine()
@@ -105,13 +107,16 @@ def pretrained_weights(cfg) -> tuple[str, str | None]:
         return str(path), None
 
 
-def collect(cfg, jobs: tuple[int, int] = (0, 0)) -> dict:
+def collect(cfg, jobs: tuple[int, int] = (0, 0), nodes: list[dict] | None = None) -> dict:
     """The provenance of a run of ``cfg`` made by this process; ``jobs``: (how many of the
-    run's jobs this process ran, how many it has)."""
+    run's jobs this process ran, how many it has); ``nodes``: the machines that ran them as their
+    workers saw them (:func:`machine`): with the Ray executor, every node that fits a job;
+    default: this process's (the local executor)."""
     from scenecl.benchmark.device import resolve_device
 
     commit, changed = _running_code()
     checkpoint, weights = pretrained_weights(cfg)
+    here = machine(resolve_device(cfg.device))
     return {
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "git": {"commit": commit, "dirty": bool(changed), "dirty_files": changed[:LISTED]},
@@ -120,16 +125,18 @@ def collect(cfg, jobs: tuple[int, int] = (0, 0)) -> dict:
         "config_hash": cfg.hash(),  # = the job records' config_hash
         "weights_hash": weights,
         "pretrained_checkpoint": checkpoint,
-        "machine": machine(resolve_device(cfg.device)),
+        "machine": here,  # the driver's: it wrote the results
+        "executor": {"kind": cfg.executor.kind, "nodes": nodes or [here]},
     }
 
 
-def write_provenance(cfg, folder: str | Path, jobs: tuple[int, int]) -> Path:
+def write_provenance(cfg, folder: str | Path, jobs: tuple[int, int],
+                     nodes: list[dict] | None = None) -> Path:
     """``folder/provenance.json``. A rerun that ran no job keeps the one there: its results were
     made by the process that ran the jobs."""
     path = Path(folder) / FILE
     if jobs[0] or not path.is_file():
-        write_json_atomic(path, collect(cfg, jobs))
+        write_json_atomic(path, collect(cfg, jobs, nodes))
     return path
 
 
@@ -153,7 +160,6 @@ def summary(prov: dict) -> list[str]:
     """One line each: commit, jobs, config and weights hashes, versions, machine, date."""
     git, jobs, m = prov["git"], prov["jobs"], prov["machine"]
     tree = f"uncommitted changes to {_listed(git)}" if git.get("dirty") else "clean tree"
-    gpu = f" ({m['gpu']})" if m.get("gpu") else ""
     return [
         f"commit: `{git.get('commit')}` ({tree})",
         f"jobs run by the process recorded: {jobs.get('run')} of {jobs.get('total')}",
@@ -162,10 +168,24 @@ def summary(prov: dict) -> list[str]:
         f"(`{prov.get('pretrained_checkpoint')}`)",
         "versions: " + ", ".join(f"{k} {v or 'not installed'}"
                                  for k, v in prov["versions"].items()),
-        f"machine: {m.get('cpu')}, {m.get('logical_cpus')} logical CPUs, "
-        f"{m.get('torch_threads')} torch threads, device {m.get('device')}{gpu}; {m.get('os')}",
+        f"machine: {_machine(m)}; {m.get('os')}",
+        *_executor(prov.get("executor")),
         f"written: {prov.get('written')}",
     ]  # fmt: skip
+
+
+def _machine(m: dict) -> str:
+    gpu = f" ({m['gpu']})" if m.get("gpu") else ""
+    return (f"{m.get('cpu')}, {m.get('logical_cpus')} logical CPUs, {m.get('torch_threads')} "
+            f"torch threads, device {m.get('device')}{gpu}")
+
+
+def _executor(ex: dict | None) -> list[str]:
+    """Where the jobs ran, when not in the process that wrote the record (the Ray executor)."""
+    if not ex or ex.get("kind") == "local":
+        return []
+    nodes = collections.Counter(_machine(n) for n in ex.get("nodes", []))
+    return [f"jobs ran on: {ex['kind']}, " + "; ".join(f"{k} × {n}" for k, n in nodes.items())]
 
 
 def to_markdown(prov: dict, title: str = "Provenance") -> str:

@@ -115,6 +115,15 @@ def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, input
     return job.id, (run_id, node, result)
 
 
+def machine_task(cfg: Config, project: str) -> dict:
+    """On one node: its machine as a job's worker sees it (threads, device) for provenance."""
+    from scenecl.benchmark.device import resolve_device
+    from scenecl.benchmark.provenance import machine
+
+    _enter(project, cfg)
+    return machine(resolve_device(cfg.device))
+
+
 def storage_task(roots: list[str], token: str, node_id: str) -> list[str]:
     """On one node: write ``token`` under each storage root; returns the files written."""
     written = []
@@ -135,16 +144,21 @@ def storage_roots(cfg: Config, run_name: str) -> list[Path]:
             data if data.exists() else data.parent]
 
 
-def check_storage(ray, nodes: list[dict], roots: list[Path]) -> None:
-    """A task on each node writes a token under every root; the driver must read each back."""
+def pinned(nodes: list[dict]) -> dict:
+    """A scheduling strategy per node ID that runs a task there and nowhere else."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+    return {n["NodeID"]: NodeAffinitySchedulingStrategy(n["NodeID"], soft=False) for n in nodes}
+
+
+def check_storage(ray, nodes: list[dict], roots: list[Path]) -> None:
+    """A task on each node writes a token under every root; the driver must read each back."""
     for root in roots:
         root.mkdir(parents=True, exist_ok=True)
     token = secrets.token_hex(8)
     task = ray.remote(storage_task)
     paths = [str(r.resolve()) for r in roots]
-    pin = {n["NodeID"]: NodeAffinitySchedulingStrategy(n["NodeID"], soft=False) for n in nodes}
+    pin = pinned(nodes)
     refs = [task.options(num_cpus=0, scheduling_strategy=pin[i]).remote(paths, token, i)
             for i in pin]
     written = dict(zip(pin, ray.get(refs, timeout=120), strict=True))
@@ -226,6 +240,10 @@ class RayExecutor:
                             "lower executor.cpus_per_job / gpus_per_job")
         opts = {"num_cpus": ex.cpus_per_job, "num_gpus": ex.gpus_per_job}
         project = os.getcwd()
+        fit = [n for n in nodes if all(n["Resources"].get(k, 0) >= need[k] for k in need)]
+        machine = ray.remote(machine_task)
+        r.nodes = ray.get([machine.options(scheduling_strategy=s, **opts).remote(
+            self.cfg, project) for s in pinned(fit).values()], timeout=120)
         pretrained = ray.remote(prepare_task).options(
             name="prepare", max_retries=ex.max_retries, **opts).remote(self.cfg, project)
         task = ray.remote(job_task)

@@ -125,6 +125,7 @@ class Runner:
         self.tracking_uri = tracking_uri
         self.jobs = plan(cfg, self.specs)
         self.tracker: Tracker | None = None
+        self.nodes: list[dict] | None = None  # the machines an executor ran the jobs on
 
     # -- bookkeeping ----------------------------------------------------------------------
     def _check_same_config(self) -> None:
@@ -217,7 +218,7 @@ class Runner:
                 self._log_untracked()
                 path = self.write_metrics()
                 self.tracker.log_artifact(self.tracker.parent_id, write_provenance(
-                    self.cfg, self.results_dir, (len(todo), len(self.jobs))))
+                    self.cfg, self.results_dir, (len(todo), len(self.jobs)), self.nodes))
                 self._log_results(self.write_report())
             except BaseException as e:
                 status = "KILLED" if isinstance(e, KeyboardInterrupt) else "FAILED"

@@ -4,6 +4,7 @@ killed mid-job retried, every nested run in a real ``mlflow server``, node-local
 local tracking store refused, Ray missing explained."""
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -131,6 +132,9 @@ def test_two_nodes_give_the_local_metrics_and_log_every_run(cluster, mlflow_serv
     out = capsys.readouterr().out
     assert "Ray cluster: 2 node(s)" in out and ": done on " in out
     assert scores(tmp_path / "ray" / "results" / "smoke" / "metrics.csv") == local_scores
+    prov = json.loads((tmp_path / "ray" / "results" / "smoke" / "provenance.json").read_text())
+    assert prov["executor"]["kind"] == "ray"  # the workers' machines, with their threads
+    assert [n["torch_threads"] for n in prov["executor"]["nodes"]] == [1, 1]
 
     client = MlflowClient(mlflow_server)
     exp = client.get_experiment_by_name("scenecl")

@@ -14,13 +14,15 @@ from __future__ import annotations
 import json
 import logging
 import os
-import platform
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
+import torch
+
 from scenecl.benchmark.config import load_config
+from scenecl.benchmark.provenance import machine
 
 OVERHEAD_CALLS = 20
 
@@ -73,13 +75,15 @@ def run(args) -> int:
         "ray_ratio": round(ray_wall / local, 3),
         "task_overhead_s": round(overhead, 4),
         "ray_start_s": round(ray_start, 2),
+        # the first Ray grid: its workers start, import and load the frames (once per run)
+        "ray_cold_wall_s": round(walls["ray"][0], 2),
         "jobs": len(warm.jobs),
         "repeats": repeats,
         "walls_s": {k: [round(v, 2) for v in vs] for k, vs in walls.items()},
         "workers": cores,
         "config": str(config),
         "ray": ray.__version__,
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": machine(torch.device("cpu"))["cpu"],
         "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
     }
     print(f"executor benchmark: {result['jobs']} jobs of {config}, {cores} cores, best of "
@@ -88,6 +92,7 @@ def run(args) -> int:
     print(f"  Ray, one worker per core  {ray_wall:8.1f} s   ratio {result['ray_ratio']:.2f}x  "
           "(target <= 1.2x)")
     print(f"  per-job task overhead     {overhead:8.3f} s   (target <= 2 s)")
+    print(f"  Ray, first grid (cold)    {walls['ray'][0]:8.1f} s   (fresh workers)")
     print(f"  Ray start                 {ray_start:8.1f} s   (once per run, not in the walls)")
     if getattr(args, "json", None):
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

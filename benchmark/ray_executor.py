@@ -64,6 +64,7 @@ _WORKER: dict = {}  # per worker process: its frame store and MLflow tracker, re
 def _enter(project: str, cfg: Config) -> str:
     """Run in the driver's working directory, with the job's threads; returns the node name."""
     import ray
+
     from scenecl.benchmark.device import configure_threads
 
     try:

@@ -141,7 +141,7 @@ def test_collect_and_render(tmp_path):
     cfg = load_config("smoke", [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu"])
     prov = provenance.collect(cfg, jobs=(2, 5))
     assert set(prov) == {"written", "git", "jobs", "versions", "config_hash", "weights_hash",
-                         "pretrained_checkpoint", "machine"}
+                         "pretrained_checkpoint", "machine", "executor"}
     sha, dirty = provenance.git_commit()  # the same state as the MLflow runs' tags
     assert prov["git"]["commit"] == sha and re.fullmatch(r"[0-9a-f]{40}", sha)
     assert prov["git"]["dirty"] is dirty and len(prov["git"]["dirty_files"]) <= provenance.LISTED
@@ -152,6 +152,7 @@ def test_collect_and_render(tmp_path):
     m = prov["machine"]
     assert m["cpu"] and m["logical_cpus"] >= 1 and m["torch_threads"] >= 1
     assert m["device"] == "cpu" and m["gpu"] is None and m["os"]
+    assert prov["executor"] == {"kind": "local", "nodes": [m]}  # the jobs ran here
     assert prov["weights_hash"] is None  # not pre-trained yet
     json.dumps(prov)  # plain data
 
@@ -173,3 +174,16 @@ def test_collect_and_render(tmp_path):
     assert md.startswith("## Provenance, run run\n\n- commit: `")
     for shown in (sha, cfg.hash(), prov["weights_hash"], "logical CPUs", "torch "):
         assert shown in md
+
+
+def test_a_ray_run_says_where_its_jobs_ran(tmp_path):
+    cfg = load_config("smoke", [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu",
+                                "executor.kind=ray"])
+    node = {"cpu": "Xeon", "logical_cpus": 8, "torch_threads": 1, "device": "cuda",
+            "gpu": "H100", "os": "Linux"}
+    prov = provenance.collect(cfg, jobs=(3, 3), nodes=[node, node])
+    assert provenance.summary(prov)[-2] == ("jobs ran on: ray, Xeon, 8 logical CPUs, 1 torch "
+                                            "threads, device cuda (H100) × 2")
+    prov["executor"]["kind"] = "local"
+    prov["executor"]["nodes"] = [prov["machine"]]
+    assert not any(line.startswith("jobs ran on") for line in provenance.summary(prov))

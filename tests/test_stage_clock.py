@@ -55,3 +55,18 @@ def test_pretraining_stages_cover_every_step(loops, monkeypatch):
     for it in clock.iterations:
         assert all(it.get(s, 0.0) > 0 for s in TIMED), it
 
+
+
+def test_ratios_pair_each_repeat_with_its_own_bare_step():
+    """A machine that speeds up between repeats does not make the best of one loop meet the
+    best of another: 40/50 and 80/100 are 0.8, not 80/100 against a bare best of 100."""
+    from scenecl.benchmark.bench.train import bound_ratios
+
+    loops = ["bare_step", "bare_step_replay", "bare_step_pretrain", "pipeline_pretrain",
+             "pipeline_finetune", "pipeline_replay", "pipeline_urma"]
+    runs = {k: [50.0, 100.0, 75.0] for k in loops}
+    runs["pipeline_finetune"] = [40.0, 60.0, 60.0]  # 0.8, 0.6, 0.8
+    best = {k: {"img_s": max(v)} for k, v in runs.items()}
+    out = bound_ratios(best, runs)
+    assert out["pipeline"]["finetune"]["ratio"] == 0.8 and out["pipeline_pretrain_ratio"] == 1.0
+    assert out["pipeline_adapt_worst"] == "finetune" and out["pipeline_adapt_ratio"] == 0.8

@@ -23,6 +23,7 @@ import functools
 import json
 import logging
 import os
+import statistics
 import time
 import warnings
 from contextlib import contextmanager
@@ -191,16 +192,20 @@ def time_inference(model, images, batch, device, variant: str) -> float:
         model.to(memory_format=torch.channels_last)
 
 
-def bound_ratios(best: dict[str, dict]) -> dict:
+def bound_ratios(best: dict[str, dict], runs: dict[str, list[float]]) -> dict:
     """Each pipeline against the bare step of the same optimizer and batch; the adaptation
     figure is the worse of fine-tuning and replay (URMA's extra heads are its own cost: it is
-    reported, not targeted)."""
+    reported, not targeted). A ratio is the median over repeats of the pipeline's images/s over
+    the bare step's in the same repeat: the machine's speed drifts between repeats (2x seen on a
+    shared VM), and the bests of the two loops can fall into different repeats."""
     bare_of = {"pretrain": "bare_step_pretrain", "finetune": "bare_step",
                "replay": "bare_step_replay", "urma": "bare_step"}
     rows = {}
     for loop, bare in bare_of.items():
-        row, limit = best[f"pipeline_{loop}"], best[bare]["img_s"]
-        rows[loop] = {**row, "bare_img_s": limit, "ratio": round(row["img_s"] / limit, 4)}
+        paired = [p / b for p, b in zip(runs[f"pipeline_{loop}"], runs[bare], strict=True)]
+        rows[loop] = {**best[f"pipeline_{loop}"], "bare_img_s": best[bare]["img_s"],
+                      "ratio": round(statistics.median(paired), 4),
+                      "ratios": [round(r, 4) for r in paired]}
     adapt = min(("finetune", "replay"), key=lambda k: rows[k]["ratio"])
     return {
         "bare_step_img_s": best["bare_step"]["img_s"],
@@ -244,7 +249,6 @@ def run(args) -> int:
                   for s in ADAPT_STRATEGIES}}
     best: dict[str, dict] = {}
     runs |= {name: [] for name in bounded}
-    os.environ["TQDM_DISABLE"] = "1"  # the real loops' progress bars
     for r in range(REPEATS):  # interleaved, so that background load hits all alike
         for name, fn in loops.items():
             runs[name].append(fn(cfg, images, labels, batch, device))
@@ -256,7 +260,7 @@ def run(args) -> int:
             if out["img_s"] >= best.get(name, {}).get("img_s", 0.0):
                 best[name] = out
             print(f"  train repeat {r + 1}: {name:18s} {out['img_s']:7.1f} img/s", flush=True)
-    results |= bound_ratios(best)
+    results |= bound_ratios(best, runs)
     plain, aval, interp = (max(runs[k]) for k in loops)
     results["train"] = {
         "plain_img_s": round(plain, 2), "avalanche_img_s": round(aval, 2),
@@ -288,8 +292,8 @@ def run(args) -> int:
     print(f"\nthe training loops against the network's bare step (best of {REPEATS}):")
     for name, row in results["pipeline"].items():
         stages = "  ".join(f"{k} {v:.1f}" for k, v in row["stages_ms"].items() if v >= 0.05)
-        print(f"  {name:9s} {row['img_s']:7.1f} img/s = {row['ratio']:.2f} x bare "
-              f"{row['bare_img_s']:.1f}   ms/step: {stages}")
+        print(f"  {name:9s} {row['img_s']:7.1f} img/s, bare {row['bare_img_s']:.1f}: ratio "
+              f"{row['ratio']:.2f} (median of repeats)   ms/step: {stages}")
     print(f"\ntraining at {size[0]}x{size[1]}, batch {batch} (best of {REPEATS}):")
     print(f"  plain PyTorch loop   {t['plain_img_s']:7.1f} img/s")
     print(f"  Avalanche Naive      {t['avalanche_img_s']:7.1f} img/s   "

@@ -9,6 +9,12 @@ Training, same model, batches and metric work, measured side by side (interleave
   ``F.interpolate`` instead of :mod:`scenecl.benchmark.models.resize` (what the matmul backward
   gains).
 
+The bounds of the real loops (:mod:`~scenecl.benchmark.bench.train_pipeline`): ``bare_step``,
+the network's own step on a fixed batch, against ``pipeline``, pre-training's and adaptation's
+own code on cached frames, timed per stage; JSON keys ``bare_step_img_s``,
+``pipeline_pretrain_img_s``, ``pipeline_adapt_img_s``, ``pipeline_pretrain_ratio``,
+``pipeline_adapt_ratio``.
+
 Throughput counts steady-state iterations (after warm-up); each figure is the best of interleaved
 repeats (background load only ever slows a run down; all runs are kept in the JSON).
 

@@ -40,8 +40,8 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from scenecl.benchmark.bench.train_pipeline import ADAPT_STRATEGIES, TrainLoops
-from scenecl.benchmark.config import Config, load_config
+from scenecl.benchmark.bench.train_pipeline import ADAPT_STRATEGIES, TrainLoops, seeded_model
+from scenecl.benchmark.config import load_config
 from scenecl.benchmark.data.datasets import (
     IGNORE_INDEX,
     SegmentationDataset,
@@ -50,7 +50,6 @@ from scenecl.benchmark.data.datasets import (
 )
 from scenecl.benchmark.device import configure_threads, resolve_device
 from scenecl.benchmark.evaluate import predict
-from scenecl.benchmark.models import build_model
 from scenecl.benchmark.models.inference import inference_copy
 from scenecl.mapping.nyu40 import NUM_CLASSES
 
@@ -82,15 +81,10 @@ def _throughput(stamps: list[float], batch: int) -> float:
     return (len(steady) - 1) * batch / (steady[-1] - steady[0])
 
 
-def _model(cfg: Config, device: torch.device, seed: int = 0):
-    torch.manual_seed(seed)
-    return build_model(cfg.model).to(device)
-
-
 def time_plain(cfg, images, labels, batch, device) -> float:
     from scenecl.benchmark.metrics.plugin import ConfusionMetric
 
-    model = _model(cfg, device)
+    model = seeded_model(cfg, device)
     opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9)
     metrics = [ConfusionMetric("accuracy"), ConfusionMetric("miou")]
     loader = DataLoader(SegmentationDataset(images, labels), batch_size=batch, shuffle=True,
@@ -149,7 +143,7 @@ def time_avalanche(cfg, images, labels, batch, device) -> float:
             _sync(device)
             self.t.append(time.perf_counter())
 
-    model = _model(cfg, device)
+    model = seeded_model(cfg, device)
     stamps = Stamps()
     with warnings.catch_warnings():  # "no loggers": intended, metrics are computed, not logged
         warnings.simplefilter("ignore", UserWarning)
@@ -277,7 +271,7 @@ def run(args) -> int:
     }
     results["load_average_1min"] = round(os.getloadavg()[0], 2)
 
-    model = _model(cfg, device)
+    model = seeded_model(cfg, device)
     variants = ["nchw+no_grad+bn", "+inference_mode", "+channels_last", "predict"]
     if device.type == "cpu" and threads > 1:
         variants.append("predict_1_thread")

@@ -103,6 +103,12 @@ def time_bare_step(model, optimizer, loss_fn, batch, device, warmup: int,
     return (len(steady) - 1) * len(images) / (steady[-1] - steady[0])
 
 
+def seeded_model(cfg: Config, device, seed: int = 0):
+    """A freshly initialised network, the same for every loop timed."""
+    torch.manual_seed(seed)
+    return build_model(cfg.model).to(device)
+
+
 def head(frames: FrameArrays, n: int) -> FrameArrays:
     return FrameArrays(frames.images[:n], frames.labels[:n], frames.poses[:n], frames.refs[:n])
 
@@ -124,8 +130,7 @@ class TrainLoops:
         self.memory, _ = pretrain_memory(cfg, self.env)
 
     def _model(self):
-        torch.manual_seed(0)
-        return build_model(self.cfg.model).to(self.device)
+        return seeded_model(self.cfg, self.device)
 
     # -- the network's limit ----------------------------------------------------------------
     def bare_pretrain(self) -> float:

@@ -39,8 +39,10 @@ run: setup
 sweep: setup
 	$(BIN)/scenecl sweep --config $(CONFIG)
 
+# one worker per core (at most 4), a test file per worker at a time: tests/conftest.py orders
+# the files, slowest first, so that the workers end together
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile --no-loadscope-reorder
 
 lint: setup
 	$(BIN)/ruff check .

@@ -1,9 +1,36 @@
 """Shared fixtures: the smoke dataset is generated once per test session, and caches (decoded
-frames, pre-trained weights, pseudo-labels: all keyed by content) are shared between tests."""
+frames, pre-trained weights, pseudo-labels: all keyed by content) are shared between tests, as
+is one run of the whole smoke grid that several tests read.
+
+Under pytest-xdist (``make test`` runs ``-n auto``) the workers share them too: the caches lock
+each entry while it is built, as jobs on a cluster do. Each worker then gets its share of the
+cores as torch threads (``SCENECL_THREADS``, inherited by the runs the tests start)."""
+
+import os
+from pathlib import Path
 
 import pytest
 
 from scenecl.benchmark.config import load_config
+from scenecl.benchmark.files import file_lock
+
+WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if WORKERS > 1:
+    import torch
+
+    os.environ.setdefault("SCENECL_THREADS",
+                          str(max(1, len(os.sched_getaffinity(0)) // WORKERS)))
+    torch.set_num_threads(int(os.environ["SCENECL_THREADS"]))
+
+
+def shared_dir(tmp_path_factory, name: str):
+    """``name`` under the session's temp folder, the same for every xdist worker."""
+    base = tmp_path_factory.getbasetemp()
+    if "PYTEST_XDIST_WORKER" in os.environ:
+        base = base.parent  # <pytest-N>/popen-gwK -> <pytest-N>
+    path = base / name
+    path.mkdir(exist_ok=True)
+    return path
 
 
 @pytest.fixture(scope="session")
@@ -11,25 +38,61 @@ def smoke_root(tmp_path_factory):
     """A generated smoke dataset (configs/smoke.yaml) in ScanNet's layout."""
     from scenecl.benchmark.data.synthetic.generate import generate_dataset
 
-    root = tmp_path_factory.mktemp("smoke") / "data"
-    generate_dataset(load_config("configs/smoke.yaml").synthetic, root)
+    root = shared_dir(tmp_path_factory, "smoke") / "data"
+    with file_lock(root):  # one worker generates, the others wait (and find it complete)
+        generate_dataset(load_config("configs/smoke.yaml").synthetic, root, progress=False)
     return root
 
 
 @pytest.fixture(scope="session")
 def smoke_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("smoke-cache")
+    return shared_dir(tmp_path_factory, "smoke-cache")
+
+
+# the slowest files first, so that xdist's workers (one file at a time, ``--dist loadfile``)
+# finish together; the others follow in their usual order
+SLOW_FIRST = ("test_reliability.py", "test_ray_executor.py", "test_runner.py",
+              "test_scannet_end_to_end.py", "test_packaging.py", "test_readme.py")
+
+
+def pytest_collection_modifyitems(items):
+    def rank(item):
+        name = item.path.name
+        return SLOW_FIRST.index(name) if name in SLOW_FIRST else len(SLOW_FIRST)
+    items.sort(key=rank)  # stable: tests keep their order within a file
+
+
+def smoke_config(root, cache, out):
+    """The smoke config on the shared dataset and caches, with its outputs under ``out``."""
+    return load_config("configs/smoke.yaml", [f"data.root={root}", f"data.cache_dir={cache}",
+                                              f"runs_dir={out / 'runs'}",
+                                              f"results_dir={out / 'results'}"])
 
 
 @pytest.fixture
 def smoke_cfg(smoke_root, smoke_cache, tmp_path):
-    """The smoke config on the shared dataset and caches, with per-test outputs."""
-    return load_config(
-        "configs/smoke.yaml",
-        [
-            f"data.root={smoke_root}",
-            f"data.cache_dir={smoke_cache}",
-            f"runs_dir={tmp_path / 'runs'}",
-            f"results_dir={tmp_path / 'results'}",
-        ],
-    )
+    """The smoke config with per-test outputs."""
+    return smoke_config(smoke_root, smoke_cache, tmp_path)
+
+
+@pytest.fixture(scope="session")
+def smoke_grid(smoke_root, smoke_cache, tmp_path_factory):
+    """The whole smoke grid, run once per session with one thread per job (as the Ray
+    executor's workers): its config and ``metrics.csv``. Tests read it and do not change it."""
+    from scenecl.benchmark.runner import Runner
+    from scenecl.benchmark.tracking import default_tracking_uri
+
+    out = shared_dir(tmp_path_factory, "smoke-grid")
+    cfg = smoke_config(smoke_root, smoke_cache, out)
+    metrics = Path(cfg.results_dir) / "smoke" / "metrics.csv"
+    with file_lock(out), pytest.MonkeyPatch.context() as mp:
+        if not metrics.is_file():
+            import torch
+
+            threads = torch.get_num_threads()
+            mp.setenv("SCENECL_THREADS", "1")
+            try:
+                Runner(cfg, "smoke", default_tracking_uri(cfg.runs_dir)).run()
+            finally:
+                torch.set_num_threads(threads)
+    return cfg, metrics

@@ -23,6 +23,8 @@ def start_mlflow_server(store: Path, port: int) -> subprocess.Popen:
          "--backend-store-uri", f"sqlite:///{store / 'mlflow.db'}",
          "--default-artifact-root", str(store / "artifacts"), "--workers", "1"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        # without MLflow's job runner (two more processes, for features scenecl does not use)
+        env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
     )  # fmt: skip
     import urllib.request
 

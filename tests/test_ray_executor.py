@@ -44,9 +44,12 @@ def start_node(args: list[str], prefix: list[str] = ()) -> subprocess.Popen:
     )  # fmt: skip
 
 
-def stop_node(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
+def stop_nodes(*procs: subprocess.Popen) -> None:
+    """SIGTERM to every node at once (each shuts its processes down), then wait for each."""
+    running = [p for p in procs if p.poll() is None]
+    for proc in running:
         os.killpg(proc.pid, signal.SIGTERM)
+    for proc in running:
         try:
             proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
@@ -80,8 +83,7 @@ def cluster():
         wait_nodes(address, 2)
         yield address
     finally:
-        for proc in reversed(nodes):
-            stop_node(proc)
+        stop_nodes(*nodes)
 
 
 @pytest.fixture(scope="module")
@@ -108,17 +110,9 @@ def scores(path: Path) -> list[list[str]]:
 
 
 @pytest.fixture(scope="module")
-def local_scores(tmp_path_factory, smoke_root, smoke_cache):
+def local_scores(smoke_grid):
     """The smoke grid with the local executor, one thread per job as the Ray workers."""
-    from scenecl.benchmark.config import load_config
-
-    tmp = tmp_path_factory.mktemp("local")
-    cfg = load_config("configs/smoke.yaml", [f"data.root={smoke_root}",
-                                             f"data.cache_dir={smoke_cache}"])
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("SCENECL_THREADS", "1")
-        assert main(["run", "--config", str(smoke_file(cfg, tmp, "local"))]) == 0
-    return scores(tmp / "local" / "results" / "smoke" / "metrics.csv")
+    return scores(smoke_grid[1])
 
 
 def test_two_nodes_give_the_local_metrics_and_log_every_run(cluster, mlflow_server, smoke_cfg,
@@ -146,7 +140,8 @@ def test_two_nodes_give_the_local_metrics_and_log_every_run(cluster, mlflow_serv
     assert {r.info.status for r in runs} == {"FINISHED"}
     assert all(r.data.tags.get("scenecl.node") for r in runs
                if "/" not in r.data.tags["scenecl.job"])  # where each job ran
-    parent = client.get_run(runs[0].data.tags["mlflow.parentRunId"])
+    top = next(r for r in runs if "/" not in r.data.tags["scenecl.job"])  # not a selection's
+    parent = client.get_run(top.data.tags["mlflow.parentRunId"])
     assert parent.data.tags["scenecl.kind"] == "parent" and parent.info.status == "FINISHED"
 
     # a rerun skips every finished job
@@ -271,7 +266,7 @@ def test_a_node_that_cannot_see_the_storage_is_named(cluster, mlflow_server, smo
         assert main(["run", "--config", str(path), "--executor", "ray", "--ray-address",
                      cluster, "--tracking-uri", mlflow_server]) == 2
     finally:
-        stop_node(node)
+        stop_nodes(node)
     err = capsys.readouterr().err
     assert f"storage root {shared / 'runs' / 'smoke'} is not shared" in err
     assert "Traceback" not in err

@@ -1,11 +1,11 @@
 """End to end on the smoke config: the grid, its metrics.csv, MLflow, resume and the CLI errors."""
 
 import csv
-import resource
 import subprocess
 import sys
 import time
 
+import psutil
 import pytest
 
 from scenecl.benchmark.cli import main
@@ -38,8 +38,8 @@ def mlflow_runs(cfg):
 
 
 @pytest.fixture
-def full_run(smoke_cfg):
-    return smoke_cfg, run(smoke_cfg)
+def full_run(smoke_grid):
+    return smoke_grid
 
 
 def test_run_produces_every_table_column(full_run):
@@ -57,15 +57,15 @@ def test_run_produces_every_table_column(full_run):
     # reproduces ground truth (test poses also see surfaces the adaptation frames never saw)
     gt = [float(r["accuracy"]) for r in rows if r["method"] == "GT-Pse" and r["stream"] == "adapt"]
     assert min(gt) > 0.8
-    # cost columns are present and plausible for adaptation jobs; this process ran them, so its
-    # peak resident memory bounds every job's
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    # cost columns are present and plausible for adaptation jobs: a job's peak resident memory
+    # holds torch and the network, and fits in the machine
+    total_mb = psutil.virtual_memory().total / 2**20
     for r in rows:
         # (a pred row on stream adapt scores the labelling network, which this job did not train)
         if r["strategy"] in cfg.adapt.strategies and r["kind"] == "pred" and r["stream"] != "adapt":
             assert int(r["grad_steps"]) >= 1 and float(r["wall_s"]) > 0
             assert int(r["samples_seen"]) >= int(r["grad_steps"])
-            assert 0 < float(r["peak_rss_mb"]) <= peak_mb + 1
+            assert 100 < float(r["peak_rss_mb"]) < total_mb
     replay = [r for r in rows if r["method"] == "2-Pred" and r["stream"] == "test"]
     ft = [r for r in rows if r["method"] == "2-FT" and r["stream"] == "test"]
     assert all(int(r["memory_bytes"]) > 0 for r in replay)

@@ -110,8 +110,7 @@ def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, input
     except Exception as e:
         error = f"{type(e).__name__}: {e}" if not isinstance(e, UserError) else str(e)
         with contextlib.suppress(Exception):  # a tracking failure: the job's error matters more
-            tracker.client.set_tag(run_id, "scenecl.error", error[:5000])
-            tracker.end_run(run_id, "FAILED")
+            tracker.fail_run(run_id, "FAILED", error=error)
         raise JobError(job.id, node, error) from None
     return job.id, (run_id, node, result)
 

@@ -342,9 +342,7 @@ class Runner:
 
     def fail_job(self, run_id: str, status: str = "FAILED", **tags: str) -> None:
         with contextlib.suppress(TrackingError):
-            for k, v in tags.items():
-                self.tracker.client.set_tag(run_id, f"scenecl.{k}", v[:5000])
-            self.tracker.end_run(run_id, status)
+            self.tracker.fail_run(run_id, status, **tags)
 
     def record_job(self, job: Job, run_id: str, tags: dict, result: JobResult) -> None:
         """Keep what a finished job returned: figure data, its record (first, whatever MLflow

@@ -18,7 +18,6 @@ import logging
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
@@ -47,6 +46,7 @@ from scenecl.benchmark.stage_clock import NO_CLOCK
 log = logging.getLogger(__name__)
 
 EVAL_BATCH = 16
+SHOW_LOSS_EVERY = 25  # steps between the progress bar's loss readings
 SCORES = ("accuracy", "miou", "mean_class_accuracy")
 
 
@@ -162,7 +162,7 @@ def train_epoch(model, loader, optimizer, cfg: Config, gen, device, first_step: 
     a :class:`~scenecl.benchmark.stage_clock.StageClock` to time its stages."""
     pc = cfg.pretrain
     model.train()
-    losses = []
+    loss_sum, steps = torch.zeros((), dtype=torch.float64, device=device), 0
     bar = tqdm(loader, desc=desc, leave=False)
     clock.start()
     for i, (images, targets) in enumerate(bar):
@@ -181,11 +181,13 @@ def train_epoch(model, loader, optimizer, cfg: Config, gen, device, first_step: 
         clock.lap("backward")
         optimizer.step()
         clock.lap("step")
-        losses.append(loss.item())
-        bar.set_postfix(loss=f"{losses[-1]:.3f}")
+        loss_sum += loss.detach()
+        steps += 1
+        if steps % SHOW_LOSS_EVERY == 1:  # a host sync: not every step
+            bar.set_postfix(loss=f"{loss.item():.3f}")
         clock.lap("metrics")
         clock.end_iteration()
-    return float(np.mean(losses)), lr
+    return float(loss_sum) / max(1, steps), lr
 
 
 def pretrain_optimizer(model, cfg: Config) -> torch.optim.Optimizer:

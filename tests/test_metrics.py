@@ -109,6 +109,52 @@ def test_plugin_metric_in_evaluation_plugin():
     assert stream_keys == pytest.approx({"Acc_Stream": 4 / 7, "mIoU_Stream": expected["miou"]})
 
 
+def test_epoch_loss_is_avalanches_with_one_read_per_epoch():
+    """The evaluator's epoch loss (summed on the device, read once per epoch) against
+    Avalanche's own (a float per step) on the same training, a last batch smaller than the
+    others: the same name and value, the sample-weighted mean of the steps' losses."""
+    from avalanche.benchmarks.scenarios.dataset_scenario import DatasetExperience
+    from avalanche.benchmarks.scenarios.generic_scenario import EagerCLStream
+    from avalanche.benchmarks.utils import AvalancheDataset
+    from avalanche.core import SupervisedPlugin
+    from avalanche.evaluation.metrics import loss_metrics
+    from avalanche.training import Naive
+    from avalanche.training.plugins import EvaluationPlugin
+    from torch.utils.data import TensorDataset
+
+    from scenecl.benchmark.metrics.plugin import EpochLoss
+
+    class Steps(SupervisedPlugin):
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def after_training_iteration(self, strategy, **kwargs):
+            self.seen.append((float(strategy.loss), len(strategy.mb_y)))
+
+    def train(metric):
+        torch.manual_seed(0)
+        data = AvalancheDataset([TensorDataset(torch.randn(10, 3), torch.randint(0, 4, (10,)))])
+        model, steps = torch.nn.Linear(3, 4), Steps()
+        evaluator = EvaluationPlugin(metric, loggers=[])
+        Naive(model=model, optimizer=torch.optim.SGD(model.parameters(), lr=0.1),
+              criterion=torch.nn.CrossEntropyLoss(), train_mb_size=4, train_epochs=2,
+              evaluator=evaluator, plugins=[steps], device="cpu",
+              ).train(EagerCLStream("train", [DatasetExperience(dataset=data,
+                                                                 current_experience=0)]))
+        return evaluator.get_last_metrics(), steps.seen
+
+    ours, seen = train(EpochLoss())
+    theirs, _ = train(loss_metrics(epoch=True)[0])
+    last_epoch = seen[3:]
+    assert [n for _, n in last_epoch] == [4, 4, 2]
+    assert list(ours) == list(theirs) and len(ours) == 1
+    (name,) = ours
+    assert name.startswith("Loss_Epoch/train_phase/")
+    expected = sum(v * n for v, n in last_epoch) / 10
+    assert ours[name] == pytest.approx(expected, rel=1e-6) == pytest.approx(theirs[name])
+
+
 # -- scenecl evaluate -------------------------------------------------------------------------
 def _evaluate(capsys, **kw):
     import argparse

@@ -65,6 +65,40 @@ class SegmentationPluginMetric(GenericPluginMetric[float, ConfusionMetric]):
         return self._name
 
 
+class DeviceMeanLoss:
+    """Avalanche standalone metric: the mean loss per sample, summed where the loss is (in
+    float64). Avalanche's ``LossMetric`` turns every step's loss into a Python float, a host
+    sync per step on a GPU; this one syncs once, when the result is read (the epoch's end)."""
+
+    def __init__(self):
+        self.reset()
+
+    def update(self, loss, patterns: int) -> None:
+        weighted = loss.detach().mean().double() * patterns
+        self._sum = weighted if self._sum is None else self._sum + weighted
+        self._patterns += patterns
+
+    def result(self) -> float:
+        return float(self._sum) / self._patterns if self._patterns else 0.0
+
+    def reset(self) -> None:
+        self._sum, self._patterns = None, 0
+
+
+class EpochLoss(GenericPluginMetric[float, DeviceMeanLoss]):
+    """The training loss averaged over an epoch's samples, under Avalanche's name
+    (``Loss_Epoch/train_phase/train_stream/Task000``)."""
+
+    def __init__(self):
+        super().__init__(DeviceMeanLoss(), reset_at="epoch", emit_at="epoch", mode="train")
+
+    def update(self, strategy) -> None:
+        self._metric.update(strategy.loss, len(strategy.mb_y))
+
+    def __str__(self) -> str:
+        return "Loss_Epoch"
+
+
 def segmentation_metrics(
     *,
     minibatch: bool = False,
@@ -85,9 +119,8 @@ def default_evaluator(loggers=()):
     """The evaluator of every strategy here: mean loss per epoch, pixel accuracy and mIoU per
     evaluation experience and stream. Avalanche's default evaluator (per-sample classification
     accuracy) fails on dense masks: pass this one to a stock strategy."""
-    from avalanche.evaluation.metrics import loss_metrics
     from avalanche.training.plugins import EvaluationPlugin
 
-    return EvaluationPlugin(loss_metrics(epoch=True),
+    return EvaluationPlugin(EpochLoss(),
                             *segmentation_metrics(experience=True, stream=True),
                             loggers=list(loggers))

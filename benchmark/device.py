@@ -17,13 +17,21 @@ log = logging.getLogger(__name__)
 def resolve_device(name: str = "auto") -> torch.device:
     """``"auto"`` → CUDA when available, else CPU; ``"cpu"``, ``"cuda"``, ``"cuda:1"`` as given."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        return _tuned(torch.device("cuda" if torch.cuda.is_available() else "cpu"))
     try:
         device = torch.device(name)
     except RuntimeError:
         raise ConfigError(f"device {name!r} is not a device; use auto, cpu or cuda") from None
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"device {name!r} requested but CUDA is not available; use device=auto")
+    return _tuned(device)
+
+
+def _tuned(device: torch.device) -> torch.device:
+    """On CUDA, let cuDNN pick the fastest convolution algorithms for the (fixed) image size;
+    they are timed once per input shape."""
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
     return device
 
 

@@ -85,3 +85,29 @@ def test_label_space_is_fixed_to_nyu40(capsys):
         load_config("configs/smoke.yaml", ["model.num_classes=20"])
     assert main(["generate", "--config", "configs/smoke.yaml", "model.num_classes=20"]) == 2
     assert "not supported" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, cuda", [("auto", True), ("cuda:0", True), ("auto", False),
+                                        ("cpu", True)])
+def test_device_choice_and_cudnn_autotuning(name, cuda, monkeypatch):
+    """``device: auto`` takes CUDA where there is one, and a CUDA device times cuDNN's
+    convolution algorithms for the fixed image size; the CPU leaves that setting alone."""
+    import torch
+
+    from scenecl.benchmark.device import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", False)
+    device = resolve_device(name)
+    assert device.type == ("cuda" if cuda and name != "cpu" else "cpu")
+    assert torch.backends.cudnn.benchmark == (device.type == "cuda")
+
+
+def test_cuda_without_a_gpu_is_a_config_error(monkeypatch):
+    import torch
+
+    from scenecl.benchmark.device import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ConfigError, match="use device=auto"):
+        resolve_device("cuda")

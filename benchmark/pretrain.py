@@ -39,6 +39,7 @@ from scenecl.benchmark.data.splits import adaptation_split, pretrain_split
 from scenecl.benchmark.device import configure_threads, resolve_device, seed_everything
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.evaluate import score_model
+from scenecl.benchmark.interrupts import deferred_interrupts
 from scenecl.benchmark.models import build_model
 from scenecl.benchmark.models.inference import inference_copy
 from scenecl.benchmark.stage_clock import NO_CLOCK
@@ -96,6 +97,10 @@ class PretrainRun:
     link to it (tag ``scenecl.pretrain_run_id``)."""
 
     def __init__(self, cfg: Config, key: str, run_id: str | None):
+        with deferred_interrupts():  # a stop inside the store's client could be lost
+            self._open(cfg, key, run_id)
+
+    def _open(self, cfg: Config, key: str, run_id: str | None) -> None:
         uri = tracking.tracking_uri(cfg)
         self.client = tracking.client(uri)
         exp_id = tracking.experiment_id(self.client, cfg.tracking.experiment or tracking.EXPERIMENT,
@@ -123,14 +128,17 @@ class PretrainRun:
         log.info("MLflow: %s run %s", uri, run_id)
 
     def log(self, metrics: dict, step: int) -> None:
-        tracking.log_metrics(self.client, self.run_id, metrics, step)
+        with deferred_interrupts():
+            tracking.log_metrics(self.client, self.run_id, metrics, step)
 
     def finish(self, checkpoint: Path) -> None:
-        self.client.set_tag(self.run_id, "checkpoint", str(checkpoint))
-        self.client.set_terminated(self.run_id)
+        with deferred_interrupts():
+            self.client.set_tag(self.run_id, "checkpoint", str(checkpoint))
+            self.client.set_terminated(self.run_id)
 
     def killed(self) -> None:
-        self.client.set_terminated(self.run_id, status="KILLED")
+        with deferred_interrupts():
+            self.client.set_terminated(self.run_id, status="KILLED")
 
 
 def load_pool(cfg: Config) -> tuple[FrameArrays, FrameArrays]:

@@ -21,6 +21,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.interrupts import deferred_interrupts
 
 RUN_NAME_TAG = "scenecl.run_name"
 JOB_TAG = "scenecl.job"
@@ -194,7 +195,8 @@ class Tracker:
         wait = RETRY_WAIT_S
         for attempt in range(RETRIES):
             try:
-                return fn(*args, **kwargs)
+                with deferred_interrupts():  # a stop inside the store's client could be lost
+                    return fn(*args, **kwargs)
             except Exception as e:  # noqa: BLE001 - any store failure: retried, then reported
                 if attempt == RETRIES - 1:
                     reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else \
@@ -285,7 +287,7 @@ class Tracker:
         """End a job's run that did not finish, with what went wrong as ``scenecl.*`` tags
         (``error``, ``node``)."""
         for k, v in tags.items():
-            self.client.set_tag(run_id, f"scenecl.{k}", v[:5000])
+            self._retry("tag the run", self.client.set_tag, run_id, f"scenecl.{k}", v[:5000])
         self.end_run(run_id, status)
 
     def end(self, status: str = "FINISHED") -> None:

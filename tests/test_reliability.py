@@ -148,6 +148,32 @@ def test_sigterm_stops_cleanly_and_marks_the_runs_killed(cfg_file):
     assert [r.info.status for r in parent] == ["KILLED"]
 
 
+def test_a_stop_inside_a_tracking_call_comes_when_the_call_returns(tmp_path, monkeypatch):
+    """SIGTERM while the store's client works (SQLAlchemy's pool catches ``BaseException``
+    there, logs a traceback and, from a finalizer, goes on) is held until the call returns,
+    then stops the run as always: the run it was creating exists."""
+    from scenecl.benchmark.cli import _interrupt
+    from scenecl.benchmark.tracking import Tracker, default_tracking_uri
+
+    tracker = Tracker(default_tracking_uri(tmp_path), "held")
+    create_run = tracker.client.create_run
+
+    def interrupted_create_run(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.1)  # the handler would raise here, were the signal not held
+        return create_run(*args, **kwargs)
+
+    monkeypatch.setattr(tracker.client, "create_run", interrupted_create_run)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            tracker.start_run("job", {})
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    names = {r.info.run_name for r in tracker._search("attributes.status = 'RUNNING'")}
+    assert names == {"held", "job"}  # the parent, and the job's run: created, then stopped
+
+
 def test_losing_the_tracking_server_is_one_line_and_the_rerun_resumes(cfg_file, tmp_path):
     from mlflow.tracking import MlflowClient
 

@@ -107,11 +107,13 @@ def pretrained_weights(cfg) -> tuple[str, str | None]:
         return str(path), None
 
 
-def collect(cfg, jobs: tuple[int, int] = (0, 0), nodes: list[dict] | None = None) -> dict:
+def collect(cfg, jobs: tuple[int, int] = (0, 0), nodes: list[dict] | None = None,
+            seconds: dict[str, float] | None = None) -> dict:
     """The provenance of a run of ``cfg`` made by this process; ``jobs``: (how many of the
     run's jobs this process ran, how many it has); ``nodes``: the machines that ran them as their
     workers saw them (:func:`machine`): with the Ray executor, every node that fits a job;
-    default: this process's (the local executor)."""
+    default: this process's (the local executor); ``seconds``: the wall time of each stage
+    it ran (data, pre-training, jobs; cached stages take next to nothing)."""
     from scenecl.benchmark.device import resolve_device
 
     commit, changed = _running_code()
@@ -127,16 +129,18 @@ def collect(cfg, jobs: tuple[int, int] = (0, 0), nodes: list[dict] | None = None
         "pretrained_checkpoint": checkpoint,
         "machine": here,  # the driver's: it wrote the results
         "executor": {"kind": cfg.executor.kind, "nodes": nodes or [here]},
+        "seconds": {k: round(v, 1) for k, v in (seconds or {}).items()},
     }
 
 
 def write_provenance(cfg, folder: str | Path, jobs: tuple[int, int],
-                     nodes: list[dict] | None = None) -> Path:
+                     nodes: list[dict] | None = None,
+                     seconds: dict[str, float] | None = None) -> Path:
     """``folder/provenance.json``. A rerun that ran no job keeps the one there: its results were
     made by the process that ran the jobs."""
     path = Path(folder) / FILE
     if jobs[0] or not path.is_file():
-        write_json_atomic(path, collect(cfg, jobs, nodes))
+        write_json_atomic(path, collect(cfg, jobs, nodes, seconds))
     return path
 
 
@@ -170,6 +174,7 @@ def summary(prov: dict) -> list[str]:
                                  for k, v in prov["versions"].items()),
         f"machine: {_machine(m)}; {m.get('os')}",
         *_executor(prov.get("executor")),
+        *_times(prov.get("seconds")),
         f"written: {prov.get('written')}",
     ]  # fmt: skip
 
@@ -186,6 +191,19 @@ def _executor(ex: dict | None) -> list[str]:
         return []
     nodes = collections.Counter(_machine(n) for n in ex.get("nodes", []))
     return [f"jobs ran on: {ex['kind']}, " + "; ".join(f"{k} × {n}" for k, n in nodes.items())]
+
+
+def stage_times(seconds: dict[str, float]) -> str:
+    """``data 2 min 41 s, pre-training 7 min 55 s, …; in all 23 min 6 s``."""
+    def human(s: float) -> str:
+        return "{} min {} s".format(*divmod(round(s), 60)) if s >= 59.5 else f"{s:.1f} s"
+    parts = [f"{k} {human(v)}" for k, v in seconds.items()]
+    return ", ".join(parts) + f"; in all {human(sum(seconds.values()))}"
+
+
+def _times(seconds: dict | None) -> list[str]:
+    return [f"wall time of the stages this process ran: {stage_times(seconds)}"] if seconds \
+        else []
 
 
 def to_markdown(prov: dict, title: str = "Provenance") -> str:

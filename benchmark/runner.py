@@ -42,7 +42,7 @@ from scenecl.benchmark.pipeline.job import (
     plan,
 )
 from scenecl.benchmark.pipeline.measurement import COLUMNS, PRED, Measurement
-from scenecl.benchmark.provenance import write_provenance
+from scenecl.benchmark.provenance import stage_times, write_provenance
 from scenecl.benchmark.tracking import (
     Tracker,
     TrackingError,
@@ -126,6 +126,7 @@ class Runner:
         self.jobs = plan(cfg, self.specs)
         self.tracker: Tracker | None = None
         self.nodes: list[dict] | None = None  # the machines an executor ran the jobs on
+        self.seconds: dict[str, float] = {}  # wall time of each stage this process ran
 
     # -- bookkeeping ----------------------------------------------------------------------
     def _check_same_config(self) -> None:
@@ -208,18 +209,24 @@ class Runner:
                 if todo and self.cfg.executor.kind == "ray":
                     from scenecl.benchmark.ray_executor import RayExecutor
 
-                    RayExecutor(self).run(todo)
+                    with self.stage("jobs"):  # on Ray: the data and pre-training task too
+                        RayExecutor(self).run(todo)
                 elif todo:
                     self._prepare()
-                    self._run_here(todo)
+                    with self.stage("jobs"):
+                        self._run_here(todo)
                 else:
                     print(f"run {self.run_name}: all {len(self.jobs)} jobs finished earlier "
                           "(--force redoes)")
-                self._log_untracked()
-                path = self.write_metrics()
-                self.tracker.log_artifact(self.tracker.parent_id, write_provenance(
-                    self.cfg, self.results_dir, (len(todo), len(self.jobs)), self.nodes))
-                self._log_results(self.write_report())
+                with self.stage("report"):
+                    self._log_untracked()
+                    path = self.write_metrics()
+                    self.tracker.log_artifact(self.tracker.parent_id, write_provenance(
+                        self.cfg, self.results_dir, (len(todo), len(self.jobs)), self.nodes,
+                        self.seconds))
+                    self._log_results(self.write_report())
+                if todo:
+                    print(f"run {self.run_name}: {stage_times(self.seconds)}")
             except BaseException as e:
                 status = "KILLED" if isinstance(e, KeyboardInterrupt) else "FAILED"
                 with contextlib.suppress(TrackingError):
@@ -252,7 +259,16 @@ class Runner:
         from scenecl.benchmark.device import configure_threads
 
         configure_threads()
-        self.link_pretraining(prepare_run(self.cfg))
+        self.link_pretraining(prepare_run(self.cfg, self.seconds))
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        """Time a stage of the run into :attr:`seconds`."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = time.perf_counter() - start
 
     def link_pretraining(self, pretrained: Path) -> None:
         """Tag the run with the MLflow run that trained its network."""
@@ -433,17 +449,24 @@ class Runner:
         return path
 
 
-def prepare_run(cfg: Config) -> Path:
+def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> Path:
     """What every job needs, before the first: the data (generated if synthetic), every scene's
-    split, the pre-trained network (trained if not cached). Returns the network's path."""
+    split, the pre-trained network (trained if not cached). Returns the network's path;
+    ``seconds`` gets the wall time of ``data`` and ``pre-training``."""
     from scenecl.benchmark.data.prepare import ensure_dataset
     from scenecl.benchmark.data.splits import adaptation_split
     from scenecl.benchmark.pretrain import ensure_pretrained
 
+    seconds = {} if seconds is None else seconds
+    start = time.perf_counter()
     ensure_dataset(cfg)
     for scene in cfg.data.scenes:
         adaptation_split(cfg, scene)
-    return ensure_pretrained(cfg)
+    seconds["data"] = time.perf_counter() - start
+    path = ensure_pretrained(cfg)
+    seconds["pre-training"] = time.perf_counter() - start - seconds["data"]
+    return path
+
 
 
 SEQUENTIAL_COLUMNS = [

@@ -141,7 +141,7 @@ def test_collect_and_render(tmp_path):
     cfg = load_config("smoke", [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu"])
     prov = provenance.collect(cfg, jobs=(2, 5))
     assert set(prov) == {"written", "git", "jobs", "versions", "config_hash", "weights_hash",
-                         "pretrained_checkpoint", "machine", "executor"}
+                         "pretrained_checkpoint", "machine", "executor", "seconds"}
     sha, dirty = provenance.git_commit()  # the same state as the MLflow runs' tags
     assert prov["git"]["commit"] == sha and re.fullmatch(r"[0-9a-f]{40}", sha)
     assert prov["git"]["dirty"] is dirty and len(prov["git"]["dirty_files"]) <= provenance.LISTED
@@ -187,3 +187,17 @@ def test_a_ray_run_says_where_its_jobs_ran(tmp_path):
     prov["executor"]["kind"] = "local"
     prov["executor"]["nodes"] = [prov["machine"]]
     assert not any(line.startswith("jobs ran on") for line in provenance.summary(prov))
+
+
+def test_a_run_records_the_wall_time_of_its_stages(smoke_grid):
+    """The grid's run timed what it did: the data, pre-training (or their caches) and the
+    jobs, in its provenance and its Markdown."""
+    cfg, metrics = smoke_grid
+    prov = json.loads((metrics.parent / "provenance.json").read_text())
+    assert list(prov["seconds"]) == ["data", "pre-training", "jobs"]
+    assert prov["seconds"]["jobs"] > 0 and all(v >= 0 for v in prov["seconds"].values())
+    (line,) = [x for x in provenance.summary(prov) if x.startswith("wall time")]
+    assert line.startswith("wall time of the stages this process ran: data ")
+    assert "jobs " in line and "; in all " in line
+    assert provenance.stage_times({"jobs": 59.4, "report": 119.7}) == \
+        "jobs 59.4 s, report 2 min 0 s; in all 2 min 59 s"

@@ -209,16 +209,16 @@ class Runner:
                 if todo and self.cfg.executor.kind == "ray":
                     from scenecl.benchmark.ray_executor import RayExecutor
 
-                    with self.stage("jobs"):  # on Ray: the data and pre-training task too
+                    with timed(self.seconds, "jobs"):  # on Ray: the data and pre-training task too
                         RayExecutor(self).run(todo)
                 elif todo:
                     self._prepare()
-                    with self.stage("jobs"):
+                    with timed(self.seconds, "jobs"):
                         self._run_here(todo)
                 else:
                     print(f"run {self.run_name}: all {len(self.jobs)} jobs finished earlier "
                           "(--force redoes)")
-                with self.stage("report"):
+                with timed(self.seconds, "report"):
                     self._log_untracked()
                     path = self.write_metrics()
                     self.tracker.log_artifact(self.tracker.parent_id, write_provenance(
@@ -261,14 +261,6 @@ class Runner:
         configure_threads()
         self.link_pretraining(prepare_run(self.cfg, self.seconds))
 
-    @contextlib.contextmanager
-    def stage(self, name: str):
-        """Time a stage of the run into :attr:`seconds`."""
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[name] = time.perf_counter() - start
 
     def link_pretraining(self, pretrained: Path) -> None:
         """Tag the run with the MLflow run that trained its network."""
@@ -458,15 +450,22 @@ def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> Path:
     from scenecl.benchmark.pretrain import ensure_pretrained
 
     seconds = {} if seconds is None else seconds
-    start = time.perf_counter()
-    ensure_dataset(cfg)
-    for scene in cfg.data.scenes:
-        adaptation_split(cfg, scene)
-    seconds["data"] = time.perf_counter() - start
-    path = ensure_pretrained(cfg)
-    seconds["pre-training"] = time.perf_counter() - start - seconds["data"]
-    return path
+    with timed(seconds, "data"):
+        ensure_dataset(cfg)
+        for scene in cfg.data.scenes:
+            adaptation_split(cfg, scene)
+    with timed(seconds, "pre-training"):
+        return ensure_pretrained(cfg)
 
+
+@contextlib.contextmanager
+def timed(seconds: dict[str, float], stage: str):
+    """Put the block's wall time in ``seconds[stage]`` (a stage of the run)."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        seconds[stage] = time.perf_counter() - start
 
 
 SEQUENTIAL_COLUMNS = [

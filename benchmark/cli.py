@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p, required=True)
     p.add_argument("--settings", nargs="+", metavar="SETTING",
                    help="which settings (default: all): materials, view, both, default")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="adaptation seeds")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2],
+                   help="seeds: each pre-trains and adapts its own networks")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default: sqlite in the run dir)")
 
     p = add("report", help="tables and figures from a run")

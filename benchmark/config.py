@@ -170,6 +170,10 @@ class PretrainConfig(Section):
     augment: AugmentConfig = AugmentConfig()
     num_workers: int = Field(0, ge=0)
     seed: int = Field(0, description="initialisation, data order and augmentation draws")
+    per_seed: bool = Field(
+        True, description="each of the run's seeds pre-trains its own network (seeded "
+        "pretrain.seed + the run's seed), so seeds measure the whole pipeline's spread; false: one "
+        "network for every seed, which then varies the adaptation only")
     log_mlflow: bool = Field(True, description="log params/metrics (tracking.uri or the cache)")
 
 

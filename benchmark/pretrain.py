@@ -64,7 +64,7 @@ def pretrain_key(cfg: Config) -> str:
     model = dict(d["model"])
     model.pop("pretrained_checkpoint")
     pre = dict(d["pretrain"])
-    for k in ("num_workers", "log_mlflow"):
+    for k in ("num_workers", "log_mlflow", "per_seed"):  # per_seed acts through pretrain.seed
         pre.pop(k)
     key = {"data": data, "model": model, "pretrain": pre}
     if data["source"] == "synthetic":
@@ -301,16 +301,32 @@ def _exclusive(folder: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def pretrained_path(cfg: Config) -> Path:
-    """Where the pre-trained network of ``cfg`` is (or will be, once trained)."""
+def for_seed(cfg: Config, seed: int) -> Config:
+    """``cfg`` as it pre-trains the network of the run's ``seed`` (``pretrain.per_seed``: seeded
+    ``pretrain.seed + seed``; else every seed's is the same)."""
+    if not cfg.pretrain.per_seed or seed == 0:
+        return cfg
+    pre = cfg.pretrain.model_copy(update={"seed": cfg.pretrain.seed + seed})
+    return cfg.model_copy(update={"pretrain": pre})
+
+
+def network_seeds(cfg: Config) -> list[int]:
+    """The run's seeds that have a pre-trained network of their own (the first seed's is every
+    seed's without ``pretrain.per_seed`` or with ``model.pretrained_checkpoint``)."""
+    own = cfg.pretrain.per_seed and not cfg.model.pretrained_checkpoint
+    return list(dict.fromkeys(cfg.seeds)) if own else cfg.seeds[:1]
+
+
+def pretrained_path(cfg: Config, seed: int = 0) -> Path:
+    """Where the pre-trained network of the run's ``seed`` is (or will be, once trained)."""
     if cfg.model.pretrained_checkpoint:
         return Path(cfg.model.pretrained_checkpoint)
-    return pretrain_dir(cfg) / "model.pt"
+    return pretrain_dir(for_seed(cfg, seed)) / "model.pt"
 
 
-def ensure_pretrained(cfg: Config, force: bool = False) -> Path:
-    """Path of the pre-trained checkpoint for ``cfg``: ``model.pretrained_checkpoint`` if set
-    (checked against the config), else the cached result, training it first if missing."""
+def ensure_pretrained(cfg: Config, force: bool = False, seed: int = 0) -> Path:
+    """Path of the pre-trained checkpoint of the run's ``seed``: ``model.pretrained_checkpoint``
+    if set (checked against the config), else the cached result, training it first if missing."""
     if cfg.model.pretrained_checkpoint:
         path = pretrained_path(cfg)
         if force:
@@ -318,6 +334,7 @@ def ensure_pretrained(cfg: Config, force: bool = False) -> Path:
                             f"is set to {path}: unset it to pre-train")
         check_compatible(load_checkpoint(path), path, cfg.model, cfg.data.image_size)
         return path
+    cfg = for_seed(cfg, seed)
     model = pretrained_path(cfg)
     out = model.parent
     with _exclusive(out):
@@ -364,13 +381,15 @@ def _gap_rows(cfg: Config, path: Path, device) -> list[tuple[str, dict]]:
 
 def cli(args) -> int:
     cfg = load_config(args.config, args.overrides)
-    t0 = time.perf_counter()
-    path = ensure_pretrained(cfg, force=args.force)
-    ckpt = load_checkpoint(path)
-    print(f"pre-trained network: {path} ({time.perf_counter() - t0:.0f} s)")
-    src = (ckpt.get("metrics") or {}).get("source_test")
-    if src:
-        print(f"  pre-training pool test: accuracy {src['accuracy']:.4f}  mIoU {src['miou']:.4f}")
-    for scene, s in _gap_rows(cfg, path, resolve_device(cfg.device)):
-        print(f"  {scene} test frames:    accuracy {s['accuracy']:.4f}  mIoU {s['miou']:.4f}")
+    for seed in network_seeds(cfg):
+        t0 = time.perf_counter()
+        path = ensure_pretrained(cfg, force=args.force, seed=seed)
+        ckpt = load_checkpoint(path)
+        print(f"pre-trained network of seed {seed}: {path} ({time.perf_counter() - t0:.0f} s)")
+        src = (ckpt.get("metrics") or {}).get("source_test")
+        if src:
+            print(f"  pre-training pool test: accuracy {src['accuracy']:.4f}  "
+                  f"mIoU {src['miou']:.4f}")
+        for scene, s in _gap_rows(cfg, path, resolve_device(cfg.device)):
+            print(f"  {scene} test frames:    accuracy {s['accuracy']:.4f}  mIoU {s['miou']:.4f}")
     return 0

@@ -91,20 +91,24 @@ def machine(device) -> dict:
             "os": platform.platform()}  # fmt: skip
 
 
-def pretrained_weights(cfg) -> tuple[str, str | None]:
-    """(path, weights hash) of the run's pre-trained network: where ``ensure_pretrained`` finds
-    it, without training it; the hash is the one that names its pseudo-labels (None when the
-    checkpoint is gone or damaged)."""
+def pretrained_weights(cfg) -> list[dict]:
+    """Per pre-trained network of the run (one per seed with ``pretrain.per_seed``): the first
+    seed that uses it, its path (where ``ensure_pretrained`` finds it, without training it) and
+    its weights hash, the one that names its pseudo-labels (None when the checkpoint is gone or
+    damaged)."""
     from scenecl.benchmark.checkpoint import model_from_checkpoint
-    from scenecl.benchmark.pretrain import pretrain_dir
+    from scenecl.benchmark.pretrain import network_seeds, pretrained_path
     from scenecl.benchmark.scenario import weights_hash
 
-    path = Path(cfg.model.pretrained_checkpoint or pretrain_dir(cfg) / "model.pt")
-    try:
-        return str(path), weights_hash(model_from_checkpoint(path)[0])
-    except (OSError, UserError) as e:
-        log.warning("provenance: no weights hash of the pre-trained network %s (%s)", path, e)
-        return str(path), None
+    out = []
+    for seed in network_seeds(cfg):
+        path, weights = pretrained_path(cfg, seed), None
+        try:
+            weights = weights_hash(model_from_checkpoint(path)[0])
+        except (OSError, UserError) as e:
+            log.warning("provenance: no weights hash of the pre-trained network %s (%s)", path, e)
+        out.append({"seed": seed, "checkpoint": str(path), "weights_hash": weights})
+    return out
 
 
 def collect(cfg, jobs: tuple[int, int] = (0, 0), nodes: list[dict] | None = None,
@@ -117,7 +121,6 @@ def collect(cfg, jobs: tuple[int, int] = (0, 0), nodes: list[dict] | None = None
     from scenecl.benchmark.device import resolve_device
 
     commit, changed = _running_code()
-    checkpoint, weights = pretrained_weights(cfg)
     here = machine(resolve_device(cfg.device))
     return {
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -125,8 +128,7 @@ def collect(cfg, jobs: tuple[int, int] = (0, 0), nodes: list[dict] | None = None
         "jobs": {"run": jobs[0], "total": jobs[1]},
         "versions": versions(),
         "config_hash": cfg.hash(),  # = the job records' config_hash
-        "weights_hash": weights,
-        "pretrained_checkpoint": checkpoint,
+        "pretrained": pretrained_weights(cfg),
         "machine": here,  # the driver's: it wrote the results
         "executor": {"kind": cfg.executor.kind, "nodes": nodes or [here]},
         "seconds": {k: round(v, 1) for k, v in (seconds or {}).items()},
@@ -160,6 +162,13 @@ def read_provenance(path: str | Path) -> dict:
     return prov
 
 
+def _networks(nets: list[dict]) -> list[str]:
+    """One line per pre-trained network, with its seed where the seeds have their own."""
+    label = (lambda n: f" (seed {n['seed']})") if len(nets) > 1 else (lambda n: "")
+    return [f"pre-trained weights hash{label(n)}: `{n['weights_hash']}` (`{n['checkpoint']}`)"
+            for n in nets]
+
+
 def summary(prov: dict) -> list[str]:
     """One line each: commit, jobs, config and weights hashes, versions, machine, date."""
     git, jobs, m = prov["git"], prov["jobs"], prov["machine"]
@@ -168,8 +177,7 @@ def summary(prov: dict) -> list[str]:
         f"commit: `{git.get('commit')}` ({tree})",
         f"jobs run by the process recorded: {jobs.get('run')} of {jobs.get('total')}",
         f"config hash: `{prov.get('config_hash')}`",
-        f"pre-trained weights hash: `{prov.get('weights_hash')}` "
-        f"(`{prov.get('pretrained_checkpoint')}`)",
+        *_networks(prov.get("pretrained") or []),
         "versions: " + ", ".join(f"{k} {v or 'not installed'}"
                                  for k, v in prov["versions"].items()),
         f"machine: {_machine(m)}; {m.get('os')}",

@@ -76,12 +76,12 @@ def _enter(project: str, cfg: Config) -> str:
     return f"{HOST} ({ray.get_runtime_context().get_node_id()[:8]})"
 
 
-def prepare_task(cfg: Config, project: str) -> str:
-    """The data, splits and pre-trained network (:func:`~scenecl.benchmark.runner.prepare_run`)."""
+def prepare_task(cfg: Config, project: str) -> list[str]:
+    """The data, splits and pre-trained networks (:func:`~scenecl.benchmark.runner.prepare_run`)."""
     from scenecl.benchmark.runner import prepare_run
 
     _enter(project, cfg)
-    return str(prepare_run(cfg))
+    return [str(p) for p in prepare_run(cfg)]
 
 
 def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, inputs: JobInputs,
@@ -266,7 +266,7 @@ class RayExecutor:
         pending = {ref: job for job, ref in refs.items()}
         failed: dict[Job, str] = {}
         try:
-            r.link_pretraining(Path(self._get(pretrained, "prepare")))
+            r.link_pretraining([Path(p) for p in self._get(pretrained, "prepare")])
             with tqdm(total=len(refs), desc=f"run {r.run_name} (ray)", unit="job") as bar:
                 while pending:
                     ready, _ = ray.wait(list(pending), num_returns=1)

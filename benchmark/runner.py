@@ -154,11 +154,10 @@ class Runner:
                       flush=True)
         self.tracker.retire(aside)
 
-    @property
-    def pretrained(self) -> Path:
+    def pretrained(self, seed: int) -> Path:
         from scenecl.benchmark.pretrain import pretrained_path
 
-        return pretrained_path(self.cfg)
+        return pretrained_path(self.cfg, seed)
 
     def record_path(self, job: Job) -> Path:
         return self.run_dir / "jobs" / f"{job.id}.json"
@@ -262,12 +261,12 @@ class Runner:
         self.link_pretraining(prepare_run(self.cfg, self.seconds))
 
 
-    def link_pretraining(self, pretrained: Path) -> None:
-        """Tag the run with the MLflow run that trained its network."""
+    def link_pretraining(self, pretrained: list[Path]) -> None:
+        """Tag the run with the MLflow runs that trained its networks."""
         from scenecl.benchmark.checkpoint import load_checkpoint
 
-        extra = load_checkpoint(pretrained).get("extra") or {}
-        self.tracker.link_pretraining(extra.get("mlflow_run_id"))
+        ids = [(load_checkpoint(p).get("extra") or {}).get("mlflow_run_id") for p in pretrained]
+        self.tracker.link_pretraining([i for i in ids if i])
 
     def inputs(self, job: Job) -> JobInputs:
         """The job's input checkpoints: the one it starts from, and the scene memories that
@@ -280,8 +279,9 @@ class Runner:
             last = spec.rounds(self.cfg)
             memory = [self.memory_path(Job(job.strategy, s, last, job.seed))
                       for s in self.cfg.data.scenes[:k]]
-        return JobInputs(pretrained=self.pretrained,
-                         start=self.pretrained if prev is None else self.ckpt_path(prev),
+        pretrained = self.pretrained(job.seed)
+        return JobInputs(pretrained=pretrained,
+                         start=pretrained if prev is None else self.ckpt_path(prev),
                          scene_memory=memory)
 
     def job_tags(self, job: Job) -> dict[str, str]:
@@ -441,13 +441,14 @@ class Runner:
         return path
 
 
-def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> Path:
+def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> list[Path]:
     """What every job needs, before the first: the data (generated if synthetic), every scene's
-    split, the pre-trained network (trained if not cached). Returns the network's path;
-    ``seconds`` gets the wall time of ``data`` and ``pre-training``."""
+    split, the pre-trained networks (each trained if not cached; one per seed with
+    ``pretrain.per_seed``). Returns their paths; ``seconds`` gets the wall time of ``data`` and
+    ``pre-training``."""
     from scenecl.benchmark.data.prepare import ensure_dataset
     from scenecl.benchmark.data.splits import adaptation_split
-    from scenecl.benchmark.pretrain import ensure_pretrained
+    from scenecl.benchmark.pretrain import ensure_pretrained, network_seeds
 
     seconds = {} if seconds is None else seconds
     with timed(seconds, "data"):
@@ -455,7 +456,7 @@ def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> Path:
         for scene in cfg.data.scenes:
             adaptation_split(cfg, scene)
     with timed(seconds, "pre-training"):
-        return ensure_pretrained(cfg)
+        return [ensure_pretrained(cfg, seed=s) for s in network_seeds(cfg)]
 
 
 @contextlib.contextmanager

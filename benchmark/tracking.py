@@ -246,10 +246,11 @@ class Tracker:
 
         self._retry("log the config", log)
 
-    def link_pretraining(self, pretrain_run_id: str | None) -> None:
-        if pretrain_run_id:
+    def link_pretraining(self, pretrain_run_ids: list[str]) -> None:
+        """Tag the parent run with its networks' pre-training runs (comma-separated, by seed)."""
+        if pretrain_run_ids:
             self._retry("tag the run", self.client.set_tag, self.parent_id, PRETRAIN_RUN_TAG,
-                        pretrain_run_id)
+                        ",".join(pretrain_run_ids))
 
     def start_run(self, name: str, tags: dict[str, str], parent: str | None = None,
                   params: dict | None = None) -> str:

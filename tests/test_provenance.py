@@ -44,8 +44,9 @@ def record(repo: Path, folder: Path) -> dict:
     prov = {"written": "2026-01-01T00:00:00Z",
             "git": {"commit": sha, "dirty": bool(changed), "dirty_files": changed},
             "jobs": {"run": 3, "total": 3}, "versions": {"python": "3.11.7", "torch": "2.3.1"},
-            "config_hash": "c0ffee123456", "weights_hash": "feed0123456789ab",
-            "pretrained_checkpoint": "cache/pretrain/k/model.pt",
+            "config_hash": "c0ffee123456",
+            "pretrained": [{"seed": 0, "checkpoint": "cache/pretrain/k/model.pt",
+                            "weights_hash": "feed0123456789ab"}],
             "machine": {"cpu": "Some CPU", "logical_cpus": 2, "torch_threads": 2,
                         "device": "cpu", "gpu": None, "os": "Linux"}}  # fmt: skip
     (folder / provenance.FILE).write_text(json.dumps(prov))
@@ -140,8 +141,8 @@ def test_what_cannot_be_checked_is_one_line(repo, tmp_path, capsys):
 def test_collect_and_render(tmp_path):
     cfg = load_config("smoke", [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu"])
     prov = provenance.collect(cfg, jobs=(2, 5))
-    assert set(prov) == {"written", "git", "jobs", "versions", "config_hash", "weights_hash",
-                         "pretrained_checkpoint", "machine", "executor", "seconds"}
+    assert set(prov) == {"written", "git", "jobs", "versions", "config_hash", "pretrained",
+                         "machine", "executor", "seconds"}
     sha, dirty = provenance.git_commit()  # the same state as the MLflow runs' tags
     assert prov["git"]["commit"] == sha and re.fullmatch(r"[0-9a-f]{40}", sha)
     assert prov["git"]["dirty"] is dirty and len(prov["git"]["dirty_files"]) <= provenance.LISTED
@@ -153,15 +154,17 @@ def test_collect_and_render(tmp_path):
     assert m["cpu"] and m["logical_cpus"] >= 1 and m["torch_threads"] >= 1
     assert m["device"] == "cpu" and m["gpu"] is None and m["os"]
     assert prov["executor"] == {"kind": "local", "nodes": [m]}  # the jobs ran here
-    assert prov["weights_hash"] is None  # not pre-trained yet
+    (net,) = prov["pretrained"]  # smoke: one seed
+    assert net["seed"] == 0 and net["weights_hash"] is None  # not pre-trained yet
     json.dumps(prov)  # plain data
 
     model = build_model(cfg.model)
     path = save_checkpoint(pretrain_dir(cfg) / "model.pt", model, cfg.model, cfg.data.image_size)
     prov = provenance.collect(cfg)
-    assert prov["pretrained_checkpoint"] == str(path)
+    (net,) = prov["pretrained"]
+    assert net["checkpoint"] == str(path)
     # the hash that names the network's pseudo-labels
-    assert prov["weights_hash"] == weights_hash(model_from_checkpoint(path)[0])
+    assert net["weights_hash"] == weights_hash(model_from_checkpoint(path)[0])
 
     folder = tmp_path / "results" / "run"
     written = provenance.write_provenance(cfg, folder, (1, 1))
@@ -172,8 +175,46 @@ def test_collect_and_render(tmp_path):
     run = RunData(name="run", metrics=pd.DataFrame(), source=str(folder / "metrics.csv"))
     md = provenance.to_markdown(_provenance(run), "Provenance, run run")
     assert md.startswith("## Provenance, run run\n\n- commit: `")
-    for shown in (sha, cfg.hash(), prov["weights_hash"], "logical CPUs", "torch "):
+    for shown in (sha, cfg.hash(), net["weights_hash"], "logical CPUs", "torch "):
         assert shown in md
+    assert "(seed 0)" not in md  # one network: no seed to tell apart
+
+
+def test_each_seed_has_its_own_pretrained_network(tmp_path):
+    """``pretrain.per_seed``: seed s pre-trains with ``pretrain.seed + s`` (seed 0 keeps the
+    single-seed network); without it, or with a given checkpoint, every seed shares one."""
+    from scenecl.benchmark.pretrain import network_seeds, pretrain_key, pretrained_path
+
+    over = [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu", "seeds=[0,1,2]"]
+    cfg = load_config("smoke", over)
+    one = load_config("smoke", [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu"])
+    assert network_seeds(cfg) == [0, 1, 2]
+    paths = [pretrained_path(cfg, s) for s in cfg.seeds]
+    assert len(set(paths)) == 3 and paths[0] == pretrained_path(one)
+    seed1 = load_config("smoke", [*over, "pretrain.seed=1"])
+    assert paths[1] == pretrained_path(seed1)  # the same network as pre-training with seed 1
+    shared = load_config("smoke", [*over, "pretrain.per_seed=false"])
+    assert pretrain_key(shared) == pretrain_key(cfg)
+    assert network_seeds(shared) == [0]
+    assert {pretrained_path(shared, s) for s in cfg.seeds} == {paths[0]}
+    from scenecl.benchmark.runner import Runner
+
+    runner = Runner(cfg, "seeds", "sqlite:///unused.db")
+    for job in runner.jobs:  # every job (references included) starts from its seed's network
+        if job.is_reference or job.round == 1:
+            assert runner.inputs(job).start == paths[job.seed]
+        assert runner.inputs(job).pretrained == paths[job.seed]
+    given = load_config("smoke", [*over, f"model.pretrained_checkpoint={tmp_path / 'net.pt'}"])
+    assert network_seeds(given) == [0] and pretrained_path(given, 2) == tmp_path / "net.pt"
+
+    model = build_model(cfg.model)
+    for s in (0, 2):
+        save_checkpoint(paths[s], model, cfg.model, cfg.data.image_size)
+    nets = provenance.collect(cfg)["pretrained"]
+    assert [n["seed"] for n in nets] == [0, 1, 2]
+    assert [n["weights_hash"] is None for n in nets] == [False, True, False]
+    lines = provenance._networks(nets)
+    assert len(lines) == 3 and "(seed 1)" in lines[1] and str(paths[1]) in lines[1]
 
 
 def test_a_ray_run_says_where_its_jobs_ran(tmp_path):

@@ -87,6 +87,7 @@ pretrain:
     - 1.5
   num_workers: 0
   seed: 0
+  per_seed: true
   log_mlflow: true
 adapt:
   strategies:

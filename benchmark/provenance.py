@@ -162,8 +162,12 @@ def read_provenance(path: str | Path) -> dict:
     return prov
 
 
-def _networks(nets: list[dict]) -> list[str]:
+def _networks(prov: dict) -> list[str]:
     """One line per pre-trained network, with its seed where the seeds have their own."""
+    nets = prov.get("pretrained")
+    if nets is None:  # written before each seed had a network: one, in two keys
+        nets = [{"seed": 0, "checkpoint": prov.get("pretrained_checkpoint"),
+                 "weights_hash": prov.get("weights_hash")}]
     label = (lambda n: f" (seed {n['seed']})") if len(nets) > 1 else (lambda n: "")
     return [f"pre-trained weights hash{label(n)}: `{n['weights_hash']}` (`{n['checkpoint']}`)"
             for n in nets]
@@ -177,7 +181,7 @@ def summary(prov: dict) -> list[str]:
         f"commit: `{git.get('commit')}` ({tree})",
         f"jobs run by the process recorded: {jobs.get('run')} of {jobs.get('total')}",
         f"config hash: `{prov.get('config_hash')}`",
-        *_networks(prov.get("pretrained") or []),
+        *_networks(prov),
         "versions: " + ", ".join(f"{k} {v or 'not installed'}"
                                  for k, v in prov["versions"].items()),
         f"machine: {_machine(m)}; {m.get('os')}",

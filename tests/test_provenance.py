@@ -213,7 +213,7 @@ def test_each_seed_has_its_own_pretrained_network(tmp_path):
     nets = provenance.collect(cfg)["pretrained"]
     assert [n["seed"] for n in nets] == [0, 1, 2]
     assert [n["weights_hash"] is None for n in nets] == [False, True, False]
-    lines = provenance._networks(nets)
+    lines = provenance._networks({"pretrained": nets})
     assert len(lines) == 3 and "(seed 1)" in lines[1] and str(paths[1]) in lines[1]
 
 

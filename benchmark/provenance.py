@@ -168,9 +168,11 @@ def _networks(prov: dict) -> list[str]:
     if nets is None:  # written before each seed had a network: one, in two keys
         nets = [{"seed": 0, "checkpoint": prov.get("pretrained_checkpoint"),
                  "weights_hash": prov.get("weights_hash")}]
-    label = (lambda n: f" (seed {n['seed']})") if len(nets) > 1 else (lambda n: "")
-    return [f"pre-trained weights hash{label(n)}: `{n['weights_hash']}` (`{n['checkpoint']}`)"
-            for n in nets]
+    lines = []
+    for n in nets:
+        seed = f" (seed {n['seed']})" if len(nets) > 1 else ""
+        lines.append(f"pre-trained weights hash{seed}: `{n['weights_hash']}` (`{n['checkpoint']}`)")
+    return lines
 
 
 def summary(prov: dict) -> list[str]:

@@ -260,7 +260,6 @@ class Runner:
         configure_threads()
         self.link_pretraining(prepare_run(self.cfg, self.seconds))
 
-
     def link_pretraining(self, pretrained: list[Path]) -> None:
         """Tag the run with the MLflow runs that trained its networks."""
         from scenecl.benchmark.checkpoint import load_checkpoint

@@ -41,7 +41,13 @@ from scenecl.benchmark.pipeline.job import (
     dependency,
     plan,
 )
-from scenecl.benchmark.pipeline.measurement import COLUMNS, PRED, Measurement
+from scenecl.benchmark.pipeline.measurement import (
+    COLUMNS,
+    PRED,
+    TIMING_COLUMNS,
+    TIMINGS_FILE,
+    Measurement,
+)
 from scenecl.benchmark.provenance import stage_times, write_provenance
 from scenecl.benchmark.tracking import (
     Tracker,
@@ -236,7 +242,7 @@ class Runner:
 
     def _log_results(self, report_files: list[Path]) -> None:
         parent = self.tracker.parent_id
-        for name in ("metrics.csv", "sequential.csv", "config.yaml"):
+        for name in ("metrics.csv", TIMINGS_FILE, "sequential.csv", "config.yaml"):
             if (self.results_dir / name).is_file():
                 self.tracker.log_artifact(parent, self.results_dir / name)
         if (self.run_dir / "figures_data").is_dir():  # lets `scenecl report --tracking-uri` draw
@@ -422,17 +428,19 @@ class Runner:
 
     # -- results --------------------------------------------------------------------------
     def write_metrics(self) -> Path:
-        rows = []
+        """metrics.csv (what was measured) and timings.csv (each job's wall time and peak
+        memory, which vary from machine to machine) from the job records."""
+        rows, timings = [], []
         for job in self.jobs:
             rec = read_record(self.record_path(job))
             if rec is None:
                 raise UserError(f"job {job.id} has no result in {self.run_dir}; rerun to finish")
             rows += rec["rows"]
+            if rec["rows"]:  # every row of a job carries its cost
+                timings.append(rec["rows"][0])
         path = self.results_dir / "metrics.csv"
-        with atomic_open(path, newline="") as f:
-            w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-            w.writeheader()
-            w.writerows(rows)
+        write_csv(path, COLUMNS, rows)
+        write_csv(self.results_dir / TIMINGS_FILE, TIMING_COLUMNS, timings)
         log.info("wrote %d rows to %s", len(rows), path)
         if self.cfg.protocol == "sequential":
             write_sequential(self.cfg, self.specs, rows, self.results_dir / "sequential.csv")
@@ -503,10 +511,15 @@ def write_sequential(cfg: Config, specs: dict[str, StrategySpec], rows: list[dic
             for kind, fn in (("bwt", backward_transfer), ("forgetting", forgetting)):
                 out.append({"strategy": name, "seed": seed, "kind": kind,
                             **{m: fn(R[m]) for m in R}})  # fmt: skip
+    write_csv(path, SEQUENTIAL_COLUMNS, out)
+
+
+def write_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
+    """``rows`` as a CSV of ``columns`` (other keys are left out), written atomically."""
     with atomic_open(path, newline="") as f:
-        w = csv.DictWriter(f, fieldnames=SEQUENTIAL_COLUMNS)
+        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
-        w.writerows(out)
+        w.writerows(rows)
 
 
 __all__ = ["Runner", "cli", "write_sequential"]

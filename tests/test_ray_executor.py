@@ -116,7 +116,7 @@ def local_scores(smoke_grid):
 
 
 def test_two_nodes_give_the_local_metrics_and_log_every_run(cluster, mlflow_server, smoke_cfg,
-                                                            tmp_path, local_scores, capsys):
+                                                            tmp_path, smoke_grid, capsys):
     from mlflow.tracking import MlflowClient
 
     path = smoke_file(smoke_cfg, tmp_path, "ray")
@@ -125,7 +125,9 @@ def test_two_nodes_give_the_local_metrics_and_log_every_run(cluster, mlflow_serv
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "Ray cluster: 2 node(s)" in out and ": done on " in out
-    assert scores(tmp_path / "ray" / "results" / "smoke" / "metrics.csv") == local_scores
+    # the same measurements as the local executor's, to the byte
+    ray_metrics = tmp_path / "ray" / "results" / "smoke" / "metrics.csv"
+    assert ray_metrics.read_bytes() == smoke_grid[1].read_bytes()
     prov = json.loads((tmp_path / "ray" / "results" / "smoke" / "provenance.json").read_text())
     assert prov["executor"]["kind"] == "ray"  # the workers' machines, with their threads
     assert [n["torch_threads"] for n in prov["executor"]["nodes"]] == [1, 1]

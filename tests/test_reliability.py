@@ -211,7 +211,8 @@ def test_damaged_records_and_checkpoints_are_redone(cfg_file, capsys):
     cfg, path = cfg_file
     assert main(["run", "--config", str(path)]) == 0
     run_dir = Path(cfg.runs_dir) / "smoke"
-    before = read_rows(Path(cfg.results_dir) / "smoke" / "metrics.csv")
+    metrics = Path(cfg.results_dir) / "smoke" / "metrics.csv"
+    before = metrics.read_bytes()
     record = next((run_dir / "jobs").glob("pretrained__*.json"))
     record.write_text('{"job": ')  # torn
     (ckpt,) = (run_dir / "checkpoints").glob("finetune__*.pt")
@@ -221,9 +222,7 @@ def test_damaged_records_and_checkpoints_are_redone(cfg_file, capsys):
     capsys.readouterr()
     assert main(["run", "--config", str(path)]) == 0
     assert not stale.exists()
-    after = read_rows(Path(cfg.results_dir) / "smoke" / "metrics.csv")
-    keys = ["job", "stream", "kind", "accuracy", "miou", "grad_steps"]
-    assert [[r[k] for k in keys] for r in after] == [[r[k] for k in keys] for r in before]
+    assert metrics.read_bytes() == before  # the redone jobs measured the same, to the bit
 
 
 @pytest.mark.parametrize("argv, expected", [

@@ -559,6 +559,22 @@ def test_cli_writes_every_output(tmp_path, capsys):
     check_latex_structure((folder / "table.tex").read_text())
 
 
+def test_timings_csv_joins_each_jobs_rows(tmp_path):
+    """A run keeps each job's wall time and peak memory in timings.csv: its cost table is the
+    one of a metrics.csv that carries them on every row."""
+    folder = write_run(tmp_path, "split")
+    df = metrics_frame()
+    df["job"] = df[["strategy", "scene", "seed", "round"]].astype(str).agg("__".join, axis=1)
+    df.drop(columns=["wall_s", "peak_rss_mb"]).to_csv(folder / "metrics.csv", index=False)
+    per_job = df.groupby("job", as_index=False)[["wall_s", "peak_rss_mb"]].first()
+    per_job.sample(frac=1.0, random_state=0).to_csv(folder / "timings.csv", index=False)
+    joined = from_results(tmp_path / "results", "split").metrics
+    pd.testing.assert_frame_equal(cost.cost_table(joined), cost.cost_table(df))
+    (folder / "timings.csv").write_text("job,seconds\nx,1\n")
+    with pytest.raises(UserError, match="timings.csv has no column 'wall_s'"):
+        from_results(tmp_path / "results", "split")
+
+
 def test_cli_errors_name_what_to_do(tmp_path, capsys):
     assert main(["report", "--run", "nope", "--results-dir", str(tmp_path)]) == 2
     assert "no " in capsys.readouterr().err

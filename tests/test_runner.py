@@ -57,15 +57,22 @@ def test_run_produces_every_table_column(full_run):
     # reproduces ground truth (test poses also see surfaces the adaptation frames never saw)
     gt = [float(r["accuracy"]) for r in rows if r["method"] == "GT-Pse" and r["stream"] == "adapt"]
     assert min(gt) > 0.8
-    # cost columns are present and plausible for adaptation jobs: a job's peak resident memory
-    # holds torch and the network, and fits in the machine
-    total_mb = psutil.virtual_memory().total / 2**20
+    # cost columns are present and plausible for adaptation jobs
     for r in rows:
         # (a pred row on stream adapt scores the labelling network, which this job did not train)
         if r["strategy"] in cfg.adapt.strategies and r["kind"] == "pred" and r["stream"] != "adapt":
-            assert int(r["grad_steps"]) >= 1 and float(r["wall_s"]) > 0
+            assert int(r["grad_steps"]) >= 1
             assert int(r["samples_seen"]) >= int(r["grad_steps"])
-            assert 100 < float(r["peak_rss_mb"]) < total_mb
+    # what varies by machine is in timings.csv, one row per job, so that metrics.csv can
+    # regenerate byte for byte: a job's peak resident memory holds torch and the network, and
+    # fits in the machine
+    assert not {"wall_s", "peak_rss_mb"} & set(rows[0])
+    with open(path.with_name("timings.csv")) as f:
+        timings = list(csv.DictReader(f))
+    assert sorted(t["job"] for t in timings) == sorted({r["job"] for r in rows})
+    total_mb = psutil.virtual_memory().total / 2**20
+    for t in timings:
+        assert float(t["wall_s"]) > 0 and 100 < float(t["peak_rss_mb"]) < total_mb
     replay = [r for r in rows if r["method"] == "2-Pred" and r["stream"] == "test"]
     ft = [r for r in rows if r["method"] == "2-FT" and r["stream"] == "test"]
     assert all(int(r["memory_bytes"]) > 0 for r in replay)

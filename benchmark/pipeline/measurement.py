@@ -33,13 +33,17 @@ DIAGNOSTICS = ("corrected", "broken", "majority_share", "multi_view_share", "map
 SCORES = ("accuracy", "miou", "mean_class_accuracy", "coverage", "pixels", *DIAGNOSTICS)
 TRACKED = ("accuracy", "miou", *DIAGNOSTICS)
 
-# metrics.csv columns, in order
+# metrics.csv columns, in order: what the run measured, the same on every rerun of its config
 COLUMNS = [
     "run", "protocol", "job", "seed", "strategy", "scene", "round", "kind", "selection", "step",
     "stream", "eval_scene", "accuracy", "miou", "mean_class_accuracy", "coverage", "pixels",
-    "train_frames", "test_frames", "wall_s", "grad_steps", "samples_seen", "peak_rss_mb",
-    "memory_bytes", *DIAGNOSTICS,
+    "train_frames", "test_frames", "grad_steps", "samples_seen", "memory_bytes", *DIAGNOSTICS,
 ]  # fmt: skip
+# A job's cost that depends on the machine, not on the method: timings.csv, one row per job, so
+# that metrics.csv regenerates byte for byte
+TIMINGS = ("wall_s", "peak_rss_mb")
+TIMING_COLUMNS = ["job", *TIMINGS]
+TIMINGS_FILE = "timings.csv"
 
 
 @dataclass(frozen=True)
@@ -72,8 +76,9 @@ class Measurement:
     def from_row(cls, row: dict) -> Measurement:
         scores = {k: row[k] for k in SCORES if k in row}
         fields = {"strategy", "round", "kind", "selection", "stream", "eval_scene", "step"}
-        cost = {k: v for k, v in row.items() if k in COLUMNS and k not in fields
-                and k not in scores and k not in ("run", "protocol", "job", "seed", "scene")}
+        cost = {k: v for k, v in row.items() if (k in COLUMNS or k in TIMINGS)
+                and k not in fields and k not in scores
+                and k not in ("run", "protocol", "job", "seed", "scene")}
         return cls(**{k: row[k] for k in fields}, scores=scores, cost=cost)
 
     @property

@@ -1,13 +1,15 @@
 """Where a report's inputs come from: a run's results folder, or its MLflow parent run.
 
-Results folder ``<results-dir>/<run>/``: ``metrics.csv`` (required), ``sequential.csv`` and
-``config.yaml`` (optional); arrays for figures in ``<runs_dir>/<run>/figures_data/`` (runs_dir
-from config.yaml, default ``runs``) or ``<results-dir>/<run>/figures_data/``.
+Results folder ``<results-dir>/<run>/``: ``metrics.csv`` (required), ``timings.csv`` (each job's
+wall time and peak memory, joined to its rows; older runs kept them in metrics.csv),
+``sequential.csv`` and ``config.yaml`` (optional); arrays for figures in
+``<runs_dir>/<run>/figures_data/`` (runs_dir from config.yaml, default ``runs``) or
+``<results-dir>/<run>/figures_data/``.
 
 MLflow: parent runs (tag ``scenecl.kind = parent``) of an experiment, named by the tag
-``scenecl.run_name``, with ``metrics.csv`` (required), ``sequential.csv``, ``config.yaml`` and a
-``figures_data/`` folder as artifacts; without a config.yaml artifact the config is rebuilt from
-the run's params (the runner logs the flattened config).
+``scenecl.run_name``, with ``metrics.csv`` (required), ``timings.csv``, ``sequential.csv``,
+``config.yaml`` and a ``figures_data/`` folder as artifacts; without a config.yaml artifact the
+config is rebuilt from the run's params (the runner logs the flattened config).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import pandas as pd
 import yaml
 
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.pipeline.measurement import TIMINGS, TIMINGS_FILE
 
 RUN_NAME_TAG = "scenecl.run_name"  # = benchmark.tracking.RUN_NAME_TAG (not imported: no mlflow)
 PARENT_FILTER = "tags.`scenecl.kind` = 'parent'"
@@ -53,6 +56,20 @@ def read_csv(path: Path, what: str) -> pd.DataFrame:
         ) from None
 
 
+def read_metrics(metrics: Path, timings: Path | None) -> pd.DataFrame:
+    """metrics.csv with each job's timings (``timings``, when there is one) on its rows."""
+    df = read_csv(metrics, "metrics")
+    if timings is None or not timings.is_file() or "job" not in df.columns:
+        return df
+    t = read_csv(timings, "timings")
+    missing = [c for c in ("job", *TIMINGS) if c not in t.columns]
+    if missing:
+        raise UserError(f"{timings} has no column {missing[0]!r}: it is not one that "
+                        "`scenecl run` wrote. Regenerate it with `scenecl run`")
+    return df.drop(columns=[c for c in TIMINGS if c in df.columns]).merge(
+        t[["job", *TIMINGS]].drop_duplicates("job"), on="job", how="left")
+
+
 def _read_yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text()) or {}
@@ -78,7 +95,8 @@ def from_results(results_dir: str | Path, name: str) -> RunData:
     runs_dir = Path(config.get("runs_dir", "runs"))
     figures = [runs_dir / name / "figures_data", folder / "figures_data"]
     return RunData(
-        name=name, metrics=read_csv(metrics, "metrics"), source=str(metrics), config=config,
+        name=name, metrics=read_metrics(metrics, folder / TIMINGS_FILE), source=str(metrics),
+        config=config,
         sequential=read_csv(seq, "sequential table") if seq.is_file() else None,
         figures_data=next((f for f in figures if f.is_dir()), None),
     )  # fmt: skip
@@ -129,13 +147,13 @@ def from_mlflow(uri: str, experiment: str, name: str | None, download_dir: Path)
         dst = download_dir / run_id
         dst.mkdir(parents=True, exist_ok=True)
         fetched = {p: Path(c.download_artifacts(run_id, p, str(dst))) for p in have & {
-            "metrics.csv", "sequential.csv", "config.yaml", "figures_data"}}  # fmt: skip
+            "metrics.csv", TIMINGS_FILE, "sequential.csv", "config.yaml", "figures_data"}}
         config = (
             _read_yaml(fetched["config.yaml"]) if "config.yaml" in fetched
             else _unflatten(run.data.params)
         )  # fmt: skip
         out.append(RunData(
-            name=run_name, metrics=read_csv(fetched["metrics.csv"], "metrics"),
+            name=run_name, metrics=read_metrics(fetched["metrics.csv"], fetched.get(TIMINGS_FILE)),
             source=f"{uri} run {run_id} metrics.csv", config=config,
             sequential=(read_csv(fetched["sequential.csv"], "sequential table")
                         if "sequential.csv" in fetched else None),

@@ -85,6 +85,7 @@ pretrain:
     - 1.5
   num_workers: 0
   seed: 0
+  per_seed: true
   log_mlflow: true
 adapt:
   strategies:
@@ -130,3 +131,10 @@ adapt:
 tracking:
   uri: null
   experiment: null
+executor:
+  kind: local
+  address: null
+  cpus_per_job: 1
+  gpus_per_job: 0.0
+  max_retries: 2
+  on_error: stop

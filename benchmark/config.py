@@ -216,13 +216,17 @@ class TrackingConfig(Section):
 
 
 class ExecutorConfig(Section):
-    """Where the jobs run. Not part of the run's identity: the numbers do not depend on it
-    (with the same threads per job: ``cpus_per_job`` on Ray, ``SCENECL_THREADS`` locally)."""
+    """Where the jobs run. Not part of the run's identity: the numbers do not depend on it, only
+    on the threads of each job (``cpus_per_job``, the same for every executor)."""
 
-    kind: Literal["local", "ray"] = Field("local", description="local: one after another here")
+    kind: Literal["local", "ray"] = Field(
+        "local", description="local: on this machine (``workers`` side by side); ray: Ray tasks")
     address: str | None = Field(
         None, description="Ray cluster: auto, HOST:PORT, or None = start one on this machine")
     cpus_per_job: int = Field(1, ge=1, description="CPU cores (torch threads) of each job")
+    workers: int | None = Field(
+        None, ge=1, description="local: jobs side by side, each in a worker process; None = one "
+        "per cpus_per_job cores on the CPU, 1 on CUDA; 1 = one after another in this process")
     gpus_per_job: float = Field(0.0, ge=0.0, description="GPUs of each job (Ray assigns them)")
     max_retries: int = Field(2, ge=0, description="reruns of a job whose worker process died")
     on_error: Literal["stop", "continue"] = Field(

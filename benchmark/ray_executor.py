@@ -29,13 +29,12 @@ from scenecl.benchmark.config import Config
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, dependency
+from scenecl.benchmark.worker import WORKER_ENV, JobError, describe, worker_state
 
 log = logging.getLogger(__name__)
 
 INSTALL = "pip install 'scenecl[ray]' (`make setup` installs it)"
 STORAGE_CHECK = ".scenecl-storage-check"
-# the jobs' own progress bars stay on the workers: the driver shows one bar over jobs
-WORKER_ENV = {"TQDM_DISABLE": "1"}
 
 
 def import_ray():
@@ -46,21 +45,7 @@ def import_ray():
     return ray
 
 
-class JobError(Exception):
-    """A job raised: not retried (the same inputs raise again). Carries where and what."""
-
-    def __init__(self, job: str, node: str, error: str):
-        super().__init__(job, node, error)  # the arguments are what a pickle keeps
-        self.job, self.node, self.error = job, node, error
-
-    def __str__(self) -> str:
-        return f"job {self.job} failed on {self.node}: {self.error}"
-
-
 # -- on a worker -------------------------------------------------------------------------------
-_WORKER: dict = {}  # per worker process: its frame store and MLflow tracker, reused by its jobs
-
-
 def _enter(project: str, cfg: Config) -> str:
     """Run in the driver's working directory, with the job's threads; returns the node name."""
     import ray
@@ -90,25 +75,20 @@ def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, input
     """Run one job in its own MLflow run; ``pretrained`` and ``after`` (the job it starts from)
     are ObjectRefs, resolved by Ray first. Returns two objects: the job's id, which its
     dependents wait for, and (MLflow run id, node, result), which the driver records."""
-    from scenecl.benchmark.data.frames import FrameStore
     from scenecl.benchmark.device import resolve_device
     from scenecl.benchmark.pipeline.job import JobEnv, run_job
-    from scenecl.benchmark.tracking import Tracker, local_artifacts, make_avalanche_logger
+    from scenecl.benchmark.tracking import make_avalanche_logger
 
     node = _enter(project, cfg)
-    key = (cfg.hash(), run_name, uri)
-    if _WORKER.get("key") != key:
-        _WORKER.update(key=key, frames=FrameStore(cfg), tracker=Tracker(
-            uri, run_name, cfg.tracking.experiment, local_artifacts(uri, cfg.runs_dir)))
-    tracker = _WORKER["tracker"]
+    frames, tracker = worker_state(cfg, run_name, uri)
     run_id = tracker.start_run(job.id, tags, params=cfg.to_dict())
     tracker.client.set_tag(run_id, "scenecl.node", node)
-    env = JobEnv(device=resolve_device(cfg.device), frames=_WORKER["frames"],
+    env = JobEnv(device=resolve_device(cfg.device), frames=frames,
                  loggers=[make_avalanche_logger(tracker, run_id)])
     try:
         result = run_job(cfg, job, inputs, outputs, env)
     except Exception as e:
-        error = f"{type(e).__name__}: {e}" if not isinstance(e, UserError) else str(e)
+        error = describe(e)
         with contextlib.suppress(Exception):  # a tracking failure: the job's error matters more
             tracker.fail_run(run_id, "FAILED", error=error)
         raise JobError(job.id, node, error) from None

@@ -57,6 +57,7 @@ from scenecl.benchmark.tracking import (
     measurement_metrics,
     tracking_uri,
 )
+from scenecl.benchmark.worker import describe
 from scenecl.strategies.spec import StrategySpec, resolve_all
 
 log = logging.getLogger(__name__)
@@ -219,7 +220,7 @@ class Runner:
                 elif todo:
                     self._prepare()
                     with timed(self.seconds, "jobs"):
-                        self._run_here(todo)
+                        self._run_locally(todo)
                 else:
                     print(f"run {self.run_name}: all {len(self.jobs)} jobs finished earlier "
                           "(--force redoes)")
@@ -295,16 +296,28 @@ class Runner:
         return {**job.tags, "protocol": self.cfg.protocol, "run": self.run_name, "kind": PRED,
                 "selection": selections[0]}
 
+    def _run_locally(self, todo: list[Job]) -> None:
+        """The jobs on this machine: side by side in worker processes, or one after another in
+        this one (``executor.workers``); each with ``cpus_per_job`` threads either way."""
+        from scenecl.benchmark.process_executor import ProcessExecutor, local_workers
+
+        workers = local_workers(self.cfg)
+        if workers > 1:
+            ProcessExecutor(self, workers).run(todo)
+        else:
+            self._run_here(todo)
+
     def _run_here(self, todo: list[Job]) -> None:
         """Run the jobs one after another in this process (in plan order: each after the job
         it starts from)."""
         from tqdm import tqdm
 
         from scenecl.benchmark.data.frames import FrameStore
-        from scenecl.benchmark.device import resolve_device
+        from scenecl.benchmark.device import configure_threads, resolve_device
         from scenecl.benchmark.pipeline.job import JobEnv, run_job
         from scenecl.benchmark.tracking import make_avalanche_logger
 
+        configure_threads(self.cfg.executor.cpus_per_job)
         env = JobEnv(device=resolve_device(self.cfg.device), frames=FrameStore(self.cfg))
         failed: dict[Job, str] = {}
         for job in tqdm(todo, desc=f"run {self.run_name}", unit="job"):
@@ -318,7 +331,7 @@ class Runner:
                 self.fail_job(run_id, "KILLED", error="interrupted")
                 raise
             except Exception as e:
-                error = f"{type(e).__name__}: {e}"
+                error = describe(e)
                 self.fail_job(run_id, "FAILED", error=error, node=HOST)
                 if self.cfg.executor.on_error == "stop":
                     raise

@@ -38,3 +38,6 @@ adapt:
   batch_size: 4          # 2-5 steps per scene: batch 8 left scene0001 one warm-up step at lr_start
   urma:
     epochs: 2
+
+executor:
+  workers: 1             # jobs of a few seconds: one after another here (a worker starts in ~5 s)

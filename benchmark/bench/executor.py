@@ -1,10 +1,13 @@
-"""``scenecl bench executor``: the job grid with the local executor and with Ray, side by side.
+"""``scenecl bench executor``: the job grid one job at a time, with the local executor's workers
+and with Ray, side by side.
 
 On the config's grid (default: the smoke preset), after one untimed local run that fills the
-frame and pseudo-label caches (and pre-trains if needed), the local executor (one job at a time,
-every core) and the Ray executor (one worker per core, ``cpus_per_job: 1``, on a Ray instance
-started here once) each run the whole grid into fresh folders, interleaved (local, Ray, Ray,
-local, ...); figures are the best of the repeats. The per-job overhead is the round trip of an
+frame and pseudo-label caches (and pre-trains if needed), three executors each run the whole grid
+into fresh folders, interleaved (the order turns each repeat); figures are the best of the
+repeats: ``serial``, one job at a time in this process with every core as its threads;
+``local``, one worker process per core (``cpus_per_job: 1``, the default); ``ray``, one Ray
+worker per core on a Ray instance started here once. ``local`` and ``ray`` compute the same
+numbers (the same threads per job); ``serial`` others. The per-job overhead is the round trip of an
 empty task that receives a real job's arguments (its config, inputs, outputs and tags) on warm
 workers: task start latency plus shipping the inputs.
 """
@@ -32,9 +35,10 @@ def _noop(*args) -> None:
 
 
 def run(args) -> int:
-    from scenecl.benchmark.ray_executor import WORKER_ENV, import_ray
+    from scenecl.benchmark.ray_executor import import_ray
     from scenecl.benchmark.runner import Runner, prepare_run
     from scenecl.benchmark.tracking import default_tracking_uri
+    from scenecl.benchmark.worker import WORKER_ENV
     from scenecl.strategies.spec import resolve_all
 
     ray = import_ray()
@@ -45,9 +49,11 @@ def run(args) -> int:
     cores = len(os.sched_getaffinity(0))
     with tempfile.TemporaryDirectory(prefix="scenecl-bench-executor-") as tmp:
         def grid(kind: str, tag: str) -> tuple[float, Runner]:
+            how = (["executor.kind=local", "executor.workers=1", f"executor.cpus_per_job={cores}"]
+                   if kind == "serial" else [f"executor.kind={kind}", f"executor.workers={cores}",
+                                             "executor.cpus_per_job=1"])
             cfg = load_config(config, [*overrides, f"runs_dir={tmp}/{tag}/runs",
-                                       f"results_dir={tmp}/{tag}/results",
-                                       f"executor.kind={kind}", "executor.cpus_per_job=1"])
+                                       f"results_dir={tmp}/{tag}/results", *how])
             runner = Runner(cfg, cfg.name, default_tracking_uri(cfg.runs_dir), resolve_all(cfg))
             t0 = time.perf_counter()
             runner.run()
@@ -60,19 +66,22 @@ def run(args) -> int:
                  logging_level=logging.WARNING)
         ray_start = time.perf_counter() - t0
         try:
-            walls: dict[str, list[float]] = {"local": [], "ray": []}
+            kinds = ("serial", "local", "ray")
+            walls: dict[str, list[float]] = {k: [] for k in kinds}
             for i in range(repeats):
-                order = ("local", "ray") if i % 2 == 0 else ("ray", "local")
+                order = kinds[i % 3:] + kinds[:i % 3]
                 for kind in order:
                     walls[kind].append(grid(kind, f"{kind}{i}")[0])
             overhead = _task_overhead(ray, warm)
         finally:
             ray.shutdown()
-    local, ray_wall = min(walls["local"]), min(walls["ray"])
+    serial, local, ray_wall = (min(walls[k]) for k in ("serial", "local", "ray"))
     result = {
+        "serial_wall_s": round(serial, 2),
         "local_wall_s": round(local, 2),
         "ray_wall_s": round(ray_wall, 2),
-        "ray_ratio": round(ray_wall / local, 3),
+        "local_speedup": round(serial / local, 3),  # workers side by side vs one at a time
+        "ray_ratio": round(ray_wall / local, 3),  # Ray's cost over the same workers here
         "task_overhead_s": round(overhead, 4),
         "ray_start_s": round(ray_start, 2),
         # the first Ray grid: its workers start, import and load the frames (once per run)
@@ -88,8 +97,9 @@ def run(args) -> int:
     }
     print(f"executor benchmark: {result['jobs']} jobs of {config}, {cores} cores, best of "
           f"{repeats}, load average {result['load_average_1min'][0]}")
-    print(f"  local executor            {local:8.1f} s")
-    print(f"  Ray, one worker per core  {ray_wall:8.1f} s   ratio {result['ray_ratio']:.2f}x  "
+    print(f"  one job at a time         {serial:8.1f} s   ({cores} threads)")
+    print(f"  local, a worker per core  {local:8.1f} s   speed-up {result['local_speedup']:.2f}x")
+    print(f"  Ray, a worker per core    {ray_wall:8.1f} s   ratio {result['ray_ratio']:.2f}x  "
           "(target <= 1.2x)")
     print(f"  per-job task overhead     {overhead:8.3f} s   (target <= 2 s)")
     print(f"  Ray, first grid (cold)    {walls['ray'][0]:8.1f} s   (fresh workers)")

@@ -1,0 +1,41 @@
+"""What a worker process (the local executor's or a Ray worker) keeps between its jobs, and how
+it reports a job that raised."""
+
+from __future__ import annotations
+
+from scenecl.benchmark.config import Config
+from scenecl.benchmark.errors import UserError
+
+# the jobs' own progress bars stay quiet on the workers: the driver shows one bar over jobs
+WORKER_ENV = {"TQDM_DISABLE": "1"}
+
+_STATE: dict = {}  # per process: the frame store and MLflow tracker of its run
+
+
+def worker_state(cfg: Config, run_name: str, uri: str):
+    """The process's frame store (memoised frames) and MLflow tracker for jobs of this run and
+    config, made by its first such job and reused by the next."""
+    from scenecl.benchmark.data.frames import FrameStore
+    from scenecl.benchmark.tracking import Tracker, local_artifacts
+
+    key = (cfg.hash(), run_name, uri)
+    if _STATE.get("key") != key:
+        _STATE.update(key=key, frames=FrameStore(cfg), tracker=Tracker(
+            uri, run_name, cfg.tracking.experiment, local_artifacts(uri, cfg.runs_dir)))
+    return _STATE["frames"], _STATE["tracker"]
+
+
+def describe(e: Exception) -> str:
+    """A job's error in one line: a user error's message as it is, others with their type."""
+    return str(e) if isinstance(e, UserError) else f"{type(e).__name__}: {e}"
+
+
+class JobError(Exception):
+    """A job raised: not retried (the same inputs raise again). Carries where and what."""
+
+    def __init__(self, job: str, node: str, error: str):
+        super().__init__(job, node, error)  # the arguments are what a pickle keeps
+        self.job, self.node, self.error = job, node, error
+
+    def __str__(self) -> str:
+        return f"job {self.job} failed on {self.node}: {self.error}"

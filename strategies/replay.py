@@ -43,6 +43,9 @@ class FixedMemory(ExemplarsBuffer):
     def post_adapt(self, agent_state, exp) -> None:
         pass  # fixed: the runner decides what the memory holds
 
+    def update(self, strategy, **kwargs) -> None:
+        pass  # what ReplayPlugin calls after each experience (the base one warns, deprecated)
+
     def resize(self, strategy, new_size: int) -> None:
         raise NotImplementedError("the replay memory has a fixed size")
 

@@ -137,6 +137,10 @@ def test_the_report_sets_the_oracles_apart():
     assert mark == "bold"  # the oracles score higher but do not compete
     assert table.cell("accuracy", table.blocks[0], "GT-FT (oracle)", "s0")[2] == ""
     assert "| GT-FT (oracle) |" in to_markdown(table)
+    # each note says what its oracle trained on
+    assert [n.split(",")[0] for n in table.notes if "upper bound" in n] == [
+        "GT-FT (oracle): trained on the scene's ground truth",
+        "GT-Pse-FT (oracle): trained on GT-Pse (the scene's ground truth fused in its map)"]
     compared = {x for a, b, _ in stats.default_comparisons(table) for x in (a, b)}
     assert "2-FT" in compared and not compared & table.oracles
 

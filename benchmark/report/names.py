@@ -56,6 +56,13 @@ def is_oracle(strategy: str) -> bool:
     return strategy not in (PRETRAINED, GROUND_TRUTH) and _spec(strategy).oracle
 
 
+def oracle_labels(strategy: str) -> str:
+    """What an oracle strategy trains on, in words for a table's note."""
+    if _spec(strategy).targets == "gt_pseudo":
+        return "GT-Pse (the scene's ground truth fused in its map)"
+    return "the scene's ground truth"
+
+
 def primary_selection(strategy: str) -> str:
     """The checkpoint selection a strategy saves and is compared by (its spec's first)."""
     return _spec(strategy).selections[0]

@@ -28,6 +28,7 @@ from scenecl.benchmark.report.names import (
     UPPER_BOUND,
     from_legacy,
     is_oracle,
+    oracle_labels,
     with_display_names,
 )
 
@@ -278,11 +279,13 @@ def build_table(
     values = pd.concat([values, avg], ignore_index=True)
 
     trained_on_gt = [s for s in df["strategy"].dropna().unique() if is_oracle(s)]
-    oracles = frozenset(df.loc[df["strategy"].isin(trained_on_gt), "method"].astype(str))
-    oracles &= set(values["method"])
+    rows = df.loc[df["strategy"].isin(trained_on_gt) & df["method"].isin(values["method"]),
+                  ["method", "strategy"]].drop_duplicates()
+    trained_on = {str(m): oracle_labels(s) for m, s in rows.itertuples(index=False)}
+    oracles = frozenset(trained_on)
     for m in sorted(oracles):
-        notes.append(f"{m}: trained with the scene's ground truth, an upper bound rather than a "
-                     "competing method (never bold)")
+        notes.append(f"{m}: trained on {trained_on[m]}, an upper bound rather than a competing "
+                     "method (never bold)")
     display = {}
     if "selection" in df.columns:
         oracle = df.loc[df["selection"].fillna("").str.startswith("oracle"), "method"]

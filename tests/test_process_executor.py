@@ -1,0 +1,152 @@
+"""The local executor with two worker processes (``executor.workers: 2``, one thread per job) on
+the smoke grid's fine-tuning jobs, against the whole grid run one job at a time: the same
+``metrics.csv`` lines to the byte; a job that raises; a worker killed mid-job, its jobs run
+again; SIGTERM stopping the workers at once, and the rerun finishing the run. Workers are real
+spawned processes, found through ``/proc`` and killed by PID."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from scenecl.benchmark.cli import main
+from scenecl.benchmark.config import save_config
+
+TIMEOUT = 600
+HERE = Path(__file__).resolve().parent
+JOBS = ("smoke,independent,pretrained__", "smoke,independent,finetune__")
+
+
+def finetune_grid(smoke_cfg, tmp_path: Path, strategies=("finetune",), **executor) -> Path:
+    """The smoke grid's reference and fine-tuning jobs, run by two workers; the config file."""
+    cfg = smoke_cfg.model_copy(update={
+        "adapt": smoke_cfg.adapt.model_copy(update={"strategies": list(strategies)}),
+        "executor": smoke_cfg.executor.model_copy(update={"workers": 2, **executor})})
+    path = tmp_path / "cfg.yaml"
+    save_config(cfg, path)
+    return path
+
+
+def metrics_lines(tmp_path: Path) -> list[str]:
+    return (tmp_path / "results" / "smoke" / "metrics.csv").read_text().splitlines()
+
+
+def the_grids_lines(smoke_grid) -> list[str]:
+    """The lines of the one-job-at-a-time grid's ``metrics.csv`` that the fine-tuning run has."""
+    header, *rows = smoke_grid[1].read_text().splitlines()
+    return [header, *(r for r in rows if r.startswith(JOBS))]
+
+
+def workers_of(pid: int) -> list[int]:
+    """The running pool workers (spawned processes) of process ``pid``."""
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return []
+    found = []
+    for child in children:
+        try:
+            cmd = Path(f"/proc/{child}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"spawn_main" in cmd:
+            found.append(int(child))
+    return found
+
+
+def start_run(path: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [
+        str(HERE), os.environ.get("PYTHONPATH")]))}
+    return subprocess.Popen([sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config",
+                             str(path)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, env=env)
+
+
+def wait_for_workers(proc: subprocess.Popen, n: int, timeout: float = TIMEOUT) -> list[int]:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        assert proc.poll() is None, proc.stderr.read()
+        if len(found := workers_of(proc.pid)) >= n:
+            return found
+        time.sleep(0.2)
+    raise AssertionError(f"the run never had {n} workers")
+
+
+def test_two_workers_give_the_lines_of_one_job_at_a_time(smoke_cfg, tmp_path, smoke_grid):
+    from mlflow.tracking import MlflowClient
+
+    assert main(["run", "--config", str(finetune_grid(smoke_cfg, tmp_path))]) == 0
+    assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)
+    prov = json.loads((tmp_path / "results" / "smoke" / "provenance.json").read_text())
+    assert [(n["workers"], n["torch_threads"]) for n in prov["executor"]["nodes"]] == [(2, 1)]
+
+    client = MlflowClient(f"sqlite:///{(tmp_path / 'runs' / 'mlflow.db').resolve()}")
+    exp = client.get_experiment_by_name("scenecl")
+    runs = client.search_runs([exp.experiment_id], "tags.`scenecl.kind` = 'job'")
+    records = (tmp_path / "runs" / "smoke" / "jobs").glob("*.json")
+    assert {r.data.tags["scenecl.job"] for r in runs} >= {p.stem for p in records}
+    assert {r.info.status for r in runs} == {"FINISHED"}
+    # the workers logged each job's training curve into the run the driver started
+    finetune = next(r for r in runs if r.data.tags["scenecl.job"].startswith("finetune__"))
+    assert "Loss_Epoch/train_phase/train_stream" in finetune.data.metrics
+
+
+def test_a_job_that_raises_in_a_worker_fails_its_run_and_the_others_go_on(smoke_cfg, tmp_path,
+                                                                          capsys):
+    from mlflow.tracking import MlflowClient
+    from testlab.failing import MESSAGE
+
+    path = finetune_grid(smoke_cfg, tmp_path, ["testlab.failing:make_failing"],
+                         on_error="continue")
+    assert main(["run", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "job(s) did not finish" in err and MESSAGE in err and "Traceback" not in err
+    jobs = tmp_path / "runs" / "smoke" / "jobs"
+    assert sorted(p.stem.split("__")[0] for p in jobs.glob("*.json")) == ["pretrained"] * 2
+    client = MlflowClient(f"sqlite:///{(tmp_path / 'runs' / 'mlflow.db').resolve()}")
+    exp = client.get_experiment_by_name("scenecl")
+    runs = client.search_runs([exp.experiment_id], "tags.`scenecl.job` LIKE 'testlab%'")
+    # round 1 of each scene ran and failed; round 2 starts from it and never ran
+    assert len(runs) == 2 and {r.info.status for r in runs} == {"FAILED"}
+    assert all(MESSAGE in r.data.tags["scenecl.error"] and r.data.tags["scenecl.node"]
+               for r in runs)
+
+
+def test_a_worker_killed_mid_job_has_its_jobs_run_again(smoke_cfg, tmp_path, smoke_grid):
+    proc = start_run(finetune_grid(smoke_cfg, tmp_path))
+    try:
+        victim = wait_for_workers(proc, 1)[0]
+        time.sleep(1.0)  # inside its first job
+        os.kill(victim, signal.SIGKILL)
+        _, err = proc.communicate(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "is run again: its worker process died (try 1 of 3)" in err
+    assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)
+
+
+def test_sigterm_stops_the_workers_at_once_and_the_rerun_finishes(smoke_cfg, tmp_path,
+                                                                  smoke_grid):
+    path = finetune_grid(smoke_cfg, tmp_path)
+    proc = start_run(path)
+    try:
+        workers = wait_for_workers(proc, 2)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
+    assert not [w for w in workers if Path(f"/proc/{w}").exists()
+                and b"spawn_main" in Path(f"/proc/{w}/cmdline").read_bytes()]
+
+    rerun = start_run(path)
+    _, err = rerun.communicate(timeout=TIMEOUT)
+    assert rerun.returncode == 0, err
+    assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)

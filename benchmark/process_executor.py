@@ -183,6 +183,7 @@ class ProcessExecutor:
             future = pool.submit(job_in_worker, self.cfg, r.run_name, r.tracking_uri, job,
                                  r.inputs(job), r.outputs(job), run_id)
             running[future] = Running(job, run_id, tags, pool)
+            busy.add(job)  # its dependents wait for it
 
     def _failed(self, job: Job, e: JobError, failed: dict[Job, str]) -> None:
         log.error("%s", e)

@@ -150,3 +150,19 @@ def test_sigterm_stops_the_workers_at_once_and_the_rerun_finishes(smoke_cfg, tmp
     _, err = rerun.communicate(timeout=TIMEOUT)
     assert rerun.returncode == 0, err
     assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)
+
+
+def test_a_sequence_of_jobs_runs_in_order_and_as_one_job_at_a_time(smoke_cfg, tmp_path):
+    """The sequential protocol is one chain per strategy (scene k's round 1 starts from scene
+    k−1's last round): two workers keep its order, and give the one-at-a-time numbers."""
+    lines = {}
+    for workers in (1, 2):
+        out = tmp_path / f"workers{workers}"
+        out.mkdir()
+        cfg = smoke_cfg.model_copy(update={
+            "protocol": "sequential", "runs_dir": str(out / "runs"),
+            "results_dir": str(out / "results")})
+        path = finetune_grid(cfg, out, workers=workers)
+        assert main(["run", "--config", str(path)]) == 0
+        lines[workers] = metrics_lines(out)
+    assert lines[1] == lines[2]

@@ -29,7 +29,7 @@ from scenecl.benchmark.config import Config
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, dependency
-from scenecl.benchmark.worker import WORKER_ENV, JobError, describe, worker_state
+from scenecl.benchmark.worker import WORKER_ENV, JobError, describe, job_env
 
 log = logging.getLogger(__name__)
 
@@ -59,13 +59,9 @@ def job_in_worker(cfg: Config, run_name: str, uri: str, job: Job, inputs: JobInp
                   outputs: JobOutputs, run_id: str) -> JobResult:
     """Run one job into its MLflow run (the driver started it); an error comes back as a
     :class:`JobError`, whatever its type."""
-    from scenecl.benchmark.device import resolve_device
-    from scenecl.benchmark.pipeline.job import JobEnv, run_job
-    from scenecl.benchmark.tracking import make_avalanche_logger
+    from scenecl.benchmark.pipeline.job import run_job
 
-    frames, tracker = worker_state(cfg, run_name, uri)
-    env = JobEnv(device=resolve_device(cfg.device), frames=frames,
-                 loggers=[make_avalanche_logger(tracker, run_id)])
+    env = job_env(cfg, run_name, uri, run_id)
     try:
         return run_job(cfg, job, inputs, outputs, env)
     except Exception as e:

@@ -29,7 +29,7 @@ from scenecl.benchmark.config import Config
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, dependency
-from scenecl.benchmark.worker import WORKER_ENV, JobError, describe, worker_state
+from scenecl.benchmark.worker import WORKER_ENV, JobError, describe, job_env, worker_state
 
 log = logging.getLogger(__name__)
 
@@ -75,16 +75,13 @@ def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, input
     """Run one job in its own MLflow run; ``pretrained`` and ``after`` (the job it starts from)
     are ObjectRefs, resolved by Ray first. Returns two objects: the job's id, which its
     dependents wait for, and (MLflow run id, node, result), which the driver records."""
-    from scenecl.benchmark.device import resolve_device
-    from scenecl.benchmark.pipeline.job import JobEnv, run_job
-    from scenecl.benchmark.tracking import make_avalanche_logger
+    from scenecl.benchmark.pipeline.job import run_job
 
     node = _enter(project, cfg)
-    frames, tracker = worker_state(cfg, run_name, uri)
+    _, tracker = worker_state(cfg, run_name, uri)
     run_id = tracker.start_run(job.id, tags, params=cfg.to_dict())
     tracker.client.set_tag(run_id, "scenecl.node", node)
-    env = JobEnv(device=resolve_device(cfg.device), frames=frames,
-                 loggers=[make_avalanche_logger(tracker, run_id)])
+    env = job_env(cfg, run_name, uri, run_id)
     try:
         result = run_job(cfg, job, inputs, outputs, env)
     except Exception as e:

@@ -25,6 +25,18 @@ def worker_state(cfg: Config, run_name: str, uri: str):
     return _STATE["frames"], _STATE["tracker"]
 
 
+def job_env(cfg: Config, run_name: str, uri: str, run_id: str):
+    """The :class:`~scenecl.benchmark.pipeline.job.JobEnv` of a job whose MLflow run is
+    ``run_id``: the config's device, this process's frames, a logger into that run."""
+    from scenecl.benchmark.device import resolve_device
+    from scenecl.benchmark.pipeline.job import JobEnv
+    from scenecl.benchmark.tracking import make_avalanche_logger
+
+    frames, tracker = worker_state(cfg, run_name, uri)
+    return JobEnv(device=resolve_device(cfg.device), frames=frames,
+                  loggers=[make_avalanche_logger(tracker, run_id)])
+
+
 def describe(e: Exception) -> str:
     """A job's error in one line: a user error's message as it is, others with their type."""
     return str(e) if isinstance(e, UserError) else f"{type(e).__name__}: {e}"

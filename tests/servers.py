@@ -1,6 +1,7 @@
 """Real server processes for tests: an ``mlflow server`` on 127.0.0.1 at a free port, stopped
 by its process group's PID; every wait is bounded."""
 
+import contextlib
 import os
 import signal
 import socket
@@ -37,6 +38,16 @@ def start_mlflow_server(store: Path, port: int) -> subprocess.Popen:
             assert proc.poll() is None, "mlflow server exited"
             assert time.time() < deadline, "mlflow server did not start"
             time.sleep(0.5)
+
+
+@contextlib.contextmanager
+def killed_on_exit(proc: subprocess.Popen):
+    """``proc`` for the block; killed if it still runs when the block ends (a wait that failed)."""
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
 
 
 def stop(proc: subprocess.Popen) -> None:

@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from servers import killed_on_exit
+
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
 
@@ -117,14 +119,11 @@ def test_a_job_that_raises_in_a_worker_fails_its_run_and_the_others_go_on(smoke_
 
 def test_a_worker_killed_mid_job_has_its_jobs_run_again(smoke_cfg, tmp_path, smoke_grid):
     proc = start_run(finetune_grid(smoke_cfg, tmp_path))
-    try:
+    with killed_on_exit(proc):
         victim = wait_for_workers(proc, 1)[0]
         time.sleep(1.0)  # inside its first job
         os.kill(victim, signal.SIGKILL)
         _, err = proc.communicate(timeout=TIMEOUT)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
     assert proc.returncode == 0, err
     assert "is run again: its worker process died (try 1 of 3)" in err
     assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)
@@ -134,13 +133,10 @@ def test_sigterm_stops_the_workers_at_once_and_the_rerun_finishes(smoke_cfg, tmp
                                                                   smoke_grid):
     path = finetune_grid(smoke_cfg, tmp_path)
     proc = start_run(path)
-    try:
+    with killed_on_exit(proc):
         workers = wait_for_workers(proc, 2)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
     assert proc.returncode == 130, err
     assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
     assert not [w for w in workers if Path(f"/proc/{w}").exists()

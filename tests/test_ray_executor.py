@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from servers import free_port, start_mlflow_server, stop
+from servers import free_port, killed_on_exit, start_mlflow_server, stop
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
@@ -161,13 +161,10 @@ def test_a_worker_killed_mid_job_is_retried_and_the_metrics_are_the_same(
         [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", str(path),
          "--executor", "ray", "--ray-address", cluster, "--tracking-uri", mlflow_server],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
+    with killed_on_exit(proc):
         victim = wait_for_worker("ray::finetune__", proc)
         os.kill(victim, signal.SIGKILL)
         _, err = proc.communicate(timeout=TIMEOUT)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
     assert proc.returncode == 0, err
     expected = [r for r in local_scores if r[0].startswith(("pretrained__", "finetune__"))]
     assert scores(tmp_path / "killed" / "results" / "smoke" / "metrics.csv") == expected

@@ -59,8 +59,10 @@ def confident_pseudo_labels(prob: torch.Tensor, top: float) -> torch.Tensor:
     loop over pixels or classes."""
     conf, label = prob.max(1)
     cls, score = label.reshape(-1), conf.reshape(-1)
-    # one sort by class, then confidence: 2·class + confidence (≤ 1) in float64 is exact
-    order = torch.argsort(cls.double() * 2 + score.double(), stable=True)
+    # One stable sort by class, then confidence. Confidences are positive float32, whose bit
+    # patterns order as their values: class << 32 | bits is an exact int64 key, sorted ~5×
+    # faster on the CPU than the float64 key 2·class + confidence (the same order).
+    order = torch.argsort((cls << 32) | score.contiguous().view(torch.int32).long(), stable=True)
     counts = torch.bincount(cls, minlength=prob.shape[1])
     first = torch.cumsum(counts, 0) - counts  # position of each class's block in `order`
     cls_sorted = cls[order]

@@ -171,6 +171,19 @@ def test_pretraining_split_is_scene_disjoint_and_excludes_the_adaptation_scenes(
     assert scenes_of(train) | scenes_of(test) == set(PRETRAIN_SCENES)
 
 
+def test_generated_adaptation_scenes_never_pre_train(pool, tmp_path):
+    # A run on a subset of the generated adaptation scenes must not pre-train on the shifted
+    # scenes it leaves out: the generator's stats mark them (kind: adaptation).
+    for seq, kind in (("scene0001_00", "adaptation"), ("scene0002_00", "adaptation"),
+                      ("scene0003_00", "pretrain")):
+        (pool / "scans" / seq / "synthetic.json").write_text(
+            json.dumps({"generator": {"kind": kind}}))
+    cfg = load_config(None, [f"data.root={pool}", f"data.cache_dir={tmp_path / 'c'}",
+                             "data.scenes=[scene0000]"])
+    train, test = pretrain_split(cfg)
+    assert scenes_of(train) | scenes_of(test) == set(PRETRAIN_SCENES) - {"scene0002"}
+
+
 def test_pretraining_frame_step_cap_and_scene_range(pool, tmp_path):
     full, _ = pretrain_split(make_cfg(pool, tmp_path / "c1"))
     train, test = pretrain_split(make_cfg(pool, tmp_path / "c2", "data.pretrain_frame_step=2"))

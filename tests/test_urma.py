@@ -91,6 +91,16 @@ def test_confident_mask_keeps_the_top_fraction_of_every_class():
     assert set(pseudo[kept].unique().tolist()) == set(label.unique().tolist())
 
 
+def test_confident_mask_breaks_ties_by_position():
+    # tied confidences within a class: the later pixels rank as more confident, so of the
+    # tied pixels the last ones are kept (the order of a stable sort by class, confidence)
+    prob = torch.empty(1, 2, 2, 5)
+    prob[0, :, 0] = torch.tensor([0.75, 0.25])[:, None]  # row 0: class 0, all at 0.75
+    prob[0, :, 1] = torch.tensor([0.6, 0.4])[:, None]  # row 1: class 0 at 0.6
+    ign = IGNORE_INDEX
+    assert confident_pseudo_labels(prob, 0.4).tolist() == [[[ign, 0, 0, 0, 0], [ign] * 5]]
+
+
 def test_confident_mask_top_one_keeps_everything():
     prob = torch.rand(2, 4, 8, 8).softmax(1)
     assert (confident_pseudo_labels(prob, 1.0) != IGNORE_INDEX).all()

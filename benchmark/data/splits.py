@@ -61,7 +61,7 @@ def pretrain_scene_ids(cfg: Config) -> list[str]:
     d = cfg.data
     if d.pretrain_scenes != "rest":
         return list(d.pretrain_scenes)
-    ids = [s for s in list_scenes(d.root) if s not in set(d.scenes)]
+    ids = [s for s in list_scenes(d.root) if s not in set(d.scenes) and not _shifted(d.root, s)]
     if d.pretrain_scene_range is not None:
         lo, hi = d.pretrain_scene_range
         ids = [s for s in ids if s[5:].isdigit() and lo <= int(s[5:]) <= hi]
@@ -71,6 +71,15 @@ def pretrain_scene_ids(cfg: Config) -> list[str]:
             f"scenes {d.scenes}; found {ids}"
         )
     return ids
+
+
+def _shifted(root: str, scene: str) -> bool:
+    """A generated adaptation scene (it carries the synthetic domain shift): never in the
+    pre-training pool, also when a run adapts on a subset of them (``data.scenes=[...]``)."""
+    from scenecl.benchmark.data.synthetic.writer import read_stats
+
+    stats = read_stats(Path(root) / "scans" / f"{scene}_00") or {}
+    return stats.get("generator", {}).get("kind") == "adaptation"
 
 
 def _checksum(train: list, test: list) -> str:

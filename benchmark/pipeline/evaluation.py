@@ -23,11 +23,14 @@ class EvalStream:
 
 def evaluate(model, streams: list[EvalStream], *, strategy: str, round: int, selection: str,
              device=None, step: int = 0, cost: dict | None = None) -> list[Measurement]:
-    """Accuracy, mIoU, mean class accuracy of ``model`` (through an inference copy) on each
+    """Accuracy, mIoU, mean class accuracy of ``model`` (through one inference copy) on each
     stream."""
+    from scenecl.benchmark.models.inference import as_inference
+
+    net = as_inference(model)  # batch norms folded once for all the streams
     return [
         Measurement(strategy, round, PRED, selection, s.stream, s.eval_scene,
-                    score_model(model, s.images, s.labels, device=device).compute(
+                    score_model(net, s.images, s.labels, device=device).compute(
                         what=f"the {s.stream} frames of {s.eval_scene}"),
                     dict(cost or {}), step)
         for s in streams

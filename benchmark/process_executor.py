@@ -49,10 +49,17 @@ def local_workers(cfg: Config) -> int:
 # -- in a worker -------------------------------------------------------------------------------
 def _start_worker(threads: int) -> None:
     """Each worker: ``threads`` torch threads; Ctrl-C is the driver's to handle (it stops us)."""
+    import threading
+
+    from tqdm import tqdm
+
     from scenecl.benchmark.device import configure_threads
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     configure_threads(threads)
+    # tqdm's default lock is a multiprocessing semaphore: a worker the driver terminates would
+    # leave it behind, and Python warns of it after scenecl's one-line error
+    tqdm.set_lock(threading.RLock())
 
 
 def job_in_worker(cfg: Config, run_name: str, uri: str, job: Job, inputs: JobInputs,

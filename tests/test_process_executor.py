@@ -1,8 +1,9 @@
 """The local executor with two worker processes (``executor.workers: 2``, one thread per job) on
 the smoke grid's fine-tuning jobs, against the whole grid run one job at a time: the same
-``metrics.csv`` lines to the byte; a job that raises; a worker killed mid-job, its jobs run
-again; SIGTERM stopping the workers at once, and the rerun finishing the run. Workers are real
-spawned processes, found through ``/proc`` and killed by PID."""
+``metrics.csv`` lines to the byte; a job that raises (the run going on, or stopping in one
+line); a worker killed mid-job, its jobs run again; SIGTERM stopping the workers at once, and
+the rerun finishing the run. Workers are real spawned processes, found through ``/proc`` and
+killed by PID."""
 
 import json
 import os
@@ -115,6 +116,20 @@ def test_a_job_that_raises_in_a_worker_fails_its_run_and_the_others_go_on(smoke_
     assert len(runs) == 2 and {r.info.status for r in runs} == {"FAILED"}
     assert all(MESSAGE in r.data.tags["scenecl.error"] and r.data.tags["scenecl.node"]
                for r in runs)
+
+
+def test_a_job_that_raises_stops_the_run_with_one_line(smoke_cfg, tmp_path):
+    # on_error=stop terminates the workers mid-job: nothing of theirs (such as a semaphore
+    # Python warns about at exit) may follow the one-line error
+    from testlab.failing import MESSAGE
+
+    proc = start_run(finetune_grid(smoke_cfg, tmp_path, ["testlab.failing:make_failing"]))
+    with killed_on_exit(proc):
+        _, err = proc.communicate(timeout=TIMEOUT)
+    assert proc.returncode == 2, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("scenecl run: error: job testlab.failing") and MESSAGE in last, err
+    assert "Traceback" not in err and "leaked" not in err, err
 
 
 def test_a_worker_killed_mid_job_has_its_jobs_run_again(smoke_cfg, tmp_path, smoke_grid):

@@ -200,9 +200,13 @@ def _machine(m: dict) -> str:
 
 
 def _executor(ex: dict | None) -> list[str]:
-    """Where the jobs ran, when not in the process that wrote the record (the Ray executor)."""
-    if not ex or ex.get("kind") == "local":
+    """Where the jobs ran, when not in the process that wrote the record: Ray's nodes, or the
+    local executor's worker processes (at their own torch threads)."""
+    if not ex:
         return []
+    if ex.get("kind") == "local":
+        return [f"jobs ran in {n['workers']} local worker processes of {n.get('torch_threads')} "
+                "torch thread(s) each" for n in ex.get("nodes", [])[:1] if n.get("workers")]
     nodes = collections.Counter(_machine(n) for n in ex.get("nodes", []))
     return [f"jobs ran on: {ex['kind']}, " + "; ".join(f"{k} × {n}" for k, n in nodes.items())]
 

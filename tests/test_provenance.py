@@ -217,7 +217,7 @@ def test_each_seed_has_its_own_pretrained_network(tmp_path):
     assert len(lines) == 3 and "(seed 1)" in lines[1] and str(paths[1]) in lines[1]
 
 
-def test_a_ray_run_says_where_its_jobs_ran(tmp_path):
+def test_a_run_says_where_its_jobs_ran(tmp_path):
     cfg = load_config("smoke", [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu",
                                 "executor.kind=ray"])
     node = {"cpu": "Xeon", "logical_cpus": 8, "torch_threads": 1, "device": "cuda",
@@ -226,8 +226,12 @@ def test_a_ray_run_says_where_its_jobs_ran(tmp_path):
     assert provenance.summary(prov)[-2] == ("jobs ran on: ray, Xeon, 8 logical CPUs, 1 torch "
                                             "threads, device cuda (H100) × 2")
     prov["executor"]["kind"] = "local"
-    prov["executor"]["nodes"] = [prov["machine"]]
-    assert not any(line.startswith("jobs ran on") for line in provenance.summary(prov))
+    prov["executor"]["nodes"] = [prov["machine"]]  # one job after another in this process
+    assert not any(line.startswith("jobs ran") for line in provenance.summary(prov))
+    # local worker processes run at their own threads, not at the driver's
+    prov["executor"]["nodes"] = [{**prov["machine"], "torch_threads": 1, "workers": 2}]
+    assert provenance.summary(prov)[-2] == ("jobs ran in 2 local worker processes of 1 torch "
+                                            "thread(s) each")
 
 
 def test_a_run_records_the_wall_time_of_its_stages(smoke_grid):

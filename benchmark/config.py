@@ -226,7 +226,11 @@ class ExecutorConfig(Section):
     cpus_per_job: int = Field(1, ge=1, description="CPU cores (torch threads) of each job")
     workers: int | None = Field(
         None, ge=1, description="local: jobs side by side, each in a worker process; None = one "
-        "per cpus_per_job cores on the CPU, 1 on CUDA; 1 = one after another in this process")
+        "per cpus_per_job cores on the CPU (at most as many as memory_per_job_gb fit in the "
+        "available memory), 1 on CUDA; 1 = one after another in this process")
+    memory_per_job_gb: float = Field(
+        3.0, gt=0, description="local: the memory a worker may need (a default job peaks at "
+        "~2.3 GB); bounds the default number of workers")
     gpus_per_job: float = Field(0.0, ge=0.0, description="GPUs of each job (Ray assigns them)")
     max_retries: int = Field(2, ge=0, description="reruns of a job whose worker process died")
     on_error: Literal["stop", "continue"] = Field(

@@ -35,15 +35,25 @@ log = logging.getLogger(__name__)
 
 
 def local_workers(cfg: Config) -> int:
-    """How many jobs the local executor runs side by side (``executor.workers``)."""
+    """How many jobs the local executor runs side by side (``executor.workers``): by default
+    one per ``cpus_per_job`` cores, but no more than the available memory holds (each worker
+    keeps its own frames: on a many-core machine one per core would exhaust it)."""
     ex = cfg.executor
     if ex.workers is not None:
         return ex.workers
+    import psutil
+
     from scenecl.benchmark.device import resolve_device
 
     if resolve_device(cfg.device).type != "cpu":
         return 1  # one GPU: the jobs take turns on it
-    return max(1, len(os.sched_getaffinity(0)) // ex.cpus_per_job)
+    by_cores = len(os.sched_getaffinity(0)) // ex.cpus_per_job
+    by_memory = int(psutil.virtual_memory().available // (ex.memory_per_job_gb * 2**30))
+    if by_memory < by_cores:
+        log.info("%d workers, not %d: %.0f GiB of memory available, executor.memory_per_job_gb "
+                 "is %g", max(1, by_memory), by_cores, psutil.virtual_memory().available / 2**30,
+                 ex.memory_per_job_gb)
+    return max(1, min(by_cores, by_memory))
 
 
 # -- in a worker -------------------------------------------------------------------------------

@@ -177,3 +177,19 @@ def test_a_sequence_of_jobs_runs_in_order_and_as_one_job_at_a_time(smoke_cfg, tm
         assert main(["run", "--config", str(path)]) == 0
         lines[workers] = metrics_lines(out)
     assert lines[1] == lines[2]
+
+
+def test_the_default_workers_fit_the_cores_and_the_memory(smoke_cfg, monkeypatch):
+    import psutil
+
+    from scenecl.benchmark.process_executor import local_workers
+
+    cfg = smoke_cfg.model_copy(update={"device": "cpu", "executor": smoke_cfg.executor.model_copy(
+        update={"workers": None, "memory_per_job_gb": 3.0})})
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(8)))
+    for available_gib, workers in ((100, 8), (10, 3), (2, 1)):
+        monkeypatch.setattr(psutil, "virtual_memory", lambda a=available_gib: type(
+            "mem", (), {"available": a * 2**30})())
+        assert local_workers(cfg) == workers, available_gib
+    cfg.executor.workers = 5  # what the config says, whatever the machine
+    assert local_workers(cfg) == 5

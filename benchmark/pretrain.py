@@ -10,8 +10,6 @@ run continues from it. Metrics go to the project's MLflow store (a run tagged
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import hashlib
 import json
 import logging
@@ -39,6 +37,7 @@ from scenecl.benchmark.data.splits import adaptation_split, pretrain_split
 from scenecl.benchmark.device import configure_threads, resolve_device, seed_everything
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.evaluate import score_model
+from scenecl.benchmark.files import file_lock
 from scenecl.benchmark.interrupts import deferred_interrupts
 from scenecl.benchmark.models import build_model
 from scenecl.benchmark.models.inference import inference_copy
@@ -289,18 +288,6 @@ def train(cfg: Config, out: Path) -> Path:
     return path
 
 
-@contextlib.contextmanager
-def _exclusive(folder: Path):
-    """One pre-training per folder at a time (parallel runs wait for the first)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / ".lock", "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
 def for_seed(cfg: Config, seed: int) -> Config:
     """``cfg`` as it pre-trains the network of the run's ``seed`` (``pretrain.per_seed``: seeded
     ``pretrain.seed + seed``; else every seed's is the same)."""
@@ -337,7 +324,7 @@ def ensure_pretrained(cfg: Config, force: bool = False, seed: int = 0) -> Path:
     cfg = for_seed(cfg, seed)
     model = pretrained_path(cfg)
     out = model.parent
-    with _exclusive(out):
+    with file_lock(model):  # one pre-training per network at a time: the others wait for it
         if force:
             model.unlink(missing_ok=True)
             (out / "last.pt").unlink(missing_ok=True)

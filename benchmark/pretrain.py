@@ -38,7 +38,6 @@ from scenecl.benchmark.device import configure_threads, resolve_device, seed_eve
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.evaluate import score_model
 from scenecl.benchmark.files import file_lock
-from scenecl.benchmark.interrupts import deferred_interrupts
 from scenecl.benchmark.models import build_model
 from scenecl.benchmark.models.inference import inference_copy
 from scenecl.benchmark.stage_clock import NO_CLOCK
@@ -93,51 +92,70 @@ def poly_lr(step: int, total: int, lr: float, lr_end: float, power: float) -> fl
 class PretrainRun:
     """The MLflow run of a pre-training, in the project's store (``tracking.uri``, default
     ``<runs_dir>/mlflow.db``), tagged ``scenecl.kind = pretrain``; the runs that use the network
-    link to it (tag ``scenecl.pretrain_run_id``)."""
+    link to it (tag ``scenecl.pretrain_run_id``). Every call is retried as a benchmark run's
+    (:func:`tracking.retried`): a store that stays down stops the pre-training with one line,
+    and the rerun resumes it from its last epoch."""
 
     def __init__(self, cfg: Config, key: str, run_id: str | None):
-        with deferred_interrupts():  # a stop inside the store's client could be lost
-            self._open(cfg, key, run_id)
-
-    def _open(self, cfg: Config, key: str, run_id: str | None) -> None:
-        uri = tracking.tracking_uri(cfg)
-        self.client = tracking.client(uri)
-        exp_id = tracking.experiment_id(self.client, cfg.tracking.experiment or tracking.EXPERIMENT,
-                                        tracking.local_artifacts(uri, cfg.runs_dir))
-        if run_id is not None:  # resuming: continue the interrupted run if it still exists
-            from mlflow.exceptions import MlflowException
-
-            try:
-                self.client.update_run(run_id, status="RUNNING")
-            except MlflowException:
-                log.warning("MLflow run %s of the interrupted pre-training is gone; "
-                            "starting a new one", run_id)
-                run_id = None
+        self.uri = tracking.tracking_uri(cfg)
+        self.client = tracking.client(self.uri)
+        exp_id = self._call("open the experiment", tracking.experiment_id, self.client,
+                            cfg.tracking.experiment or tracking.EXPERIMENT,
+                            tracking.local_artifacts(self.uri, cfg.runs_dir))
+        if run_id is not None and not self._call("resume the pre-training's run", self._resume,
+                                                 run_id):
+            log.warning("MLflow run %s of the interrupted pre-training is gone; starting a new "
+                        "one", run_id)
+            run_id = None
         if run_id is None:
-            run = self.client.create_run(exp_id, run_name=f"pretrain-{key}", tags={
-                "pretrain_key": key, "config": cfg.name, tracking.KIND_TAG: "pretrain",
-                **tracking.source_tags("scenecl pretrain")})  # fmt: skip
-            run_id = run.info.run_id
-            tracking.log_params(self.client, run_id, {
-                "data": cfg.data.model_dump(mode="json"),
-                "model": cfg.model.model_dump(mode="json"),
-                "pretrain": cfg.pretrain.model_dump(mode="json"),
-            })  # fmt: skip
+            run_id = self._call("create the pre-training's run", self._create, cfg, key, exp_id)
         self.run_id = run_id
-        log.info("MLflow: %s run %s", uri, run_id)
+        log.info("MLflow: %s run %s", self.uri, run_id)
+
+    def _call(self, what: str, fn, *args):
+        return tracking.retried(self.uri, what, fn, *args)
+
+    def _resume(self, run_id: str) -> bool:
+        """Continue the interrupted run if it still exists."""
+        from mlflow.exceptions import MlflowException
+
+        try:
+            self.client.update_run(run_id, status="RUNNING")
+        except MlflowException as e:
+            if e.error_code not in ("RESOURCE_DOES_NOT_EXIST", "INVALID_PARAMETER_VALUE",
+                                    "INVALID_STATE"):
+                raise  # the store did not answer: retried
+            return False  # deleted: the store says so
+        return True
+
+    def _create(self, cfg: Config, key: str, exp_id: str) -> str:
+        run = self.client.create_run(exp_id, run_name=f"pretrain-{key}", tags={
+            "pretrain_key": key, "config": cfg.name, tracking.KIND_TAG: "pretrain",
+            **tracking.source_tags("scenecl pretrain")})  # fmt: skip
+        tracking.log_params(self.client, run.info.run_id, {
+            "data": cfg.data.model_dump(mode="json"),
+            "model": cfg.model.model_dump(mode="json"),
+            "pretrain": cfg.pretrain.model_dump(mode="json"),
+        })  # fmt: skip
+        return run.info.run_id
 
     def log(self, metrics: dict, step: int) -> None:
-        with deferred_interrupts():
-            tracking.log_metrics(self.client, self.run_id, metrics, step)
+        self._call("log the pre-training's metrics", tracking.log_metrics, self.client,
+                   self.run_id, metrics, step)
 
     def finish(self, checkpoint: Path) -> None:
-        with deferred_interrupts():
-            self.client.set_tag(self.run_id, "checkpoint", str(checkpoint))
-            self.client.set_terminated(self.run_id)
+        self._call("tag the pre-training's run", self.client.set_tag, self.run_id, "checkpoint",
+                   str(checkpoint))
+        self._call("end the pre-training's run", self.client.set_terminated, self.run_id)
 
     def killed(self) -> None:
-        with deferred_interrupts():
-            self.client.set_terminated(self.run_id, status="KILLED")
+        """Best effort, on the way out of a failed or stopped pre-training: its own error is the
+        one to report."""
+        try:
+            self._call("mark the pre-training's run killed", self.client.set_terminated,
+                       self.run_id, "KILLED")
+        except tracking.TrackingError as e:
+            log.warning("%s", e)
 
 
 def load_pool(cfg: Config) -> tuple[FrameArrays, FrameArrays]:

@@ -176,6 +176,26 @@ def measurement_metrics(measurements, job_scene: str) -> list[tuple[dict[str, fl
     return out
 
 
+def retried(uri: str, what: str, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``, a call to the store at ``uri``, tried :data:`RETRIES` times; then
+    a :class:`TrackingError` says which server failed at ``what``."""
+    wait = RETRY_WAIT_S
+    for attempt in range(RETRIES):
+        try:
+            with deferred_interrupts():  # a stop inside the store's client could be lost
+                return fn(*args, **kwargs)
+        except Exception as e:  # noqa: BLE001 - any store failure: retried, then reported
+            if attempt == RETRIES - 1:
+                reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else \
+                    type(e).__name__
+                raise TrackingError(
+                    f"MLflow tracking at {uri} failed to {what} ({reason}); the finished "
+                    "work is saved: rerun the same command to resume"
+                ) from None
+            time.sleep(wait)
+            wait *= 2
+
+
 class Tracker:
     """The MLflow side of one ``scenecl run``: its parent run and the nested runs of its jobs.
 
@@ -192,21 +212,7 @@ class Tracker:
         self.parent_id = self._retry("find or create the run", self._parent)
 
     def _retry(self, what: str, fn, *args, **kwargs):
-        wait = RETRY_WAIT_S
-        for attempt in range(RETRIES):
-            try:
-                with deferred_interrupts():  # a stop inside the store's client could be lost
-                    return fn(*args, **kwargs)
-            except Exception as e:  # noqa: BLE001 - any store failure: retried, then reported
-                if attempt == RETRIES - 1:
-                    reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else \
-                        type(e).__name__
-                    raise TrackingError(
-                        f"MLflow tracking at {self.uri} failed to {what} ({reason}); the "
-                        "finished jobs are saved: rerun the same command to resume"
-                    ) from None
-                time.sleep(wait)
-                wait *= 2
+        return retried(self.uri, what, fn, *args, **kwargs)
 
     def _search(self, filter_string: str):
         scoped = f"tags.`{RUN_NAME_TAG}` = '{self.run_name}' and {filter_string}"

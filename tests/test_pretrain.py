@@ -114,3 +114,28 @@ def test_killed_run_resumes_from_last(smoke_cfg, tmp_path, monkeypatch):
         [h["train_loss"] for h in reference["metrics"]["history"]], rel=1e-5)
     for k, v in reference["state_dict"].items():
         torch.testing.assert_close(resumed["state_dict"][k], v, rtol=1e-4, atol=1e-5)
+
+
+def test_the_pretraining_run_retries_its_store_then_says_which_failed(tmp_path, monkeypatch,
+                                                                        caplog):
+    from servers import free_port
+
+    from scenecl.benchmark import tracking
+
+    monkeypatch.setattr(tracking, "RETRY_WAIT_S", 0.01)
+    cfg = load_config("smoke", [f"runs_dir={tmp_path / 'runs'}"])
+    # a gone run (a rerun after the store lost it) is not resumed: a new run takes its place
+    run = pretrain.PretrainRun(cfg, "k", run_id="0" * 32)
+    assert run.run_id != "0" * 32 and "is gone" in caplog.text
+    # a store that does not answer: one TrackingError naming it, after the retries
+    uri = f"http://127.0.0.1:{free_port()}"
+    calls, real = [], tracking.experiment_id
+    monkeypatch.setattr(tracking, "experiment_id", lambda *a: calls.append(a) or real(*a))
+    cfg.tracking.uri = uri
+    with pytest.raises(tracking.TrackingError, match=f"MLflow tracking at {uri} failed to open"):
+        pretrain.PretrainRun(cfg, "k", None)
+    assert len(calls) == tracking.RETRIES
+    # marking a failed pre-training's run killed is best effort: its own error is reported
+    run.uri, run.client = uri, tracking.client(uri)
+    run.killed()
+    assert "failed to mark the pre-training's run killed" in caplog.text

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from servers import free_port, start_mlflow_server, stop
+from servers import free_port, killed_on_exit, start_mlflow_server, stop
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
@@ -85,10 +85,11 @@ def test_an_interrupted_force_never_mixes_two_configs(cfg_file, tmp_path):
     # --force with another config, killed after its first job
     proc = subprocess.Popen(cli(path, "adapt.epochs=2", "--force"), stdout=subprocess.PIPE,
                             text=True)
-    wait_for(lambda: any(r["config_hash"] != old_hash for r in records(run_dir)), proc,
-             "a job of the new config finished")
-    proc.kill()
-    out = proc.communicate(timeout=60)[0]
+    with killed_on_exit(proc):
+        wait_for(lambda: any(r["config_hash"] != old_hash for r in records(run_dir)), proc,
+                 "a job of the new config finished")
+        proc.kill()
+        out = proc.communicate(timeout=60)[0]
     assert "--force: moved the earlier" in out
     aside = [p for p in run_dir.parent.iterdir() if p.name.startswith("smoke.replaced-")]
     assert len(aside) == 1 and {r["config_hash"] for r in records(aside[0])} == {old_hash}
@@ -135,9 +136,11 @@ def test_sigterm_stops_cleanly_and_marks_the_runs_killed(cfg_file):
     cfg, path = cfg_file
     run_dir = Path(cfg.runs_dir) / "smoke"
     proc = subprocess.Popen(cli(path), stderr=subprocess.PIPE, text=True)
-    wait_for(lambda: len(list((run_dir / "jobs").glob("*.json"))) >= 1, proc, "a job finished")
-    proc.send_signal(signal.SIGTERM)
-    err = proc.communicate(timeout=120)[1]
+    with killed_on_exit(proc):
+        wait_for(lambda: len(list((run_dir / "jobs").glob("*.json"))) >= 1, proc,
+                 "a job finished")
+        proc.send_signal(signal.SIGTERM)
+        err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 130, err
     assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
     client = MlflowClient(f"sqlite:///{Path(cfg.runs_dir).resolve() / 'mlflow.db'}")
@@ -186,10 +189,11 @@ def test_losing_the_tracking_server_is_one_line_and_the_rerun_resumes(cfg_file, 
         run_dir = Path(cfg.runs_dir) / "smoke"
         proc = subprocess.Popen(cli(path, "--tracking-uri", uri), stderr=subprocess.PIPE,
                                 text=True)
-        wait_for(lambda: len(list((run_dir / "jobs").glob("*.json"))) >= 1, proc,
-                 "a job finished")
-        stop(server)
-        err = proc.communicate(timeout=300)[1]
+        with killed_on_exit(proc):
+            wait_for(lambda: len(list((run_dir / "jobs").glob("*.json"))) >= 1, proc,
+                     "a job finished")
+            stop(server)
+            err = proc.communicate(timeout=300)[1]
         assert proc.returncode == 2, err
         one_line_error(err, f"MLflow tracking at {uri}", "rerun the same command to resume")
         server = start_mlflow_server(store, port)

@@ -7,6 +7,7 @@ import time
 
 import psutil
 import pytest
+from servers import killed_on_exit
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
@@ -202,11 +203,12 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path):
     proc = subprocess.Popen(cmd)
     jobs = tmp_path / "runs" / "killed" / "jobs"
     deadline = time.time() + 240
-    while time.time() < deadline and len(list(jobs.glob("*.json"))) < 2:
-        time.sleep(0.2)
-        assert proc.poll() is None, "the run ended before it could be killed"
-    proc.kill()
-    proc.wait()
+    with killed_on_exit(proc):
+        while time.time() < deadline and len(list(jobs.glob("*.json"))) < 2:
+            time.sleep(0.2)
+            assert proc.poll() is None, "the run ended before it could be killed"
+        proc.kill()
+        proc.wait()
     assert len(list(jobs.glob("*.json"))) < len(plan(cfg, resolve_all(cfg)))
     assert subprocess.run(cmd, timeout=600).returncode == 0
     resumed = read_rows(tmp_path / "results" / "killed" / "metrics.csv")

@@ -130,9 +130,10 @@ tracking:
   uri: null
   experiment: null
 executor:
-  kind: ray
+  kind: local
   address: null
   cpus_per_job: 1
+  workers: null
   gpus_per_job: 0.0
   max_retries: 2
   on_error: stop

@@ -111,3 +111,15 @@ def test_cuda_without_a_gpu_is_a_config_error(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(ConfigError, match="use device=auto"):
         resolve_device("cuda")
+
+
+def test_overrides_may_follow_the_options_of_any_command():
+    from scenecl.benchmark.cli import parse_args
+
+    args = parse_args(["bench", "executor", "a.b=1", "--config", "smoke", "c=[x]", "--repeats",
+                       "1"])
+    assert (args.target, args.config, args.repeats) == ("executor", "smoke", 1)
+    assert args.overrides == ["a.b=1", "c=[x]"]
+    assert parse_args(["run", "--config", "smoke", "seeds=[1]"]).overrides == ["seeds=[1]"]
+    with pytest.raises(SystemExit):
+        parse_args(["bench", "executor", "--config", "smoke", "not-an-override"])

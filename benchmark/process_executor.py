@@ -48,11 +48,11 @@ def local_workers(cfg: Config) -> int:
     if resolve_device(cfg.device).type != "cpu":
         return 1  # one GPU: the jobs take turns on it
     by_cores = len(os.sched_getaffinity(0)) // ex.cpus_per_job
-    by_memory = int(psutil.virtual_memory().available // (ex.memory_per_job_gb * 2**30))
+    available = psutil.virtual_memory().available
+    by_memory = int(available // (ex.memory_per_job_gb * 2**30))
     if by_memory < by_cores:
         log.info("%d workers, not %d: %.0f GiB of memory available, executor.memory_per_job_gb "
-                 "is %g", max(1, by_memory), by_cores, psutil.virtual_memory().available / 2**30,
-                 ex.memory_per_job_gb)
+                 "is %g", max(1, by_memory), by_cores, available / 2**30, ex.memory_per_job_gb)
     return max(1, min(by_cores, by_memory))
 
 

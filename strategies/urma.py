@@ -62,7 +62,8 @@ def confident_pseudo_labels(prob: torch.Tensor, top: float) -> torch.Tensor:
     # One stable sort by class, then confidence. Confidences are positive float32, whose bit
     # patterns order as their values: class << 32 | bits is an exact int64 key, sorted ~5×
     # faster on the CPU than the float64 key 2·class + confidence (the same order).
-    order = torch.argsort((cls << 32) | score.contiguous().view(torch.int32).long(), stable=True)
+    bits = score.float().contiguous().view(torch.int32).long()  # float32 (exact) under autocast
+    order = torch.argsort((cls << 32) | bits, stable=True)
     counts = torch.bincount(cls, minlength=prob.shape[1])
     first = torch.cumsum(counts, 0) - counts  # position of each class's block in `order`
     cls_sorted = cls[order]

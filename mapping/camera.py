@@ -76,8 +76,16 @@ def is_valid_pose(pose: np.ndarray | None) -> bool:
     pose = np.asarray(pose, dtype=np.float64)
     if pose.shape != (4, 4) or not np.isfinite(pose).all():
         return False
+    # np.allclose's tests (|a - b| <= atol + rtol |b|, rtol 1e-5) written out: a call per frame
     R = pose[:3, :3]
-    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-3) and np.allclose(pose[3], (0, 0, 0, 1)))
+    return bool((np.abs(R @ R.T - _EYE3) <= _RIGID_TOL).all()
+                and (np.abs(pose[3] - _LAST_ROW) <= _LAST_ROW_TOL).all())
+
+
+_EYE3 = np.eye(3)
+_RIGID_TOL = 1e-3 + 1e-5 * _EYE3  # R R^T = I within 1e-3
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_LAST_ROW_TOL = 1e-8 + 1e-5 * _LAST_ROW  # np.allclose's default atol
 
 
 def world_to_camera(pose_c2w: np.ndarray) -> np.ndarray:

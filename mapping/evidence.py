@@ -9,7 +9,7 @@ Storage (:class:`ClassCounts`): only voxels that received a label get a row of 4
 An Open3D hash map keyed by 8x8x8-voxel blocks holds, per block, a table of 512 slot numbers
 (0 = no evidence); slot ``s`` is row ``s`` of a growing ``(slots, 40)`` uint16 array, and of a
 ``(slots,)`` count of the frames that observed the voxel (multi-view consistency). Memory is
-about 92 bytes per labelled voxel (counts, frame count and an 8-byte scratch index) plus 2 KiB
+about 92 bytes per labelled voxel (counts, frame count and an 8-byte vote total) plus 2 KiB
 per block, instead of 80 bytes for every voxel of the TSDF's truncation band.
 """
 
@@ -98,9 +98,8 @@ class ClassCounts:
         )
         self._counts = np.zeros((max(int(slot_capacity), 16), NUM_CLASSES), np.uint16)
         self._frames = np.zeros(len(self._counts), np.uint32)  # add calls (frames) per slot
+        self._total = np.zeros(len(self._counts), np.int64)  # votes per slot (overflow check)
         self._used = 1  # slot 0 means "no evidence"
-        self._owner = np.empty(0, np.intp)  # scratch for grouping by slot
-        self._arange = np.arange(0, dtype=np.intp)
 
     # -- bookkeeping ------------------------------------------------------------------------
     @property
@@ -113,10 +112,10 @@ class ClassCounts:
         return self._blocks.size()
 
     def memory_bytes(self) -> int:
-        """Bytes held: count rows and their grouping index (allocated), block slot tables and
+        """Bytes held: count rows, frame counts and vote totals (allocated), block slot tables and
         keys (hash capacity). Per-frame work arrays are not part of the map."""
         per_block = BLOCK_VOXELS * 4 + 3 * 4
-        return int(self._counts.nbytes + self._frames.nbytes + self._owner.nbytes
+        return int(self._counts.nbytes + self._frames.nbytes + self._total.nbytes
                    + self._blocks.capacity() * per_block)
 
     def _slot_table(self) -> np.ndarray:
@@ -127,12 +126,11 @@ class ClassCounts:
         need = self._used + n
         if need > len(self._counts):
             cap = max(need, int(len(self._counts) * 1.5))
-            grown = np.zeros((cap, NUM_CLASSES), np.uint16)
-            grown[: self._used] = self._counts[: self._used]
-            self._counts = grown
-            frames = np.zeros(cap, np.uint32)
-            frames[: self._used] = self._frames[: self._used]
-            self._frames = frames
+            for name in ("_counts", "_frames", "_total"):
+                old = getattr(self, name)
+                grown = np.zeros((cap, *old.shape[1:]), old.dtype)
+                grown[: self._used] = old[: self._used]
+                setattr(self, name, grown)
 
     # -- voxel → slot ---------------------------------------------------------------------
     @staticmethod
@@ -217,60 +215,38 @@ class ClassCounts:
         majority; old evidence fades slightly, like a forgetting factor).
         """
         slots = self._slots(vox, create=True)
-        n = len(slots)
-        if n == 0:
+        if len(slots) == 0:
             return
-        labels = labels.astype(np.intp)
-        weights = np.ones(n, np.intp) if weights is None else weights.astype(np.intp)
-        # Group the observations by slot without sorting: each slot's last writer owns it.
-        if len(self._owner) < len(self._counts):
-            self._owner = np.empty(len(self._counts), np.intp)
-        if len(self._arange) < n:
-            self._arange = np.arange(max(n, 2 * len(self._arange)), dtype=np.intp)
-        order = self._arange[:n]
-        self._owner[slots] = order
-        rep = self._owner.take(slots)
-        owns = rep == order
-        first = np.flatnonzero(owns)
-        group = np.cumsum(owns, dtype=np.intp)
-        group -= 1
-        group = group.take(rep)
-        touched = slots.take(first)
-        self._frames[touched] += 1  # touched slots are distinct
-        # Most voxels see one label per frame: add those sums with 1-D operations and keep the
-        # full 40-class update for voxels with several labels or about to overflow.
-        main_label = labels.take(first)
-        same = labels == main_label.take(group)
-        main = np.bincount(group, weights=np.where(same, weights, 0), minlength=len(touched))
-        main = main.astype(np.intp)
-        flat = self._counts.reshape(-1)
-        at = touched * NUM_CLASSES + main_label - 1
-        new = flat.take(at) + main
-        careful = new > COUNT_MAX
-        if not same.all():
-            careful[group[~same]] = True
-        easy = np.flatnonzero(~careful)
-        flat[at.take(easy)] = new.take(easy)
-        if len(easy) < len(careful):
-            self._add_dense(touched, group, labels, weights, careful)
+        labels = np.asarray(labels).astype(np.intp, copy=False)
+        weights = (np.ones(len(slots), np.int64) if weights is None
+                   else np.asarray(weights).astype(np.int64))
+        self._frames[slots] += 1  # a repeated index is written once: one per touched voxel
+        # Unbuffered scatter-adds (no grouping by voxel): the vote total first, so that only
+        # voxels whose total passes 65535, the only ones a count can overflow in, need care.
+        np.add.at(self._total, slots, weights)
+        at = slots * NUM_CLASSES + labels - 1
+        if self._total[: self._used].max() > COUNT_MAX:
+            big = self._total.take(slots) > COUNT_MAX
+            if big.any():
+                self._add_halving(slots[big], labels[big], weights[big])
+                easy = np.flatnonzero(~big)
+                at, weights = at.take(easy), weights.take(easy)
+        np.add.at(self._counts.reshape(-1), at, weights.astype(np.uint16))
 
-    def _add_dense(self, touched, group, labels, weights, careful) -> None:
-        """Full-histogram update of the ``careful`` groups, halving rows that would overflow."""
-        rows = np.flatnonzero(careful)
-        local = np.full(len(careful), -1, np.intp)
-        local[rows] = np.arange(len(rows))
-        sel = np.flatnonzero(careful.take(group))
+    def _add_halving(self, slots, labels, weights) -> None:
+        """Full-histogram update of the voxels of ``slots``, halving rows that would overflow."""
+        rows, inverse = np.unique(slots, return_inverse=True)
         hist = np.bincount(
-            local.take(group.take(sel)) * NUM_CLASSES + labels.take(sel) - 1,
-            weights=weights.take(sel),
+            inverse * NUM_CLASSES + labels - 1, weights=weights,
             minlength=len(rows) * NUM_CLASSES,
         ).reshape(len(rows), NUM_CLASSES)
-        new = self._counts[touched.take(rows)] + hist.astype(np.intp)
+        new = self._counts[rows] + hist.astype(np.int64)
         over = new.max(axis=1) > COUNT_MAX
         while over.any():
             new[over] = (new[over] + 1) // 2
             over = new.max(axis=1) > COUNT_MAX
-        self._counts[touched.take(rows)] = new
+        self._counts[rows] = new
+        self._total[rows] = new.sum(axis=1)
 
     def lookup(self, vox: np.ndarray) -> np.ndarray:
         """``(N, 40)`` uint16 counts of ``(3, N)`` integer voxels (zeros where unknown)."""

@@ -147,7 +147,9 @@ class SemanticVolume:
         if depth.ndim != 2:
             raise ValueError(f"depth must be a 2-D array in metres, got shape {depth.shape}")
         K = as_intrinsic(depth_intrinsic, "depth_intrinsic")
-        valid = np.isfinite(depth) & (depth >= self.depth_min) & (depth <= self.depth_max)
+        # NaN and infinities fail a comparison: no separate finiteness pass. 0 is missing
+        # depth also when depth_min is 0 (tiny: the smallest normal float32 above 0).
+        valid = (depth >= (self.depth_min or np.finfo(np.float32).tiny)) & (depth <= self.depth_max)
         if not valid.any():
             return False
         depth = np.where(valid, depth, np.float32(0.0))
@@ -189,7 +191,9 @@ class SemanticVolume:
         # Label under each depth pixel's centre; index -1 (outside) reads the appended 0.
         to_label = pixel_correspondence(K, depth.shape, K_label, labels.shape)
         lab = np.append(labels.ravel(), np.uint8(0)).take(to_label)
-        lab[~valid.ravel() | (lab > NUM_CLASSES)] = 0
+        np.multiply(lab, valid.ravel(), out=lab)
+        if lab.max() > NUM_CLASSES:
+            lab[lab > NUM_CLASSES] = 0
         # Surface voxel of every pixel, coordinate by coordinate: (R / s) (z * ray) + t / s.
         # Work arrays are kept between frames: fresh large temporaries cost page faults.
         b = self._buffers(depth.shape)
@@ -215,8 +219,7 @@ class SemanticVolume:
         keep = np.flatnonzero(lab.take(starts))
         starts, lengths = starts.take(keep), lengths.take(keep)
         if len(starts):
-            run_vox = np.stack([vox[i].take(starts) for i in range(3)])
-            self.counts.add(run_vox, lab.take(starts), lengths)
+            self.counts.add(vox.take(starts, axis=1), lab.take(starts), lengths)
 
     def stride_for(self, K: np.ndarray) -> int:
         """Pixel stride of the class votes for a depth camera ``K`` (see ``label_stride``)."""

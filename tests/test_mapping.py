@@ -263,6 +263,55 @@ def test_counts_saturate_by_halving_and_keep_the_majority():
     np.testing.assert_array_equal(coords, [[3, -2, 7]])
 
 
+def test_counts_equal_a_per_voxel_histogram_with_halving():
+    """The vectorised add against the rule it implements, voxel by voxel: a frame adds its
+    histogram of votes to each voxel it touches (halving the row while a count would pass
+    65535) and counts one observing frame per voxel, however many votes it sent."""
+    rng = np.random.default_rng(1)
+    store = evidence.ClassCounts(VOXEL, block_capacity=16, slot_capacity=16)  # both must grow
+    ref_counts: dict[tuple, np.ndarray] = {}
+    ref_frames: dict[tuple, int] = {}
+    for frame in range(12):
+        n = int(rng.integers(1, 400))
+        vox = rng.integers(-20, 20, size=(3, n)).astype(np.int32)  # repeats within a frame
+        vox[:, : n // 2] = rng.integers(-2, 2, size=(3, n // 2))  # and across frames
+        labels = rng.integers(1, 41, size=n)
+        weights = rng.integers(1, 4, size=n)
+        if frame in (5, 9):  # push some voxels past 65535: halving
+            weights[:3] = 40000
+        store.add(vox, labels, weights)
+        frame_hist: dict[tuple, np.ndarray] = {}
+        for v, c, w in zip(map(tuple, vox.T), labels, weights, strict=True):
+            frame_hist.setdefault(v, np.zeros(40, np.int64))[c - 1] += w
+        for v, hist in frame_hist.items():
+            row = ref_counts.get(v, np.zeros(40, np.int64)) + hist
+            while row.max() > 65535:
+                row = (row + 1) // 2
+            ref_counts[v] = row
+            ref_frames[v] = ref_frames.get(v, 0) + 1
+    coords, counts, frames = store.voxels(with_frames=True)
+    assert len(coords) == len(ref_counts) == store.voxel_count
+    got = {tuple(c): (k, f) for c, k, f in zip(coords.tolist(), counts, frames, strict=True)}
+    assert any(k.max() > 30000 for k, _ in got.values())  # halving was reached
+    for v, row in ref_counts.items():
+        np.testing.assert_array_equal(got[v][0], row, err_msg=str(v))
+        assert got[v][1] == ref_frames[v]
+    np.testing.assert_array_equal(store.lookup(np.array(list(ref_counts)).T.astype(np.int32)),
+                                  np.array(list(ref_counts.values())))
+
+
+def test_missing_depth_casts_no_vote_with_depth_min_zero(box_frames):
+    depth, K, pose, lab, K_lab = box_frames[0]
+    holes = depth.copy()
+    holes[:, : holes.shape[1] // 2] = 0.0  # the left half missing
+    vol = SemanticVolume(voxel_size=VOXEL, depth_min=0.0, device="cpu")
+    vol.integrate(holes, K, pose, lab, K_lab)
+    camera = evidence.voxel_indices(pose[:3, 3][None], VOXEL)
+    assert not vol.counts.lookup(camera).any()  # z = 0 would vote at the camera centre
+    _, counts = vol.labelled_voxels()
+    assert 0 < counts.sum() <= (holes > 0).sum()
+
+
 def test_render_reproduces_the_box_labels(box_frames, box_volume):
     renderer = PseudoLabelRenderer(box_volume)
     K_r = scale_intrinsics(K_DEPTH, DEPTH_SIZE, LABEL_SIZE)  # the depth camera's view

@@ -188,11 +188,11 @@ def _print_table(r: dict) -> None:
     rows = [
         ("semantic integrate (ours)", f"{r['integrate_ms_median']:.2f} ms", "<= 25 ms"),
         ("Open3D TSDF-only integrate", f"{r['open3d_tsdf_ms_median']:.2f} ms", ""),
-        ("  ratio", f"{r['integrate_ratio']:.2f}x", "<= 3x"),
+        ("  ratio", f"{r['integrate_ratio']:.2f}x", "<= 1.5x"),
         ("pseudo-label render", f"{r['render_fps']:.1f} fps ({r['render_ms_median']:.2f} ms)",
          ">= 50 fps"),
         ("bare ray cast", f"{r['raycast_fps']:.1f} fps ({r['raycast_ms_median']:.2f} ms)", ""),
-        ("  ratio", f"{r['render_ratio']:.2f}x", "<= 1.5x"),
+        ("  ratio", f"{r['render_ratio']:.2f}x", "<= 1.1x"),
         ("map memory", f"{r['map_bytes'] / 1e6:.1f} MB ({r['voxels']} labelled voxels)",
          "<= 60 MB"),
         ("GT-Pse accuracy / defined", f"{r['gt_pse_accuracy']:.1%} / {r['gt_pse_defined']:.1%}",

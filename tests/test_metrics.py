@@ -209,3 +209,46 @@ def test_evaluate_checkpoint(smoke_cfg, capsys):
     s = _evaluate(capsys, checkpoint=str(ensure_pretrained(smoke_cfg)), scene=str(scene.dir))
     assert s["frames"] == len(scene.frames) and s["coverage"] == 1.0
     assert 0.0 < s["accuracy"] <= 1.0 and 0.0 < s["miou"] <= 1.0
+
+
+def test_scores_are_cached_by_weights_frames_and_threads(smoke_cfg, tmp_path, monkeypatch):
+    """A network scored once on the same frames, with the same device kind and thread count,
+    reads its scores back (the same Measurement); any of the four changed is scored anew."""
+    from dataclasses import replace
+
+    from scenecl.benchmark.checkpoint import model_from_checkpoint
+    from scenecl.benchmark.data.frames import FrameStore
+    from scenecl.benchmark.pipeline import evaluation
+    from scenecl.benchmark.pretrain import ensure_pretrained
+
+    model, _ = model_from_checkpoint(ensure_pretrained(smoke_cfg), "cpu")
+    pool = FrameStore(smoke_cfg).pretrain("test")
+    assert pool.key  # read from the frame cache
+    stream = evaluation.EvalStream("pretrain_test", "pretrain", pool.images, pool.labels, pool.key)
+    scored = []
+    real = evaluation.score_model
+    monkeypatch.setattr(evaluation, "score_model",
+                        lambda *a, **k: scored.append(1) or real(*a, **k))
+    cache = tmp_path / "scores"
+    kw = dict(strategy="pretrained", round=0, selection="last", device="cpu", cache_dir=cache)
+    first = evaluation.evaluate(model, [stream], **kw)
+    again = evaluation.evaluate(model, [stream], **kw)
+    assert len(scored) == 1 and again == first
+    assert all(isinstance(i, int) for i in again[0].scores["per_class_iou"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(threads + 1)
+    try:
+        evaluation.evaluate(model, [stream], **kw)
+    finally:
+        torch.set_num_threads(threads)
+    assert len(scored) == 2
+    evaluation.evaluate(model, [replace(stream, frames_key="")], **kw)  # not cacheable
+    assert len(scored) == 3 and len(list(cache.iterdir())) == 2
+    with torch.no_grad():
+        next(model.parameters()).add_(1e-3)
+    evaluation.evaluate(model, [stream], **kw)
+    assert len(scored) == 4
+    for path in cache.iterdir():  # unreadable entries: scored again
+        path.write_text("{not json")
+    evaluation.evaluate(model, [stream], **kw)
+    assert len(scored) == 5

@@ -54,6 +54,7 @@ class FrameArrays:
     poses: np.ndarray  # (N, 4, 4) float64 camera-to-world
     refs: list[FrameRef]
     issues: dict[str, dict[str, int]] = field(default_factory=dict)
+    key: str = ""  # the frame cache's key (its folder); "" for frames not read from it
 
     def __len__(self) -> int:
         return len(self.refs)
@@ -149,6 +150,7 @@ def _cached_frames(folder: Path) -> FrameArrays:
         poses=np.load(folder / "poses.npy"),
         refs=kept,
         issues=report["issues"],
+        key=folder.name,
     )
 
 
@@ -174,7 +176,7 @@ def _decode_all(refs: list[FrameRef], size: tuple[int, int], folder: Path, on_ba
     kept = [r for r, k in zip(refs, ok, strict=True) if k]
     issues, warnings = _issues(refs, ok, desc)
     _warn(warnings)
-    arrays = FrameArrays(images[ok], labels[ok], poses[ok], kept, issues)
+    arrays = FrameArrays(images[ok], labels[ok], poses[ok], kept, issues, key=folder.name)
 
     # A whole folder appears at once (atomic_path replaces single files only).
     tmp = temp_path(folder)

@@ -148,10 +148,15 @@ def eval_streams(cfg: Config, job: Job, env: JobEnv) -> list[EvalStream]:
     streams = []
     for s in scenes:
         test = env.frames.scene(s).test
-        streams.append(EvalStream("test", s, test.images, test.labels))
+        streams.append(EvalStream("test", s, test.images, test.labels, test.key))
     pool = env.frames.pretrain("test")
-    streams.append(EvalStream("pretrain_test", "pretrain", pool.images, pool.labels))
+    streams.append(EvalStream("pretrain_test", "pretrain", pool.images, pool.labels, pool.key))
     return streams
+
+
+def scores_cache(cfg: Config) -> Path:
+    """Where networks' scores are cached (:func:`evaluate`)."""
+    return Path(cfg.data.cache_dir) / "scores"
 
 
 def label_with(cfg: Config, frames: SceneFrames, model, device) -> PseudoLabels:
@@ -212,7 +217,7 @@ def reference_job(cfg: Config, job: Job, inputs: JobInputs, env: JobEnv) -> JobR
     frames = env.frames.scene(job.scene)
     n = {"train_frames": len(frames.adapt), "test_frames": len(frames.test)}
     ms = evaluate(model, eval_streams(cfg, job, env), strategy=PRETRAINED, round=0,
-                  selection=LAST, device=env.device, cost=n)
+                  selection=LAST, device=env.device, cost=n, cache_dir=scores_cache(cfg))
     pl = label_with(cfg, frames, model, env.device)
     gt = label_with(cfg, frames, None, env.device)
     ms += pseudo_label_measurements(pl, strategy=PRETRAINED, round=0, scene=job.scene, cost=n)
@@ -268,7 +273,7 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
         model.load_state_dict(adapted.states[selection])
         ms += evaluate(model, eval_streams(cfg, job, env), strategy=job.strategy,
                        round=job.round, selection=selection, device=env.device, step=step,
-                       cost=cost)
+                       cost=cost, cache_dir=scores_cache(cfg))
     save_checkpoint(outputs.checkpoint, model, cfg.model, tuple(cfg.data.image_size),
                     config=cfg.to_dict(), epoch=job.round,
                     metrics={m.stream: m.scores["accuracy"] for m in ms})

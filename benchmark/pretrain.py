@@ -33,7 +33,7 @@ from scenecl.benchmark.checkpoint import (
 from scenecl.benchmark.config import Config, load_config
 from scenecl.benchmark.data.cache import FrameArrays, load_frames
 from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
-from scenecl.benchmark.data.splits import adaptation_split, pretrain_split
+from scenecl.benchmark.data.splits import adaptation_split, pool_exclusions, pretrain_split
 from scenecl.benchmark.device import configure_threads, resolve_device, seed_everything
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.evaluate import score_model
@@ -57,8 +57,7 @@ def pretrain_key(cfg: Config) -> str:
     # adaptation-only settings and the cache location do not change the pool or the training
     for k in ("frame_step", "adapt_fraction", "cache_dir"):
         data.pop(k)
-    if data["pretrain_scenes"] != "rest":  # the adaptation scenes only matter by exclusion
-        data.pop("scenes")
+    data["scenes"] = pool_exclusions(cfg)  # the adaptation scenes only matter by exclusion
     model = dict(d["model"])
     model.pop("pretrained_checkpoint")
     pre = dict(d["pretrain"])

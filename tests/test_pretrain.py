@@ -32,12 +32,13 @@ def test_poly_lr():
 
 def test_cache_key_ignores_adaptation_settings():
     base = load_config("configs/smoke.yaml")
+    # a subset of the generated adaptation scenes leaves the pool as it is: the same network
     same = load_config("configs/smoke.yaml", ["data.frame_step=3", "adapt.epochs=7",
                                               "data.cache_dir=/elsewhere",
-                                              "pretrain.num_workers=2"])
+                                              "pretrain.num_workers=2", "data.scenes=[scene0000]"])
     assert pretrain_key(base) == pretrain_key(same)
     for change in ("pretrain.lr=0.01", "model.aux=true", "data.image_size=[32,64]",
-                   "synthetic.seed=1", "data.scenes=[scene0000]"):
+                   "synthetic.seed=1", "data.scenes=[scene0000,scene0010]"):  # a pool room
         assert pretrain_key(load_config("configs/smoke.yaml", [change])) != pretrain_key(base)
 
 

@@ -274,3 +274,16 @@ def test_a_tampered_manifest_is_detected(pool, tmp_path, tamper):
         pretrain_split(cfg)
     path.unlink()  # as the message says: deleting it rebuilds it
     assert pretrain_split(cfg)[0] and path.is_file()
+
+
+def test_subset_runs_of_the_generated_scenes_share_the_pool_manifest():
+    # the generated adaptation scenes are never in the pool: leaving some out changes nothing
+    base = load_config("configs/smoke.yaml")
+    subset = load_config("configs/smoke.yaml", ["data.scenes=[scene0001]"])
+    assert manifest_path(subset) == manifest_path(base)
+    adapt_on_a_pool_room = load_config("configs/smoke.yaml", ["data.scenes=[scene0000,scene0010]"])
+    assert manifest_path(adapt_on_a_pool_room) != manifest_path(base)
+    on_scannet = ["data.source=scannet"]  # there every adaptation scene leaves the pool
+    scannet = load_config("configs/smoke.yaml", on_scannet)
+    scannet_subset = load_config("configs/smoke.yaml", [*on_scannet, "data.scenes=[scene0001]"])
+    assert manifest_path(scannet_subset) != manifest_path(scannet)

@@ -86,8 +86,28 @@ def _checksum(train: list, test: list) -> str:
     return hashlib.sha256(json.dumps([train, test]).encode()).hexdigest()
 
 
+def pool_exclusions(cfg: Config) -> list[str]:
+    """The adaptation scenes whose leaving changes the pre-training pool: with
+    ``pretrain_scenes: rest`` each of ``data.scenes``, except the synthetic benchmark's generated
+    adaptation scenes (``scene0000`` … in the generator's plan), which are never in it
+    (:func:`_shifted`). Runs on a subset of those share the default's pool, manifest and
+    pre-trained network."""
+    d = cfg.data
+    if d.pretrain_scenes != "rest":
+        return []
+    if d.source == "synthetic":
+        generated = {f"scene{i:04d}" for i in range(cfg.synthetic.adaptation_scenes)}
+        return [s for s in d.scenes if s not in generated]
+    return list(d.scenes)
+
+
+SPLIT_VERSION = 2  # 2: the generated adaptation scenes never in the pool; keyed by the pool
+
+
 def manifest_path(cfg: Config) -> Path:
-    key = cfg.hash("data")
+    data = cfg.to_dict()["data"] | {"scenes": pool_exclusions(cfg)}
+    blob = json.dumps([SPLIT_VERSION, data], sort_keys=True).encode()
+    key = hashlib.sha256(blob).hexdigest()[:12]
     return Path(cfg.data.cache_dir) / "splits" / f"pretrain-{key}.json"
 
 

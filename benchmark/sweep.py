@@ -76,6 +76,15 @@ def link_pool(src: Path, dst: Path) -> None:
         tmp.rename(dst / "scans" / seq.name)
 
 
+def share_pool(roots: list[Path], dst: Path) -> None:
+    """Link into ``dst`` the pool of every other root in ``roots`` that has data: the first
+    setting of a sweep renders the pool, the others (the default's base data set too) link it."""
+    for src in dict.fromkeys(roots):
+        if src != dst and (src / "scans").is_dir():
+            (dst / "scans").mkdir(parents=True, exist_ok=True)
+            link_pool(src, dst)
+
+
 # -- report ---------------------------------------------------------------------------------
 GAINS = (  # (label, A, B, block, stream of the metrics rows when not in the table)
     ("1-Pse − 1-Pred, adaptation frames", "1-Pse", "1-Pred", "adapt"),
@@ -215,12 +224,12 @@ def cli(args) -> int:
     uri = tracking_uri(base, args.tracking_uri)
     check_reachable(uri)
     runs = {}
+    roots = [Path(base.data.root)]  # data roots that may hold the pool: the base's, then each run's
     for setting, cfg in cfgs.items():
         print(f"shift sweep: setting {setting!r} ({cfg.synthetic.shift.model_dump()})")
-        if SETTINGS[setting] is not None and Path(base.data.root).is_dir():
-            (Path(cfg.data.root) / "scans").mkdir(parents=True, exist_ok=True)
-            link_pool(Path(base.data.root), Path(cfg.data.root))
+        share_pool(roots, Path(cfg.data.root))
         runs[setting] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run().parent
+        roots.append(Path(cfg.data.root))
     out = write_sweep_report(Path(cfgs[settings[0]].results_dir), runs)
     print("shift sweep report: " + ", ".join(str(p) for p in out))
     return 0

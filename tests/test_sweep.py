@@ -12,6 +12,7 @@ from scenecl.benchmark.sweep import (
     SETTINGS,
     link_pool,
     setting_config,
+    share_pool,
     summarise,
     write_sweep_report,
 )
@@ -40,6 +41,20 @@ def test_the_pool_is_linked_not_rendered_again(tmp_path):
     assert sorted(p.name for p in (dst / "scans").iterdir()) == ["scene0010_00", "scene0011_00"]
     assert (dst / "scans" / "scene0010_00" / "synthetic.json").stat().st_ino == (
         src / "scans" / "scene0010_00" / "synthetic.json").stat().st_ino
+
+
+def test_each_setting_links_the_pool_an_earlier_one_rendered(tmp_path):
+    # a fresh sweep: no base data set yet; the first setting renders the pool into its root,
+    # and the default's base data set (run last) links it instead of rendering it again
+    base, first = tmp_path / "base", tmp_path / "first"
+    (first / "scans" / "scene0010_00").mkdir(parents=True)
+    (first / "scans" / "scene0010_00" / "synthetic.json").write_text("pool room")
+    share_pool([base], first)  # nothing to share yet
+    assert not base.exists()
+    share_pool([base, first], base)
+    assert (base / "scans" / "scene0010_00" / "synthetic.json").read_text() == "pool room"
+    share_pool([base, first], first)  # linking what is there already is a no-op
+    assert [p.name for p in (first / "scans").iterdir()] == ["scene0010_00"]
 
 
 def _metrics(gain: float, seeds=(0, 1, 2)) -> pd.DataFrame:

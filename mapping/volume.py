@@ -154,19 +154,27 @@ class SemanticVolume:
             return False
         depth = np.where(valid, depth, np.float32(0.0))
         pose = np.asarray(pose_c2w, dtype=np.float64)
-        self._integrate_tsdf(depth, K, pose)
+        if not self._integrate_tsdf(depth, K, pose):
+            return False
         if labels is not None:
             self._integrate_labels(depth, valid, K, pose, labels, label_intrinsic)
         self.frames_integrated += 1
         return True
 
-    def _integrate_tsdf(self, depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> None:
+    def _integrate_tsdf(self, depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> bool:
+        """Open3D's TSDF fusion of the frame; False if it touches no block (nothing fused)."""
         image = o3d.t.geometry.Image(o3c.Tensor.from_numpy(depth)).to(self.device)
         intrinsic = o3c.Tensor(K, o3c.float64)
         extrinsic = o3c.Tensor(world_to_camera(pose), o3c.float64)
         args = (1.0, self.depth_max, self.truncation_voxels)
-        blocks = self._grid.compute_unique_block_coordinates(image, intrinsic, extrinsic, *args)
+        try:
+            blocks = self._grid.compute_unique_block_coordinates(image, intrinsic, extrinsic, *args)
+        except RuntimeError as e:  # Open3D samples pixels on a grid: a few valid ones may miss it
+            if "No block is touched" in str(e):
+                return False
+            raise
         self._grid.integrate(blocks, image, intrinsic, extrinsic, *args)
+        return True
 
     def _integrate_labels(
         self,

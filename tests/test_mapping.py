@@ -232,6 +232,17 @@ def test_invalid_poses_and_empty_depth_are_skipped(box_frames):
     assert not labels.any() and not conf.any()
 
 
+def test_a_frame_with_a_few_valid_depth_pixels_is_skipped(box_frames):
+    # Open3D finds the touched blocks on a grid of sampled pixels and raises when it finds none
+    depth, K, pose, lab, K_lab = box_frames[0]
+    vol = fuse_frames(box_frames[:2], voxel_size=VOXEL, device="cpu")
+    before = (vol.num_voxels, vol.tsdf_block_count, vol.frames_integrated)
+    sparse = np.zeros_like(depth)
+    sparse[31, 41] = depth[31, 41]
+    assert vol.integrate(sparse, K, pose, lab, K_lab) is False
+    assert (vol.num_voxels, vol.tsdf_block_count, vol.frames_integrated) == before
+
+
 def test_counting_is_kimeras_bayesian_update():
     rng = np.random.default_rng(0)
     p = 0.7

@@ -135,7 +135,7 @@ class SemanticVolume:
         label_intrinsic: np.ndarray | None = None,
     ) -> bool:
         """Fuse one frame; returns False (and changes nothing) for an invalid pose or a frame
-        without valid depth.
+        without valid depth (or with so few valid pixels that Open3D's block search misses them).
 
         ``depth``: ``(h, w)`` float metres, 0 or NaN = missing. ``labels``: uint8 NYU40 ids at
         their own resolution with ``label_intrinsic`` (default: the depth intrinsics); 0 =

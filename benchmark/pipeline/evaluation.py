@@ -51,7 +51,8 @@ def evaluate(model, streams: list[EvalStream], *, strategy: str, round: int, sel
                 if source is not None and s.frames_key else None)  # fmt: skip
         scores = _read_scores(path)
         if scores is None:
-            net = net or as_inference(model)
+            if net is None:
+                net = as_inference(model)
             scores = score_model(net, s.images, s.labels, device=device).compute(
                 what=f"the {s.stream} frames of {s.eval_scene}")
             if path is not None:

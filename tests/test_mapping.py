@@ -288,8 +288,8 @@ def test_counts_equal_a_per_voxel_histogram_with_halving():
         vox[:, : n // 2] = rng.integers(-2, 2, size=(3, n // 2))  # and across frames
         labels = rng.integers(1, 41, size=n)
         weights = rng.integers(1, 4, size=n)
-        if frame in (5, 9):  # push some voxels past 65535: halving
-            weights[:3] = 40000
+        if frame in (5, 9):  # 3 x 40000 votes for one class of one voxel: halving
+            vox[:, :3], labels[:3], weights[:3] = 0, 7, 40000
         store.add(vox, labels, weights)
         frame_hist: dict[tuple, np.ndarray] = {}
         for v, c, w in zip(map(tuple, vox.T), labels, weights, strict=True):
@@ -303,7 +303,7 @@ def test_counts_equal_a_per_voxel_histogram_with_halving():
     coords, counts, frames = store.voxels(with_frames=True)
     assert len(coords) == len(ref_counts) == store.voxel_count
     got = {tuple(c): (k, f) for c, k, f in zip(coords.tolist(), counts, frames, strict=True)}
-    assert any(k.max() > 30000 for k, _ in got.values())  # halving was reached
+    assert 32768 <= got[(0, 0, 0)][0][6] <= 65535  # halved (twice: 120000 votes a frame)
     for v, row in ref_counts.items():
         np.testing.assert_array_equal(got[v][0], row, err_msg=str(v))
         assert got[v][1] == ref_frames[v]

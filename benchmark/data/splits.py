@@ -89,14 +89,15 @@ def _checksum(train: list, test: list) -> str:
 def pool_exclusions(cfg: Config) -> list[str]:
     """The adaptation scenes whose leaving changes the pre-training pool: with
     ``pretrain_scenes: rest`` each of ``data.scenes``, except the synthetic benchmark's generated
-    adaptation scenes (``scene0000`` … in the generator's plan), which are never in it
-    (:func:`_shifted`). Runs on a subset of those share the default's pool, manifest and
-    pre-trained network."""
+    adaptation scenes, which are never in it (:func:`_shifted`). Runs on a subset of those share
+    the default's pool, manifest and pre-trained network."""
     d = cfg.data
     if d.pretrain_scenes != "rest":
         return []
     if d.source == "synthetic":
-        generated = {f"scene{i:04d}" for i in range(cfg.synthetic.adaptation_scenes)}
+        from scenecl.benchmark.data.synthetic.generate import adaptation_scene_ids
+
+        generated = set(adaptation_scene_ids(cfg.synthetic))
         return [s for s in d.scenes if s not in generated]
     return list(d.scenes)
 

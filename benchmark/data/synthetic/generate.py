@@ -107,15 +107,20 @@ def sequences_of_scene(cfg: SyntheticConfig, index: int) -> int:
     return n - 1 if n > 1 and index % 3 == 1 else n
 
 
+def adaptation_scene_ids(cfg: SyntheticConfig) -> list[str]:
+    """The generated adaptation scenes (they carry the shift), ``scene0000`` on."""
+    return [f"scene{i:04d}" for i in range(cfg.adaptation_scenes)]
+
+
 def plan(cfg: SyntheticConfig) -> list[SequenceJob]:
     """All sequences of the data set: adaptation scenes first, then the pre-training pool."""
     common = dict(seed=cfg.seed, depth_size=tuple(cfg.depth_size), color_scale=cfg.color_scale,
                   noise=cfg.noise, invalid_pose_fraction=cfg.invalid_pose_fraction,
                   max_depth=cfg.max_depth)
     jobs = []
-    for i in range(cfg.adaptation_scenes):
+    for i, scene in enumerate(adaptation_scene_ids(cfg)):
         for s in range(sequences_of_scene(cfg, i)):
-            jobs.append(SequenceJob(f"scene{i:04d}_{s:02d}", "adaptation", shift=target_shift(cfg),
+            jobs.append(SequenceJob(f"{scene}_{s:02d}", "adaptation", shift=target_shift(cfg),
                                     revisit=cfg.revisit, frames=cfg.frames_per_sequence, **common))
     first = first_pretrain_scene(cfg)
     for i in range(first, first + cfg.pretrain_rooms):

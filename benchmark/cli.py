@@ -12,6 +12,7 @@ import sys
 import traceback
 
 from scenecl import __version__
+from scenecl.benchmark.allocator import keep_freed_memory
 from scenecl.benchmark.config import preset_names
 from scenecl.benchmark.errors import UserError
 
@@ -128,6 +129,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    keep_freed_memory()  # before the first large allocation: the training steps reuse it
     args = parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,

@@ -3,11 +3,13 @@ it reports a job that raised."""
 
 from __future__ import annotations
 
+from scenecl.benchmark.allocator import MALLOC_ENV
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.errors import UserError
 
-# the jobs' own progress bars stay quiet on the workers: the driver shows one bar over jobs
-WORKER_ENV = {"TQDM_DISABLE": "1"}
+# the jobs' own progress bars stay quiet on the workers: the driver shows one bar over jobs;
+# their malloc keeps freed memory for the next training step
+WORKER_ENV = {"TQDM_DISABLE": "1", **MALLOC_ENV}
 
 _STATE: dict = {}  # per process: the frame store and MLflow tracker of its run
 

@@ -40,6 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
+from scenecl.benchmark import allocator
 from scenecl.benchmark.bench.train_pipeline import ADAPT_STRATEGIES, TrainLoops, seeded_model
 from scenecl.benchmark.config import load_config
 from scenecl.benchmark.data.datasets import (
@@ -270,6 +271,7 @@ def run(args) -> int:
         "runs": runs,
     }
     results["load_average_1min"] = round(os.getloadavg()[0], 2)
+    results["malloc"] = allocator.in_effect()
 
     model = seeded_model(cfg, device)
     variants = ["nchw+no_grad+bn", "+inference_mode", "+channels_last", "predict"]

@@ -4,7 +4,7 @@ A step frees its activations and gradients and allocates them again in the next 
 glibc's defaults, freed blocks above its (dynamic) mmap threshold go back to the OS at once, and
 so does a heap's top beyond its trim threshold; the next step maps them again and page-faults
 every page in, zeroed. In the adaptation loop at batch 8, 128×160 that was hundreds of
-mmap/munmap pairs and 6–19 thousand page faults per step (25–75 MB), a fifth to a third of the
+mmap/munmap pairs and 6–19 thousand page faults per step (25–75 MB), a sixth to a third of the
 step's time on this project's CPU runs (``scenecl bench train``). Fixed thresholds keep blocks
 up to 32 MiB (glibc's largest mmap threshold) on the heap and trim its top only beyond 1 GiB, as
 a caching allocator would. What is freed stays with the process for reuse; results do not

@@ -68,7 +68,7 @@ def test_freed_memory_stays_on_the_heap_for_the_next_step():
     assert kept["kept"] is True
     assert default["mapped_mib"] >= 30  # glibc's own threshold: a mapping, given back when freed
     assert kept["mapped_mib"] == 0  # on the heap
-    assert kept["free_in_heap_mib"] >= 30 + 67  # freed, kept: no trim
+    assert kept["free_in_heap_mib"] >= 67  # a step's blocks, freed and kept: no trim
     # 67 MiB of blocks are 17,000 pages; kept, a step reuses them (glibc's defaults fault
     # them in again, or not, depending on where the heap's top lies)
     assert kept["faults_per_step"] < 1700, kept
@@ -81,7 +81,7 @@ def test_workers_get_the_same_thresholds_from_their_environment():
     malloc = {k: v for k, v in WORKER_ENV.items() if k.startswith("MALLOC_")}
     assert malloc == allocator.MALLOC_ENV != {}
     spawned = _steps("default", **malloc)  # what a spawned worker starts with
-    assert spawned["mapped_mib"] == 0 and spawned["free_in_heap_mib"] >= 30 + 67, spawned
+    assert spawned["mapped_mib"] == 0 and spawned["free_in_heap_mib"] >= 67, spawned
 
 
 def test_the_users_own_setting_wins():

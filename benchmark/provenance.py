@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the scenecl package (= repository) root
 # a run's own output and the docs are not code: changes to them do not change a result
 CODE = (".", ":(exclude)results", ":(exclude)*.md")
-VERSIONED = ("torch", "avalanche-lib", "open3d", "numpy", "mlflow", "pandas", "scenecl")
+VERSIONED = ("torch", "avalanche-lib", "open3d", "numba", "numpy", "mlflow", "pandas", "scenecl")
 LISTED = 20  # uncommitted files named, at most
 FILE = "provenance.json"
 

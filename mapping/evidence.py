@@ -9,14 +9,15 @@ Storage (:class:`ClassCounts`): only voxels that received a label get a row of 4
 An Open3D hash map keyed by 8x8x8-voxel blocks holds, per block, a table of 512 slot numbers
 (0 = no evidence); slot ``s`` is row ``s`` of a growing ``(slots, 40)`` uint16 array, and of a
 ``(slots,)`` count of the frames that observed the voxel (multi-view consistency). Memory is
-about 92 bytes per labelled voxel (counts, frame count and an 8-byte vote total) plus 2 KiB
-per block, instead of 80 bytes for every voxel of the TSDF's truncation band.
+about 84 bytes per labelled voxel (counts and frame count) plus 2 KiB per block, instead of
+80 bytes for every voxel of the TSDF's truncation band.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import open3d.core as o3c
+from numba import njit
 
 from scenecl.mapping.nyu40 import NUM_CLASSES
 
@@ -98,8 +99,8 @@ class ClassCounts:
         )
         self._counts = np.zeros((max(int(slot_capacity), 16), NUM_CLASSES), np.uint16)
         self._frames = np.zeros(len(self._counts), np.uint32)  # add calls (frames) per slot
-        self._total = np.zeros(len(self._counts), np.int64)  # votes per slot (overflow check)
         self._used = 1  # slot 0 means "no evidence"
+        self._seen = np.zeros(0, bool)  # work array of add: slots already seen in the frame
 
     # -- bookkeeping ------------------------------------------------------------------------
     @property
@@ -112,10 +113,10 @@ class ClassCounts:
         return self._blocks.size()
 
     def memory_bytes(self) -> int:
-        """Bytes held: count rows, frame counts and vote totals (allocated), block slot tables and
+        """Bytes held: count rows and frame counts (allocated), block slot tables and
         keys (hash capacity). Per-frame work arrays are not part of the map."""
         per_block = BLOCK_VOXELS * 4 + 3 * 4
-        return int(self._counts.nbytes + self._frames.nbytes + self._total.nbytes
+        return int(self._counts.nbytes + self._frames.nbytes
                    + self._blocks.capacity() * per_block)
 
     def _slot_table(self) -> np.ndarray:
@@ -126,7 +127,7 @@ class ClassCounts:
         need = self._used + n
         if need > len(self._counts):
             cap = max(need, int(len(self._counts) * 1.5))
-            for name in ("_counts", "_frames", "_total"):
+            for name in ("_counts", "_frames"):
                 old = getattr(self, name)
                 grown = np.zeros((cap, *old.shape[1:]), old.dtype)
                 grown[: self._used] = old[: self._used]
@@ -135,74 +136,39 @@ class ClassCounts:
     # -- voxel → slot ---------------------------------------------------------------------
     @staticmethod
     def _group_blocks(vox: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distinct blocks ``(K, 3)`` of ``(3, N)`` voxels and each voxel's index into them.
-        Sort-free when the blocks fit a small dense box (always so for one camera frame)."""
-        bx, by, bz = (vox[i] >> BLOCK_SHIFT for i in range(3))
-        lo = np.array([bx.min(), by.min(), bz.min()], np.intp)
-        ext = np.array([bx.max(), by.max(), bz.max()], np.intp) - lo + 1
-        ncell = int(ext.prod())
-        if ncell > 4 * len(bx) + 4096:
-            uniq, inverse = np.unique(np.stack([bx, by, bz], 1), axis=0, return_inverse=True)
-            return uniq.astype(np.int32), inverse.ravel().astype(np.intp)
-        cell = (bz - lo[2]).astype(np.intp)
-        cell *= ext[1]
-        cell += by - lo[1]
-        cell *= ext[0]
-        cell += bx - lo[0]
-        occupied = np.zeros(ncell, bool)
-        occupied[cell] = True
-        cells = np.flatnonzero(occupied)
-        dense = np.empty(ncell, np.intp)
-        dense[cells] = np.arange(len(cells))
-        uniq = np.empty((len(cells), 3), np.int32)
-        uniq[:, 0] = cells % ext[0] + lo[0]
-        uniq[:, 1] = (cells // ext[0]) % ext[1] + lo[1]
-        uniq[:, 2] = cells // (ext[0] * ext[1]) + lo[2]
-        return uniq, dense.take(cell)
-
-    @staticmethod
-    def _local(vox: np.ndarray) -> np.ndarray:
-        m = BLOCK - 1
-        return (vox[0] & m) | ((vox[1] & m) << BLOCK_SHIFT) | ((vox[2] & m) << (2 * BLOCK_SHIFT))
+        """Distinct blocks ``(K, 3)`` of ``(3, N)`` voxels and each voxel's index into them,
+        in the order of their cells in the voxels' bounding box of blocks (sort-free when that
+        box is small, as it always is for one camera frame)."""
+        dense, uniq, inverse = _dense_block_groups(vox, 4 * vox.shape[1] + 4096)
+        if dense:
+            return uniq, inverse
+        blocks = (vox >> BLOCK_SHIFT).T
+        uniq, inverse = np.unique(blocks, axis=0, return_inverse=True)
+        return uniq.astype(np.int32), inverse.ravel().astype(np.intp)
 
     def _slots(self, vox: np.ndarray, create: bool) -> np.ndarray:
         """Slot (intp) of each ``(3, N)`` voxel (0 = none); ``create`` gives new voxels fresh
-        slots. (Hot path: ``take`` with intp indices is several times faster than ``a[idx]``.)"""
+        slots, numbered in order of first appearance."""
         if vox.shape[1] == 0:
             return np.zeros(0, np.intp)
+        vox = np.ascontiguousarray(vox, dtype=np.int32)  # one compiled variant of the kernels
         uniq, inverse = self._group_blocks(vox)
         keys = o3c.Tensor.from_numpy(uniq)
-        if create:
-            # activate reports buffer indices only for keys it inserted: find gives all.
-            fresh_buf, fresh = self._blocks.activate(keys)
-            fresh_buf = fresh_buf.numpy()[fresh.numpy()]
-            buf = self._blocks.find(keys)[0].numpy().astype(np.intp)
-            table = self._slot_table()
-            table[fresh_buf] = 0
-        else:
+        buf, found = self._blocks.find(keys)
+        buf, found = buf.numpy().astype(np.intp), found.numpy()
+        if create and not found.all():
+            # the new blocks, with empty slot tables; growing the map may move the others
+            fresh, inserted = self._blocks.activate(o3c.Tensor.from_numpy(uniq[~found]))
+            self._slot_table()[fresh.numpy()[inserted.numpy()]] = 0
             buf, found = self._blocks.find(keys)
             buf, found = buf.numpy().astype(np.intp), found.numpy()
-            buf[~found] = 0
-            table = self._slot_table()
-        table = table.reshape(-1)
-        if len(table) == 0:
-            return np.zeros(vox.shape[1], np.intp)
-        flat = buf.take(inverse)
-        flat *= BLOCK_VOXELS
-        flat += self._local(vox)
-        slots = table.take(flat).astype(np.intp)
-        if not create:
-            if not found.all():
-                slots[~found.take(inverse)] = 0
-            return slots
-        new = np.flatnonzero(slots == 0)
-        if len(new):
-            uniq_flat, inv = np.unique(flat.take(new), return_inverse=True)
-            ids = np.arange(self._used, self._used + len(uniq_flat), dtype=np.intp)
-            self._reserve_slots(len(uniq_flat))
-            self._used += len(uniq_flat)
-            table[uniq_flat] = ids
-            slots[new] = ids.take(inv)
+        if not found.all():
+            buf[~found] = -1
+        table = self._slot_table()
+        slots, used = _table_slots(vox, buf, inverse, table.reshape(-1), self._used, create)
+        if used > self._used:
+            self._reserve_slots(used - self._used)
+            self._used = used
         return slots
 
     # -- public operations ------------------------------------------------------------------
@@ -217,21 +183,22 @@ class ClassCounts:
         slots = self._slots(vox, create=True)
         if len(slots) == 0:
             return
-        labels = np.asarray(labels).astype(np.intp, copy=False)
+        labels = np.asarray(labels)
+        if labels.dtype.kind not in "iu":
+            labels = labels.astype(np.intp)
         weights = (np.ones(len(slots), np.int64) if weights is None
-                   else np.asarray(weights).astype(np.int64))
-        self._frames[slots] += 1  # a repeated index is written once: one per touched voxel
-        # Unbuffered scatter-adds (no grouping by voxel): the vote total first, so that only
-        # voxels whose total passes 65535, the only ones a count can overflow in, need care.
-        np.add.at(self._total, slots, weights)
-        at = slots * NUM_CLASSES + labels - 1
-        if self._total[: self._used].max() > COUNT_MAX:
-            big = self._total.take(slots) > COUNT_MAX
-            if big.any():
-                self._add_halving(slots[big], labels[big], weights[big])
-                easy = np.flatnonzero(~big)
-                at, weights = at.take(easy), weights.take(easy)
-        np.add.at(self._counts.reshape(-1), at, weights.astype(np.uint16))
+                   else np.asarray(weights, dtype=np.int64))
+        if len(self._seen) < self._used:
+            self._seen = np.zeros(len(self._counts), bool)
+        counts = self._counts.reshape(-1)
+        passed = np.empty(len(slots), bool)
+        if _add_votes(slots, labels, weights, counts, self._frames, self._seen, passed):
+            # Counts passed 65535 (and wrapped): the votes of their voxels are taken back
+            # (uint16 arithmetic wraps, so that is exact) and added with halving.
+            again = np.flatnonzero(np.isin(slots, slots[passed]))
+            slots, labels, weights = slots.take(again), labels.take(again), weights.take(again)
+            np.subtract.at(counts, slots * NUM_CLASSES + labels - 1, weights.astype(np.uint16))
+            self._add_halving(slots, labels, weights)
 
     def _add_halving(self, slots, labels, weights) -> None:
         """Full-histogram update of the voxels of ``slots``, halving rows that would overflow."""
@@ -246,7 +213,6 @@ class ClassCounts:
             new[over] = (new[over] + 1) // 2
             over = new.max(axis=1) > COUNT_MAX
         self._counts[rows] = new
-        self._total[rows] = new.sum(axis=1)
 
     def lookup(self, vox: np.ndarray) -> np.ndarray:
         """``(N, 40)`` uint16 counts of ``(3, N)`` integer voxels (zeros where unknown)."""
@@ -266,3 +232,91 @@ class ClassCounts:
         slots = table[b, loc]
         out = coords.astype(np.int32), self._counts[slots]
         return (*out, self._frames[slots]) if with_frames else out
+
+
+# -- compiled kernels of the per-frame hot path --------------------------------------------
+# A frame's tens of thousands of votes in one loop each, instead of a dozen numpy passes over
+# them. ``nogil``: a thread beside a fusion keeps running.
+@njit(cache=True, nogil=True)
+def _dense_block_groups(vox, max_cells):
+    """:meth:`ClassCounts._group_blocks` through a dense box of block cells; False (and empty
+    arrays) if the box has more than ``max_cells`` cells."""
+    n = vox.shape[1]
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for c in range(3):
+        lo[c] = hi[c] = vox[c, 0] >> BLOCK_SHIFT
+    for i in range(1, n):
+        for c in range(3):
+            b = vox[c, i] >> BLOCK_SHIFT
+            lo[c] = min(lo[c], b)
+            hi[c] = max(hi[c], b)
+    ex, ey = hi[0] - lo[0] + 1, hi[1] - lo[1] + 1
+    ncell = ex * ey * (hi[2] - lo[2] + 1)
+    if ncell > max_cells:
+        return False, np.empty((0, 3), np.int32), np.empty(0, np.intp)
+    cell = np.empty(n, np.intp)
+    group = np.full(ncell, -1, np.intp)
+    for i in range(n):
+        x = (vox[0, i] >> BLOCK_SHIFT) - lo[0]
+        y = (vox[1, i] >> BLOCK_SHIFT) - lo[1]
+        z = (vox[2, i] >> BLOCK_SHIFT) - lo[2]
+        cell[i] = (z * ey + y) * ex + x
+        group[cell[i]] = 0
+    k = 0
+    for q in range(ncell):  # groups numbered in cell order
+        if group[q] == 0:
+            group[q] = k
+            k += 1
+    uniq = np.empty((k, 3), np.int32)
+    for q in range(ncell):
+        g = group[q]
+        if g >= 0:
+            uniq[g, 0] = q % ex + lo[0]
+            uniq[g, 1] = (q // ex) % ey + lo[1]
+            uniq[g, 2] = q // (ex * ey) + lo[2]
+    inverse = np.empty(n, np.intp)
+    for i in range(n):
+        inverse[i] = group[cell[i]]
+    return True, uniq, inverse
+
+
+@njit(cache=True, nogil=True)
+def _table_slots(vox, buf, inverse, table, used, create):
+    """Slots of voxels in blocks ``buf[inverse]`` (-1: no block, slot 0); with ``create``,
+    voxels without one get ``used``, ``used + 1``, ... Returns the slots and the new ``used``."""
+    m = BLOCK - 1
+    slots = np.zeros(vox.shape[1], np.intp)
+    for i in range(vox.shape[1]):
+        b = buf[inverse[i]]
+        if b < 0:
+            continue
+        local = ((vox[2, i] & m) << BLOCK_SHIFT | (vox[1, i] & m)) << BLOCK_SHIFT | (vox[0, i] & m)
+        at = b * BLOCK_VOXELS + local
+        s = table[at]
+        if s == 0 and create:
+            s = used
+            table[at] = s
+            used += 1
+        slots[i] = s
+    return slots, used
+
+
+@njit(cache=True, nogil=True)
+def _add_votes(slots, labels, weights, counts, frames, seen, passed):
+    """``weights[i]`` votes for NYU40 id ``labels[i]`` in row ``slots[i]`` of the flat uint16
+    ``counts``, and one observing frame per voxel (``seen``: all False before and after).
+    ``passed[i]``: that add took a count past 65535 (it wrapped); True if any did."""
+    over = False
+    for i in range(len(slots)):
+        s = slots[i]
+        frames[s] += 0 if seen[s] else 1
+        seen[s] = True
+        at = s * NUM_CLASSES + labels[i] - 1
+        c = counts[at] + weights[i]
+        passed[i] = c > COUNT_MAX
+        over |= c > COUNT_MAX
+        counts[at] = c
+    for i in range(len(slots)):
+        seen[slots[i]] = False
+    return over

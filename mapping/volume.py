@@ -1,14 +1,15 @@
 """Semantic TSDF volume: Open3D's TSDF fusion plus per-voxel NYU40 label counts.
 
 Geometry (``tsdf``, ``weight``) lives in an Open3D ``VoxelBlockGrid`` and is fused by Open3D's own
-``integrate``. Semantics are a custom vectorised pass: every depth pixel with a label is
-back-projected, the voxel nearest to its surface point (``round(p / voxel_size)``) counts one
-vote for the label (Kimera's per-point Bayesian update, see :mod:`scenecl.mapping.evidence`). Only
-surface voxels carry evidence, which is what the mesh vertices and ray hits look up. The label
-of a depth pixel is read in the label image (own resolution and intrinsics, same pose) under
-the pixel's centre. With ``label_stride`` n only every n-th pixel per direction votes: at 3 cm
-and 320x640 depth neighbouring pixels hit the same voxel anyway (about 6 per voxel side at
-3 m), and n = 2 gave the same GT-Pse accuracy and coverage at a quarter of the cost.
+``integrate``. Semantics are our own pass, compiled by numba (a few loops over the pixels in
+place of a dozen numpy passes over them): every depth pixel with a label is back-projected, the
+voxel nearest to its surface point (``round(p / voxel_size)``) counts one vote for the label
+(Kimera's per-point Bayesian update, see :mod:`scenecl.mapping.evidence`). Only surface voxels
+carry evidence, which is what the mesh vertices and ray hits look up. The label of a depth
+pixel is read in the label image (own resolution and intrinsics, same pose) under the pixel's
+centre. With ``label_stride`` n only every n-th pixel per direction votes: at 3 cm and 320x640
+depth neighbouring pixels hit the same voxel anyway (about 6 per voxel side at 3 m), and n = 2
+gave the same GT-Pse accuracy and coverage at a quarter of the cost.
 
 Typical use::
 
@@ -26,6 +27,7 @@ from typing import Any
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
+from numba import njit
 
 from scenecl.mapping import evidence
 from scenecl.mapping.camera import (
@@ -45,6 +47,7 @@ OPTIONS = (
     "block_count", "weight_threshold", "label_stride", "device",
 )
 LABEL_SAMPLES_AT_DEPTH_MAX = 1.5  # auto label stride: depth samples per voxel side at depth_max
+VOTE_TABLE = 1 << 15  # entries of the table that merges a frame's repeated votes (128 KiB)
 
 
 def open3d_device(device: str = "auto") -> o3c.Device:
@@ -113,7 +116,7 @@ class SemanticVolume:
         )
         self.counts = evidence.ClassCounts(self.voxel_size, max(int(block_count) // 2, 64))
         self.frames_integrated = 0
-        self._work: dict = {}  # per-frame work arrays of the label pass, by depth shape
+        self._work: dict = {}  # the label pass's camera geometry and work arrays (see below)
 
     @classmethod
     def from_config(cls, mapping_cfg: Any, **overrides: Any) -> SemanticVolume:
@@ -147,22 +150,26 @@ class SemanticVolume:
         if depth.ndim != 2:
             raise ValueError(f"depth must be a 2-D array in metres, got shape {depth.shape}")
         K = as_intrinsic(depth_intrinsic, "depth_intrinsic")
-        # NaN and infinities fail a comparison: no separate finiteness pass. 0 is missing
-        # depth also when depth_min is 0 (tiny: the smallest normal float32 above 0).
-        valid = (depth >= (self.depth_min or np.finfo(np.float32).tiny)) & (depth <= self.depth_max)
-        if not valid.any():
+        # Missing or out-of-range readings become 0 (Open3D's "no depth"), also when depth_min
+        # is 0 (then the smallest normal float32 above 0 is the limit); NaN fails the test.
+        # The limits compare as float32, like the readings.
+        lo = np.float32(self.depth_min) or np.finfo(np.float32).tiny
+        depth, any_valid = _masked_depth(depth, lo, np.float32(self.depth_max))
+        if not any_valid:
             return False
-        depth = np.where(valid, depth, np.float32(0.0))
         pose = np.asarray(pose_c2w, dtype=np.float64)
-        if not self._integrate_tsdf(depth, K, pose):
+        tsdf = self._tsdf_fusion(depth, K, pose)
+        if tsdf is None:
             return False
-        if labels is not None:
-            self._integrate_labels(depth, valid, K, pose, labels, label_intrinsic)
+        if labels is not None:  # first: the depth is still in the cache
+            self._integrate_labels(depth, K, pose, labels, label_intrinsic)
+        self._grid.integrate(*tsdf)
         self.frames_integrated += 1
         return True
 
-    def _integrate_tsdf(self, depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> bool:
-        """Open3D's TSDF fusion of the frame; False if it touches no block (nothing fused)."""
+    def _tsdf_fusion(self, depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> tuple | None:
+        """The arguments of Open3D's TSDF fusion of the frame (``VoxelBlockGrid.integrate``);
+        None if it touches no block (nothing to fuse)."""
         image = o3d.t.geometry.Image(o3c.Tensor.from_numpy(depth)).to(self.device)
         intrinsic = o3c.Tensor(K, o3c.float64)
         extrinsic = o3c.Tensor(world_to_camera(pose), o3c.float64)
@@ -171,15 +178,13 @@ class SemanticVolume:
             blocks = self._grid.compute_unique_block_coordinates(image, intrinsic, extrinsic, *args)
         except RuntimeError as e:  # Open3D samples pixels on a grid: a few valid ones may miss it
             if "No block is touched" in str(e):
-                return False
+                return None
             raise
-        self._grid.integrate(blocks, image, intrinsic, extrinsic, *args)
-        return True
+        return blocks, image, intrinsic, extrinsic, *args
 
     def _integrate_labels(
         self,
         depth: np.ndarray,
-        valid: np.ndarray,
         K: np.ndarray,
         pose: np.ndarray,
         labels: np.ndarray,
@@ -191,43 +196,37 @@ class SemanticVolume:
         if labels.dtype != np.uint8:
             labels = np.where((labels >= 0) & (labels <= NUM_CLASSES), labels, 0).astype(np.uint8)
         K_label = K if label_intrinsic is None else as_intrinsic(label_intrinsic, "label_intrinsic")
-        stride = self.stride_for(K)
-        if stride > 1:  # neighbouring pixels see the same voxel: every n-th one votes
-            depth = np.ascontiguousarray(depth[::stride, ::stride])
-            valid = valid[::stride, ::stride]
-            K = subsample_intrinsics(K, stride)
-        # Label under each depth pixel's centre; index -1 (outside) reads the appended 0.
-        to_label = pixel_correspondence(K, depth.shape, K_label, labels.shape)
-        lab = np.append(labels.ravel(), np.uint8(0)).take(to_label)
-        np.multiply(lab, valid.ravel(), out=lab)
-        if lab.max() > NUM_CLASSES:
-            lab[lab > NUM_CLASSES] = 0
-        # Surface voxel of every pixel, coordinate by coordinate: (R / s) (z * ray) + t / s.
-        # Work arrays are kept between frames: fresh large temporaries cost page faults.
-        b = self._buffers(depth.shape)
-        rays = pixel_rays(K, depth.shape)
-        z, acc, tmp, vox = depth, b["acc"], b["tmp"], b["vox"]
-        x = np.multiply(z, rays[0, :, 0], out=b["x"])
-        y = np.multiply(z, rays[:, :1, 1], out=b["y"])
-        M = (pose[:3] / self.voxel_size).astype(np.float32)
-        for i in range(3):
-            np.multiply(x, M[i, 0], out=acc)
-            acc += np.multiply(y, M[i, 1], out=tmp)
-            acc += np.multiply(z, M[i, 2], out=tmp)
-            acc += M[i, 3]
-            vox[i] = np.rint(acc, out=acc).ravel()
-        # Neighbouring pixels mostly see the same voxel and label: count runs along rows
-        # (a run may continue into the next row only if voxel and label agree, so it is exact).
-        change, differs = b["change"], b["differs"]
-        np.not_equal(lab[1:], lab[:-1], out=change[1:])
-        for i in range(3):
-            change[1:] |= np.not_equal(vox[i, 1:], vox[i, :-1], out=differs)
-        starts = np.flatnonzero(change)
-        lengths = np.diff(starts, append=depth.size)
-        keep = np.flatnonzero(lab.take(starts))
-        starts, lengths = starts.take(keep), lengths.take(keep)
-        if len(starts):
-            self.counts.add(vox.take(starts, axis=1), lab.take(starts), lengths)
+        stride, ray_x, ray_y, to_label, work = self._vote_geometry(K, depth.shape, K_label,
+                                                                   labels.shape)
+        vox, lab, count, seen = work
+        entries = _frame_votes(depth, stride, ray_x, ray_y, to_label,
+                               np.ascontiguousarray(labels).reshape(-1),
+                               (pose[:3] / self.voxel_size).astype(np.float32), vox, lab, count,
+                               seen)
+        if entries:
+            self.counts.add(vox[:, :entries], lab[:entries], count[:entries])
+
+    def _vote_geometry(self, K, shape, K_label, label_shape) -> tuple:
+        """Vote stride, the vote pixels' rays (x by column, y by row), the label pixel under
+        each, and work arrays, for a depth and a label camera (kept: a sequence has one pair).
+
+        Neighbouring pixels see the same voxel: every n-th one in each direction votes, i.e.
+        the pixels of ``depth[::n, ::n]``, whose centres are the original ones'."""
+        key = (K.tobytes(), shape, K_label.tobytes(), label_shape)
+        if key not in self._work:
+            stride = self.stride_for(K)
+            votes = (-(-shape[0] // stride), -(-shape[1] // stride))
+            K_votes = subsample_intrinsics(K, stride) if stride > 1 else K
+            rays = pixel_rays(K_votes, votes)
+            n = votes[0] * votes[1]
+            work = (np.empty((3, n), np.int32), np.empty(n, np.uint8), np.empty(n + 1, np.int32),
+                    np.full(VOTE_TABLE, -1, np.int32))
+            # 32-bit indices: half the memory traffic of a pass that runs cache-cold
+            to_label = pixel_correspondence(K_votes, votes, K_label, label_shape)
+            self._work = {key: (stride, np.ascontiguousarray(rays[0, :, 0]),
+                                np.ascontiguousarray(rays[:, 0, 1]), to_label.astype(np.int32),
+                                work)}
+        return self._work[key]
 
     def stride_for(self, K: np.ndarray) -> int:
         """Pixel stride of the class votes for a depth camera ``K`` (see ``label_stride``)."""
@@ -235,18 +234,6 @@ class SemanticVolume:
             return self.label_stride
         px_per_voxel = min(K[0, 0], K[1, 1]) * self.voxel_size / self.depth_max
         return max(1, int(px_per_voxel / LABEL_SAMPLES_AT_DEPTH_MAX))
-
-    def _buffers(self, shape: tuple[int, int]) -> dict[str, np.ndarray]:
-        if self._work.get("shape") != shape:
-            n = shape[0] * shape[1]
-            change = np.empty(n, bool)
-            change[0] = True  # the first pixel starts a run
-            self._work = {
-                "shape": shape, "vox": np.empty((3, n), np.int32), "change": change,
-                "differs": np.empty(n - 1, bool),
-                **{k: np.empty(shape, np.float32) for k in ("x", "y", "acc", "tmp")},
-            }
-        return self._work
 
     # -- queries ----------------------------------------------------------------------------
     def class_counts(self, points: np.ndarray) -> np.ndarray:
@@ -356,3 +343,85 @@ def fuse_frames(frames: Iterable[tuple], **options: Any) -> SemanticVolume:
         depth, depth_K, pose, labels, label_K = item
         volume.integrate(depth, depth_K, pose, labels=labels, label_intrinsic=label_K)
     return volume
+
+
+# -- compiled kernels of the per-frame hot path (one loop each instead of a dozen numpy passes)
+@njit(cache=True, nogil=True)
+def _masked_depth(depth, lo, hi):
+    """``depth`` with readings outside ``[lo, hi]`` (and NaN) set to 0; whether any is left.
+    (Branch-free: the loop vectorises.)"""
+    src = depth.ravel()
+    out = np.empty(src.size, np.float32)
+    kept = 0
+    for k in range(src.size):
+        d = src[k]
+        ok = (d >= lo) & (d <= hi)
+        out[k] = d if ok else np.float32(0)
+        kept += ok
+    return out.reshape(depth.shape), kept > 0
+
+
+@njit(cache=True, nogil=True)
+def _frame_votes(depth, stride, ray_x, ray_y, to_label, labels, M, vox, lab, count, seen):
+    """The class votes of a frame's vote pixels ``depth[::stride, ::stride]``, summed: each
+    pixel votes for the NYU40 id under it (read in the flat ``labels`` at ``to_label``, -1 =
+    outside) in its surface voxel ``round(M @ (z * ray, 1))`` (float32 operations in a fixed
+    order); pixels without depth or label (0) vote for nothing. Entry ``e`` of the result is
+    ``count[e]`` votes for ``lab[e]`` in voxel ``vox[:, e]``; returns the number of entries.
+    (``count`` has one element more than there are vote pixels.)
+
+    Summing is exact (counts are integers) and halves what the map's store has to look up:
+    neighbouring pixels mostly see the same voxel. First runs along rows, then a small
+    direct-mapped table of this frame's entries, ``seen`` (int32, a power of two long), merges
+    repeats of a (voxel, label); a collision only leaves a repeat, which the store adds too.
+    The passes are branch-free where they can be (runs are ~2 pixels long, a branch on "same
+    run" would be mispredicted half the time)."""
+    h, w = len(ray_y), len(ray_x)
+    n = h * w
+    m = M.ravel()
+    # per pixel: label and voxel (into the result's arrays, compacted in place below)
+    for i in range(h):
+        row, ry, first = depth[i * stride], ray_y[i], i * w
+        for j in range(w):
+            k = first + j
+            z = row[j * stride]
+            at = to_label[k]
+            label = labels[max(at, 0)]
+            lab[k] = label if (at >= 0) & (z > 0) & (label <= NUM_CLASSES) else np.uint8(0)
+            x = z * ray_x[j]
+            y = z * ry
+            vox[0, k] = np.int32(np.rint(x * m[0] + y * m[1] + z * m[2] + m[3]))
+            vox[1, k] = np.int32(np.rint(x * m[4] + y * m[5] + z * m[6] + m[7]))
+            vox[2, k] = np.int32(np.rint(x * m[8] + y * m[9] + z * m[10] + m[11]))
+    # runs along rows: where a new label or voxel starts (into ``count``, n + 1 long, as work
+    # space; the last start is the end)
+    starts = count
+    starts[0] = 0
+    runs = 1
+    for k in range(1, n):
+        starts[runs] = k
+        runs += ((lab[k] != lab[k - 1]) | (vox[0, k] != vox[0, k - 1])
+                 | (vox[1, k] != vox[1, k - 1]) | (vox[2, k] != vox[2, k - 1]))
+    # labelled runs to the front, merged by the table (entry e <= run q <= starts[q]: nothing
+    # is overwritten before it is read)
+    mask = len(seen) - 1
+    entries = 0
+    starts[runs] = n
+    for q in range(runs):
+        k = starts[q]
+        size = starts[q + 1] - k
+        v0, v1, v2, label = vox[0, k], vox[1, k], vox[2, k], lab[k]
+        # the run as a new entry; kept unless it is unlabelled or merges into an older one
+        vox[0, entries], vox[1, entries], vox[2, entries] = v0, v1, v2
+        lab[entries] = label
+        count[entries] = size
+        slot = ((v0 * 73856093) ^ (v1 * 19349663) ^ (v2 * 83492791) ^ (label * 2654435761)) & mask
+        seen_at = seen[slot]
+        old = (seen_at >= 0) & (seen_at < entries)
+        e = seen_at if old else entries
+        same = old & (vox[0, e] == v0) & (vox[1, e] == v1) & (vox[2, e] == v2) & (lab[e] == label)
+        count[e] += size * same  # a merge: the older entry takes the votes
+        new = (label != 0) & (not same)
+        seen[slot] = entries if new else seen_at
+        entries += new
+    return entries

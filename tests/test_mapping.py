@@ -323,6 +323,51 @@ def test_missing_depth_casts_no_vote_with_depth_min_zero(box_frames):
     assert 0 < counts.sum() <= (holes > 0).sum()
 
 
+@pytest.mark.parametrize("stride, table", [(1, None), (2, None), (1, 2)])
+def test_the_fused_votes_are_those_of_single_pixels(box_frames, monkeypatch, stride, table):
+    """The compiled pass (runs, merged repeats) against its definition, pixel by pixel: each
+    vote pixel with depth in range and a label 1..40 counts one vote in the voxel
+    round(M (z ray, 1)) of its surface point (the same float32 operations), one observing
+    frame per voxel. Holes, NaN, far readings, unknown ids; a 2-entry merge table collides."""
+    from scenecl.mapping import volume as volume_module
+
+    if table:
+        monkeypatch.setattr(volume_module, "VOTE_TABLE", table)
+    rng = np.random.default_rng(3)
+    vol = SemanticVolume(voxel_size=VOXEL, label_stride=stride, depth_max=4.0, device="cpu")
+    ref_counts: dict[tuple, np.ndarray] = {}
+    ref_frames: dict[tuple, int] = {}
+    for depth, K, pose, labels, K_lab in box_frames[:8]:
+        depth, labels = depth.copy(), labels.copy()
+        depth[rng.random(depth.shape) < 0.05] = np.nan
+        depth[rng.random(depth.shape) < 0.05] = 0
+        labels[rng.random(labels.shape) < 0.05] = 0
+        labels[rng.random(labels.shape) < 0.02] = 77
+        assert vol.integrate(depth, K, pose, labels, K_lab)
+        z = depth[::stride, ::stride]
+        z = np.where((z >= 0.1) & (z <= 4.0), z, np.float32(0))
+        K_s = subsample_intrinsics(K, stride) if stride > 1 else K
+        rays = pixel_rays(K_s, z.shape)
+        at = pixel_correspondence(K_s, z.shape, K_lab, labels.shape)
+        lab = np.where(at >= 0, labels.ravel()[at], 0)
+        lab[(z.ravel() == 0) | (lab > 40)] = 0
+        x, y = z * rays[..., 0], z * rays[..., 1]
+        M = (pose[:3] / VOXEL).astype(np.float32)
+        vox = np.stack([np.rint(x * M[c, 0] + y * M[c, 1] + z * M[c, 2] + M[c, 3]).ravel()
+                        for c in range(3)], 1).astype(np.int32)
+        seen = set()
+        for v, c in zip(map(tuple, vox[lab > 0].tolist()), lab[lab > 0], strict=True):
+            ref_counts.setdefault(v, np.zeros(40, np.int64))[c - 1] += 1
+            seen.add(v)
+        for v in seen:
+            ref_frames[v] = ref_frames.get(v, 0) + 1
+    coords, counts, frames = vol.counts.voxels(with_frames=True)
+    assert len(coords) == len(ref_counts) > 1000
+    for v, k, f in zip(map(tuple, coords.tolist()), counts, frames, strict=True):
+        np.testing.assert_array_equal(k, ref_counts[v], err_msg=str(v))
+        assert f == ref_frames[v]
+
+
 def test_render_reproduces_the_box_labels(box_frames, box_volume):
     renderer = PseudoLabelRenderer(box_volume)
     K_r = scale_intrinsics(K_DEPTH, DEPTH_SIZE, LABEL_SIZE)  # the depth camera's view

@@ -11,7 +11,8 @@ Training, same model, batches and metric work, measured side by side (interleave
 
 The bounds of the real loops (:mod:`~scenecl.benchmark.bench.train_pipeline`): ``bare_step``,
 the network's own step on a fixed batch, against ``pipeline``, pre-training's and adaptation's
-own code on cached frames, timed per stage; JSON keys ``bare_step_img_s``,
+own code on cached frames, timed per stage, each pipeline back to back with its bare step;
+JSON keys ``bare_step_img_s``,
 ``pipeline_pretrain_img_s``, ``pipeline_adapt_img_s``, ``pipeline_pretrain_ratio``,
 ``pipeline_adapt_ratio``.
 
@@ -193,18 +194,23 @@ def time_inference(model, images, batch, device, variant: str) -> float:
         model.to(memory_format=torch.channels_last)
 
 
+# The bare step each pipeline is measured against: the same optimizer, batch and replayed share.
+BARE_OF = {"pretrain": "bare_step_pretrain", "finetune": "bare_step",
+           "replay": "bare_step_replay", "urma": "bare_step"}
+
+
 def bound_ratios(best: dict[str, dict], runs: dict[str, list[float]]) -> dict:
-    """Each pipeline against the bare step of the same optimizer and batch; the adaptation
-    figure is the worse of fine-tuning and replay (URMA's extra heads are its own cost: it is
-    reported, not targeted). A ratio is the median over repeats of the pipeline's images/s over
-    the bare step's in the same repeat: the machine's speed drifts between repeats (2x seen on a
-    shared VM), and the bests of the two loops can fall into different repeats."""
-    bare_of = {"pretrain": "bare_step_pretrain", "finetune": "bare_step",
-               "replay": "bare_step_replay", "urma": "bare_step"}
+    """Each pipeline against the bare step it was paired with; the adaptation figure is the
+    worse of fine-tuning and replay (URMA's extra heads are its own cost: it is reported, not
+    targeted). A ratio is the median over repeats of the pipeline's images/s over its bare
+    step's, the two timed back to back (``runs["bare_for_<loop>"]``): the machine's speed
+    drifts within minutes (2x seen on a shared VM), and the bests of two loops can fall into
+    different repeats. ``best``: the best run of each pipeline and of each kind of bare step."""
     rows = {}
-    for loop, bare in bare_of.items():
-        paired = [p / b for p, b in zip(runs[f"pipeline_{loop}"], runs[bare], strict=True)]
-        rows[loop] = {**best[f"pipeline_{loop}"], "bare_img_s": best[bare]["img_s"],
+    for loop in BARE_OF:
+        paired = [p / b for p, b in
+                  zip(runs[f"pipeline_{loop}"], runs[f"bare_for_{loop}"], strict=True)]
+        rows[loop] = {**best[f"pipeline_{loop}"], "bare_img_s": max(runs[f"bare_for_{loop}"]),
                       "ratio": round(statistics.median(paired), 4),
                       "ratios": [round(r, 4) for r in paired]}
     adapt = min(("finetune", "replay"), key=lambda k: rows[k]["ratio"])
@@ -219,6 +225,26 @@ def bound_ratios(best: dict[str, dict], runs: dict[str, list[float]]) -> dict:
         "pipeline_adapt_worst": adapt,
         "pipeline": rows,
     }
+
+
+def timed_pairs(bounds: TrainLoops, repeat: int, runs: dict, best: dict) -> None:
+    """One repeat of every pipeline next to its bare step, the bare step first in even
+    repeats and second in odd ones (a drift within the pair then cancels over repeats)."""
+    bare = {"bare_step": bounds.bare_adapt,
+            "bare_step_replay": functools.partial(bounds.bare_adapt, bounds.replayed()),
+            "bare_step_pretrain": bounds.bare_pretrain}
+    pipelines = {"pretrain": bounds.pipeline_pretrain,
+                 **{s: functools.partial(bounds.pipeline_adapt, s) for s in ADAPT_STRATEGIES}}
+    for loop, pipeline in pipelines.items():
+        pair = [(f"bare_for_{loop}", BARE_OF[loop], bare[BARE_OF[loop]]),
+                (f"pipeline_{loop}", f"pipeline_{loop}", pipeline)]
+        for name, kind, fn in pair if repeat % 2 == 0 else pair[::-1]:
+            out = fn()
+            out = out if isinstance(out, dict) else {"img_s": round(out, 2)}
+            runs.setdefault(name, []).append(out["img_s"])
+            if out["img_s"] >= best.get(kind, {}).get("img_s", 0.0):
+                best[kind] = out
+            print(f"  train repeat {repeat + 1}: {name:18s} {out['img_s']:7.1f} img/s", flush=True)
 
 
 def run(args) -> int:
@@ -242,25 +268,12 @@ def run(args) -> int:
              "plain_interpolate": time_plain_interpolate}
     runs: dict[str, list[float]] = {name: [] for name in loops}
     bounds = TrainLoops(cfg, device, WARMUP, ITERATIONS)
-    bounded = {"bare_step": bounds.bare_adapt,
-               "bare_step_replay": functools.partial(bounds.bare_adapt, bounds.replayed()),
-               "bare_step_pretrain": bounds.bare_pretrain,
-               "pipeline_pretrain": bounds.pipeline_pretrain,
-               **{f"pipeline_{s}": functools.partial(bounds.pipeline_adapt, s)
-                  for s in ADAPT_STRATEGIES}}
     best: dict[str, dict] = {}
-    runs |= {name: [] for name in bounded}
     for r in range(REPEATS):  # interleaved, so that background load hits all alike
         for name, fn in loops.items():
             runs[name].append(fn(cfg, images, labels, batch, device))
             print(f"  train repeat {r + 1}: {name:18s} {runs[name][-1]:7.1f} img/s", flush=True)
-        for name, fn in bounded.items():
-            out = fn()
-            out = out if isinstance(out, dict) else {"img_s": round(out, 2)}
-            runs[name].append(out["img_s"])
-            if out["img_s"] >= best.get(name, {}).get("img_s", 0.0):
-                best[name] = out
-            print(f"  train repeat {r + 1}: {name:18s} {out['img_s']:7.1f} img/s", flush=True)
+        timed_pairs(bounds, r, runs, best)
     results |= bound_ratios(best, runs)
     plain, aval, interp = (max(runs[k]) for k in loops)
     results["train"] = {
@@ -295,7 +308,7 @@ def run(args) -> int:
     for name, row in results["pipeline"].items():
         stages = "  ".join(f"{k} {v:.1f}" for k, v in row["stages_ms"].items() if v >= 0.05)
         print(f"  {name:9s} {row['img_s']:7.1f} img/s, bare {row['bare_img_s']:.1f}: ratio "
-              f"{row['ratio']:.2f} (median of repeats)   ms/step: {stages}")
+              f"{row['ratio']:.2f} (median of the repeats' pairs)   ms/step: {stages}")
     print(f"\ntraining at {size[0]}x{size[1]}, batch {batch} (best of {REPEATS}):")
     print(f"  plain PyTorch loop   {t['plain_img_s']:7.1f} img/s")
     print(f"  Avalanche Naive      {t['avalanche_img_s']:7.1f} img/s   "

@@ -187,6 +187,11 @@ class RayExecutor:
                 ctx = ray.init(address=ex.address or "local", runtime_env={"env_vars": WORKER_ENV},
                                logging_level=logging.WARNING)
             except (ConnectionError, RuntimeError, ValueError) as e:
+                if isinstance(e, getattr(ray.exceptions, "AuthenticationError", ())):
+                    raise UserError(
+                        f"the Ray cluster at {ex.address} wants its token: copy the output of "
+                        "`ray get-auth-token` on its head node to ~/.ray/auth_token here, or "
+                        "export RAY_AUTH_TOKEN=<token>") from None
                 raise UserError(f"cannot reach the Ray cluster at {ex.address} ({e}); start it "
                                 "with `ray start --head` or fix --ray-address") from None
             if callable(on_term) and threading.current_thread() is threading.main_thread():

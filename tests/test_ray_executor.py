@@ -6,6 +6,7 @@ local tracking store refused, Ray missing explained."""
 import csv
 import json
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -72,18 +73,23 @@ def wait_nodes(address: str, n: int, timeout: float = 120) -> None:
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A head and a second node, one CPU each (one worker per core)."""
+    """A head and a second node, one CPU each (one worker per core), with a token of their
+    own (Ray 2.61 and later authenticate by token, and ``ray start`` refuses to start without
+    one; earlier versions ignore it): the nodes, and every driver and probe these tests start,
+    find it in ``RAY_AUTH_TOKEN``."""
     port = free_port()
     address = f"127.0.0.1:{port}"
-    head = start_node(["--head", "--port", str(port), "--include-dashboard=false"])
-    nodes = [head]
-    try:
-        wait_nodes(address, 1)
-        nodes.append(start_node(["--address", address]))
-        wait_nodes(address, 2)
-        yield address
-    finally:
-        stop_nodes(*nodes)
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
+        head = start_node(["--head", "--port", str(port), "--include-dashboard=false"])
+        nodes = [head]
+        try:
+            wait_nodes(address, 1)
+            nodes.append(start_node(["--address", address]))
+            wait_nodes(address, 2)
+            yield address
+        finally:
+            stop_nodes(*nodes)
 
 
 @pytest.fixture(scope="module")
@@ -234,6 +240,29 @@ def test_several_nodes_refuse_a_local_tracking_store(cluster, smoke_cfg, tmp_pat
     err = capsys.readouterr().err
     assert "2 nodes" in err and "mlflow server" in err and "--tracking-uri http" in err
     assert "Traceback" not in err
+
+
+def test_a_driver_without_the_clusters_token_is_told_where_it_goes(cluster, smoke_cfg,
+                                                                   tmp_path):
+    """In a process of its own: Ray keeps the first token a process loads."""
+    try:
+        from ray._raylet import AuthenticationMode, get_authentication_mode
+    except ImportError:
+        pytest.skip("this Ray has no token authentication")
+    if get_authentication_mode() != AuthenticationMode.TOKEN:
+        pytest.skip("token authentication is off")
+    path = smoke_file(smoke_cfg, tmp_path, "notoken")
+    env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN"}
+    out = subprocess.run(  # HOME: no ~/.ray/auth_token either
+        [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", str(path),
+         "--executor", "ray", "--ray-address", cluster],
+        env={**env, "HOME": str(tmp_path)}, capture_output=True, text=True, timeout=TIMEOUT)
+    assert out.returncode == 2, out.stderr
+    last = out.stderr.strip().splitlines()[-1]  # after the log's lines: one line, what to do
+    assert last.startswith(f"scenecl run: error: the Ray cluster at {cluster} wants its token")
+    assert "~/.ray/auth_token" in last and "RAY_AUTH_TOKEN" in last
+    assert "Traceback" not in out.stderr
+    assert not (tmp_path / "notoken" / "runs" / "smoke" / "jobs").exists()
 
 
 def test_ray_missing_says_how_to_install_it(smoke_cfg, tmp_path, capsys, monkeypatch):

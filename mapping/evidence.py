@@ -6,17 +6,16 @@ Kimera Semantics updates a voxel's log-probabilities by ``log p`` for the measur
 counts ``n_c`` (uint16) and derive posterior, confidence and entropy on demand.
 
 Storage (:class:`ClassCounts`): only voxels that received a label get a row of 40 counts.
-An Open3D hash map keyed by 8x8x8-voxel blocks holds, per block, a table of 512 slot numbers
-(0 = no evidence); slot ``s`` is row ``s`` of a growing ``(slots, 40)`` uint16 array, and of a
-``(slots,)`` count of the frames that observed the voxel (multi-view consistency). Memory is
-about 84 bytes per labelled voxel (counts and frame count) plus 2 KiB per block, instead of
-80 bytes for every voxel of the TSDF's truncation band.
+A hash table of 8x8x8-voxel blocks, compiled with the loops that use it, holds per block a
+table of 512 slot numbers (0 = no evidence); slot ``s`` is row ``s`` of a growing
+``(slots, 40)`` uint16 array, and of a ``(slots,)`` count of the frames that observed the voxel
+(multi-view consistency). Memory is about 84 bytes per labelled voxel (counts and frame count)
+plus 2 KiB per block, instead of 80 bytes for every voxel of the TSDF's truncation band.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import open3d.core as o3c
 from numba import njit
 
 from scenecl.mapping.nyu40 import NUM_CLASSES
@@ -89,14 +88,21 @@ def voxel_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
 
 class ClassCounts:
-    """Sparse ``(voxel → 40 uint16 counts)`` store with vectorised add and lookup."""
+    """Sparse ``(voxel → 40 uint16 counts)`` store with vectorised add and lookup.
+
+    Blocks are numbered in order of creation: row ``b`` of ``_keys`` (block coordinates) and of
+    ``_table`` (the block's 512 slots); ``_index`` is an open-addressing hash table (linear
+    probing, at most half full) from block coordinates to that number. All of it is compiled
+    with the slot numbering, so a frame's votes find their rows in one loop.
+    """
 
     def __init__(self, voxel_size: float, block_capacity: int = 1024, slot_capacity: int = 1 << 16):
         self.voxel_size = float(voxel_size)
-        self._blocks = o3c.HashMap(
-            max(int(block_capacity), 16), o3c.int32, (3,), o3c.int32, (BLOCK_VOXELS,),
-            o3c.Device("CPU:0"),
-        )
+        blocks = max(int(block_capacity), 16)
+        self._keys = np.zeros((blocks, 3), np.int32)
+        self._table = np.zeros((blocks, BLOCK_VOXELS), np.int32)
+        self._index = np.full(1 << (2 * blocks - 1).bit_length(), -1, np.int32)
+        self._blocks = 0
         self._counts = np.zeros((max(int(slot_capacity), 16), NUM_CLASSES), np.uint16)
         self._frames = np.zeros(len(self._counts), np.uint32)  # add calls (frames) per slot
         self._used = 1  # slot 0 means "no evidence"
@@ -110,18 +116,13 @@ class ClassCounts:
 
     @property
     def block_count(self) -> int:
-        return self._blocks.size()
+        return self._blocks
 
     def memory_bytes(self) -> int:
-        """Bytes held: count rows and frame counts (allocated), block slot tables and
-        keys (hash capacity). Per-frame work arrays are not part of the map."""
-        per_block = BLOCK_VOXELS * 4 + 3 * 4
-        return int(self._counts.nbytes + self._frames.nbytes
-                   + self._blocks.capacity() * per_block)
-
-    def _slot_table(self) -> np.ndarray:
-        # Re-fetched after each activation: the buffer moves when the hash map grows.
-        return self._blocks.value_tensor().numpy().reshape(-1, BLOCK_VOXELS)
+        """Bytes held: count rows and frame counts, block slot tables, keys and hash index
+        (all as allocated). Per-frame work arrays are not part of the map."""
+        return int(sum(a.nbytes for a in (self._counts, self._frames, self._table, self._keys,
+                                          self._index)))
 
     def _reserve_slots(self, n: int) -> None:
         need = self._used + n
@@ -133,39 +134,13 @@ class ClassCounts:
                 grown[: self._used] = old[: self._used]
                 setattr(self, name, grown)
 
-    # -- voxel → slot ---------------------------------------------------------------------
-    @staticmethod
-    def _group_blocks(vox: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distinct blocks ``(K, 3)`` of ``(3, N)`` voxels and each voxel's index into them,
-        in the order of their cells in the voxels' bounding box of blocks (sort-free when that
-        box is small, as it always is for one camera frame)."""
-        dense, uniq, inverse = _dense_block_groups(vox, 4 * vox.shape[1] + 4096)
-        if dense:
-            return uniq, inverse
-        blocks = (vox >> BLOCK_SHIFT).T
-        uniq, inverse = np.unique(blocks, axis=0, return_inverse=True)
-        return uniq.astype(np.int32), inverse.ravel().astype(np.intp)
-
     def _slots(self, vox: np.ndarray, create: bool) -> np.ndarray:
         """Slot (intp) of each ``(3, N)`` voxel (0 = none); ``create`` gives new voxels fresh
         slots, numbered in order of first appearance."""
-        if vox.shape[1] == 0:
-            return np.zeros(0, np.intp)
-        vox = np.ascontiguousarray(vox, dtype=np.int32)  # one compiled variant of the kernels
-        uniq, inverse = self._group_blocks(vox)
-        keys = o3c.Tensor.from_numpy(uniq)
-        buf, found = self._blocks.find(keys)
-        buf, found = buf.numpy().astype(np.intp), found.numpy()
-        if create and not found.all():
-            # the new blocks, with empty slot tables; growing the map may move the others
-            fresh, inserted = self._blocks.activate(o3c.Tensor.from_numpy(uniq[~found]))
-            self._slot_table()[fresh.numpy()[inserted.numpy()]] = 0
-            buf, found = self._blocks.find(keys)
-            buf, found = buf.numpy().astype(np.intp), found.numpy()
-        if not found.all():
-            buf[~found] = -1
-        table = self._slot_table()
-        slots, used = _table_slots(vox, buf, inverse, table.reshape(-1), self._used, create)
+        vox = np.ascontiguousarray(vox, dtype=np.int32)  # one compiled variant of the kernel
+        slots, self._keys, self._index, self._table, self._blocks, used = _voxel_slots(
+            vox, self._keys, self._index, self._table, self._blocks, self._used, create
+        )
         if used > self._used:
             self._reserve_slots(used - self._used)
             self._used = used
@@ -216,90 +191,85 @@ class ClassCounts:
 
     def lookup(self, vox: np.ndarray) -> np.ndarray:
         """``(N, 40)`` uint16 counts of ``(3, N)`` integer voxels (zeros where unknown)."""
-        slots = self._slots(np.asarray(vox, np.int32), create=False)
-        return self._counts[slots]  # slot 0 is the all-zero row
+        return self._counts[self._slots(vox, create=False)]  # slot 0 is the all-zero row
 
     def voxels(self, with_frames: bool = False) -> tuple[np.ndarray, ...]:
-        """All labelled voxels: integer coordinates ``(M, 3)`` and their counts ``(M, 40)``;
-        ``with_frames``: also the number of frames that observed each ``(M,)``."""
-        active = self._blocks.active_buf_indices().numpy().astype(np.int64)
-        keys = self._blocks.key_tensor().numpy()[active]
-        table = self._slot_table()[active]
-        b, loc = np.nonzero(table)
+        """All labelled voxels in the order of their first vote: integer coordinates
+        ``(M, 3)`` and their counts ``(M, 40)``; ``with_frames``: also the number of frames
+        that observed each ``(M,)``."""
+        table = self._table[: self._blocks]
+        block, local = np.nonzero(table)
+        at = np.empty(len(block), np.intp)  # slot s - 1 → its place in the table
+        at[table[block, local] - 1] = np.arange(len(block))
+        block, local = block[at], local[at]
         m = BLOCK - 1
-        local = np.stack([loc & m, (loc >> BLOCK_SHIFT) & m, loc >> (2 * BLOCK_SHIFT)], axis=1)
-        coords = keys[b] * BLOCK + local
-        slots = table[b, loc]
-        out = coords.astype(np.int32), self._counts[slots]
-        return (*out, self._frames[slots]) if with_frames else out
+        offset = np.stack([local & m, (local >> BLOCK_SHIFT) & m, local >> (2 * BLOCK_SHIFT)], 1)
+        coords = (self._keys[block] * BLOCK + offset).astype(np.int32)
+        rows = slice(1, self._used)
+        out = coords, self._counts[rows]
+        return (*out, self._frames[rows]) if with_frames else out
 
 
 # -- compiled kernels of the per-frame hot path --------------------------------------------
 # A frame's tens of thousands of votes in one loop each, instead of a dozen numpy passes over
 # them. ``nogil``: a thread beside a fusion keeps running.
-@njit(cache=True, nogil=True)
-def _dense_block_groups(vox, max_cells):
-    """:meth:`ClassCounts._group_blocks` through a dense box of block cells; False (and empty
-    arrays) if the box has more than ``max_cells`` cells."""
-    n = vox.shape[1]
-    lo = np.empty(3, np.int64)
-    hi = np.empty(3, np.int64)
-    for c in range(3):
-        lo[c] = hi[c] = vox[c, 0] >> BLOCK_SHIFT
-    for i in range(1, n):
-        for c in range(3):
-            b = vox[c, i] >> BLOCK_SHIFT
-            lo[c] = min(lo[c], b)
-            hi[c] = max(hi[c], b)
-    ex, ey = hi[0] - lo[0] + 1, hi[1] - lo[1] + 1
-    ncell = ex * ey * (hi[2] - lo[2] + 1)
-    if ncell > max_cells:
-        return False, np.empty((0, 3), np.int32), np.empty(0, np.intp)
-    cell = np.empty(n, np.intp)
-    group = np.full(ncell, -1, np.intp)
-    for i in range(n):
-        x = (vox[0, i] >> BLOCK_SHIFT) - lo[0]
-        y = (vox[1, i] >> BLOCK_SHIFT) - lo[1]
-        z = (vox[2, i] >> BLOCK_SHIFT) - lo[2]
-        cell[i] = (z * ey + y) * ex + x
-        group[cell[i]] = 0
-    k = 0
-    for q in range(ncell):  # groups numbered in cell order
-        if group[q] == 0:
-            group[q] = k
-            k += 1
-    uniq = np.empty((k, 3), np.int32)
-    for q in range(ncell):
-        g = group[q]
-        if g >= 0:
-            uniq[g, 0] = q % ex + lo[0]
-            uniq[g, 1] = (q // ex) % ey + lo[1]
-            uniq[g, 2] = q // (ex * ey) + lo[2]
-    inverse = np.empty(n, np.intp)
-    for i in range(n):
-        inverse[i] = group[cell[i]]
-    return True, uniq, inverse
+@njit(cache=True, nogil=True, inline="always")
+def _find_block(keys, index, x, y, z):
+    """Number of block ``(x, y, z)`` (-1 if absent) and its place in ``index`` (where it is,
+    or the empty place where it would go)."""
+    mask = len(index) - 1
+    h = ((np.int64(x) * 73856093) ^ (np.int64(y) * 19349663) ^ (np.int64(z) * 83492791)) & mask
+    while True:
+        b = index[h]
+        if b < 0 or (keys[b, 0] == x and keys[b, 1] == y and keys[b, 2] == z):
+            return b, h
+        h = (h + 1) & mask
 
 
 @njit(cache=True, nogil=True)
-def _table_slots(vox, buf, inverse, table, used, create):
-    """Slots of voxels in blocks ``buf[inverse]`` (-1: no block, slot 0); with ``create``,
-    voxels without one get ``used``, ``used + 1``, ... Returns the slots and the new ``used``."""
+def _voxel_slots(vox, keys, index, table, blocks, used, create):
+    """Slots of ``(3, N)`` voxels (0 where the voxel has none); with ``create``, missing blocks
+    are added and voxels without a slot get ``used``, ``used + 1``, ... in order. Returns the
+    slots and the store's arrays (new ones where they grew), block count and ``used``."""
     m = BLOCK - 1
-    slots = np.zeros(vox.shape[1], np.intp)
-    for i in range(vox.shape[1]):
-        b = buf[inverse[i]]
+    n = vox.shape[1]
+    slots = np.zeros(n, np.intp)
+    b = -1
+    last_x = last_y = last_z = 0
+    for i in range(n):
+        x, y, z = vox[0, i] >> BLOCK_SHIFT, vox[1, i] >> BLOCK_SHIFT, vox[2, i] >> BLOCK_SHIFT
+        if i == 0 or x != last_x or y != last_y or z != last_z:  # votes come in runs of a block
+            last_x, last_y, last_z = x, y, z
+            b, h = _find_block(keys, index, x, y, z)
+            if b < 0 and create:
+                if blocks == len(keys):  # grow by half: a map adds blocks for many frames
+                    cap = blocks + max(blocks // 2, 16)
+                    grown_keys = np.zeros((cap, 3), np.int32)
+                    grown_keys[:blocks] = keys[:blocks]
+                    keys = grown_keys
+                    grown_table = np.zeros((cap, BLOCK_VOXELS), np.int32)
+                    grown_table[:blocks] = table[:blocks]
+                    table = grown_table
+                if 2 * (blocks + 1) > len(index):  # keep the index at most half full
+                    index = np.full(2 * len(index), -1, np.int32)
+                    for k in range(blocks):
+                        _, at = _find_block(keys, index, keys[k, 0], keys[k, 1], keys[k, 2])
+                        index[at] = k
+                    _, h = _find_block(keys, index, x, y, z)
+                keys[blocks, 0], keys[blocks, 1], keys[blocks, 2] = x, y, z
+                index[h] = blocks
+                b = blocks
+                blocks += 1
         if b < 0:
             continue
         local = ((vox[2, i] & m) << BLOCK_SHIFT | (vox[1, i] & m)) << BLOCK_SHIFT | (vox[0, i] & m)
-        at = b * BLOCK_VOXELS + local
-        s = table[at]
+        s = table[b, local]
         if s == 0 and create:
             s = used
-            table[at] = s
+            table[b, local] = s
             used += 1
         slots[i] = s
-    return slots, used
+    return slots, keys, index, table, blocks, used
 
 
 @njit(cache=True, nogil=True)

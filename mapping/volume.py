@@ -1,15 +1,17 @@
 """Semantic TSDF volume: Open3D's TSDF fusion plus per-voxel NYU40 label counts.
 
 Geometry (``tsdf``, ``weight``) lives in an Open3D ``VoxelBlockGrid`` and is fused by Open3D's own
-``integrate``. Semantics are our own pass, compiled by numba (a few loops over the pixels in
-place of a dozen numpy passes over them): every depth pixel with a label is back-projected, the
-voxel nearest to its surface point (``round(p / voxel_size)``) counts one vote for the label
-(Kimera's per-point Bayesian update, see :mod:`scenecl.mapping.evidence`). Only surface voxels
-carry evidence, which is what the mesh vertices and ray hits look up. The label of a depth
-pixel is read in the label image (own resolution and intrinsics, same pose) under the pixel's
-centre. With ``label_stride`` n only every n-th pixel per direction votes: at 3 cm and 320x640
-depth neighbouring pixels hit the same voxel anyway (about 6 per voxel side at 3 m), and n = 2
-gave the same GT-Pse accuracy and coverage at a quarter of the cost.
+``integrate``, on the blocks Open3D's own search would give it, found by a compiled loop of ours
+(:meth:`SemanticVolume.touched_blocks`, four times faster). Semantics are our own pass, compiled
+by numba (a few loops over the pixels in place of a dozen numpy passes over them): every depth
+pixel with a label is back-projected, the voxel nearest to its surface point
+(``round(p / voxel_size)``) counts one vote for the label (Kimera's per-point Bayesian update,
+see :mod:`scenecl.mapping.evidence`). Only surface voxels carry evidence, which is what the mesh
+vertices and ray hits look up. The label of a depth pixel is read in the label image (own
+resolution and intrinsics, same pose) under the pixel's centre. With ``label_stride`` n only
+every n-th pixel per direction votes: at 3 cm and 320x640 depth neighbouring pixels hit the same
+voxel anyway (about 6 per voxel side at 3 m), and n = 2 gave the same GT-Pse accuracy and
+coverage at a quarter of the cost.
 
 Typical use::
 
@@ -46,6 +48,9 @@ OPTIONS = (
     "voxel_size", "truncation_voxels", "depth_min", "depth_max", "measurement_prob",
     "block_count", "weight_threshold", "label_stride", "device",
 )
+TOUCH_STRIDE = 4  # Open3D's block search reads every 4th depth pixel in each direction
+TOUCH_STEPS = 3  # and samples the truncation band at 4 points along each ray
+TOUCH_DENSE_CELLS = 1 << 22  # a frame's box of blocks up to this many cells: a bitmap
 LABEL_SAMPLES_AT_DEPTH_MAX = 1.5  # auto label stride: depth samples per voxel side at depth_max
 VOTE_TABLE = 1 << 15  # entries of the table that merges a frame's repeated votes (128 KiB)
 
@@ -138,7 +143,7 @@ class SemanticVolume:
         label_intrinsic: np.ndarray | None = None,
     ) -> bool:
         """Fuse one frame; returns False (and changes nothing) for an invalid pose or a frame
-        without valid depth (or with so few valid pixels that Open3D's block search misses them).
+        without valid depth (or with so few valid pixels that the block search misses them).
 
         ``depth``: ``(h, w)`` float metres, 0 or NaN = missing. ``labels``: uint8 NYU40 ids at
         their own resolution with ``label_intrinsic`` (default: the depth intrinsics); 0 =
@@ -170,17 +175,29 @@ class SemanticVolume:
     def _tsdf_fusion(self, depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> tuple | None:
         """The arguments of Open3D's TSDF fusion of the frame (``VoxelBlockGrid.integrate``);
         None if it touches no block (nothing to fuse)."""
+        extrinsic = world_to_camera(pose)
+        blocks = self.touched_blocks(depth, K, extrinsic)
+        if len(blocks) == 0:
+            return None
         image = o3d.t.geometry.Image(o3c.Tensor.from_numpy(depth)).to(self.device)
-        intrinsic = o3c.Tensor(K, o3c.float64)
-        extrinsic = o3c.Tensor(world_to_camera(pose), o3c.float64)
-        args = (1.0, self.depth_max, self.truncation_voxels)
-        try:
-            blocks = self._grid.compute_unique_block_coordinates(image, intrinsic, extrinsic, *args)
-        except RuntimeError as e:  # Open3D samples pixels on a grid: a few valid ones may miss it
-            if "No block is touched" in str(e):
-                return None
-            raise
-        return blocks, image, intrinsic, extrinsic, *args
+        return (o3c.Tensor.from_numpy(blocks).to(self.device), image, o3c.Tensor(K, o3c.float64),
+                o3c.Tensor(extrinsic, o3c.float64), 1.0, self.depth_max, self.truncation_voxels)
+
+    def touched_blocks(self, depth: np.ndarray, K: np.ndarray, extrinsic: np.ndarray,
+                       dense_cells: int = TOUCH_DENSE_CELLS) -> np.ndarray:
+        """``(N, 3)`` int32 coordinates of the TSDF blocks that a masked float32 ``depth``
+        (0 = none) seen with world-to-camera ``extrinsic`` touches, sorted by ``(z, y, x)``.
+
+        The blocks of Open3D's ``compute_unique_block_coordinates``, found by our compiled
+        :func:`_touched_blocks` with the same float32 operations (Open3D puts every sample
+        into a concurrent set: 40 % of its TSDF fusion here). ``dense_cells``: the largest box
+        of blocks deduplicated by a bitmap (a larger one is sorted)."""
+        size = np.float32(self.voxel_size)
+        return _touched_blocks(
+            depth, *(np.float32(K[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2))),
+            _open3d_pose(extrinsic), size * np.float32(self.truncation_voxels),
+            np.float32(self.depth_max), size * np.float32(BLOCK_RESOLUTION), dense_cells,
+        )
 
     def _integrate_labels(
         self,
@@ -345,6 +362,17 @@ def fuse_frames(frames: Iterable[tuple], **options: Any) -> SemanticVolume:
     return volume
 
 
+def _open3d_pose(extrinsic: np.ndarray) -> np.ndarray:
+    """The camera-to-world pose as Open3D's kernels see it: inverted from ``extrinsic`` in
+    float64 (rotation transposed, translation ``-(R' t)`` summed left to right), then float32."""
+    R = extrinsic[:3, :3].T
+    t = extrinsic[:3, 3]
+    pose = np.empty((3, 4), np.float64)
+    pose[:, :3] = R
+    pose[:, 3] = -(R[:, 0] * t[0] + R[:, 1] * t[1] + R[:, 2] * t[2])
+    return pose.astype(np.float32)
+
+
 # -- compiled kernels of the per-frame hot path (one loop each instead of a dozen numpy passes)
 @njit(cache=True, nogil=True)
 def _masked_depth(depth, lo, hi):
@@ -425,3 +453,86 @@ def _frame_votes(depth, stride, ray_x, ray_y, to_label, labels, M, vox, lab, cou
         seen[slot] = entries if new else seen_at
         entries += new
     return entries
+
+
+
+
+@njit(cache=True, nogil=True)
+def _touched_blocks(depth, fx, fy, cx, cy, pose, trunc, depth_max, block_size, dense_cells):
+    """The TSDF blocks a frame touches, as ``(N, 3)`` int32 block coordinates sorted by
+    ``(z, y, x)``: for every ``TOUCH_STRIDE``-th pixel ``(u, v)`` in each direction with
+    ``0 < d < depth_max``, the blocks of ``TOUCH_STEPS + 1`` evenly spaced points of the ray
+    through ``(u, v)`` from ``max(d - trunc, 0)`` to ``min(d + trunc, depth_max)``. These are the
+    blocks of Open3D's ``VoxelBlockGrid.compute_unique_block_coordinates`` (depth scale 1): the
+    same float32 operations in the same order (``pose``: camera to world, 3x4, as Open3D
+    holds it; ``block_size``: metres).
+
+    The samples' blocks and their bounding box in branch-free loops over a row (they
+    vectorise), then each sample marks its cell of the box: the box of one frame is small
+    (~1k cells at 5 m); one of more than ``dense_cells`` cells is deduplicated by sorting."""
+    h, w = depth.shape[0] // TOUCH_STRIDE, depth.shape[1] // TOUCH_STRIDE
+    n = TOUCH_STEPS + 1
+    xc = np.empty(w, np.float32)  # the rays' x at z = 1, by column
+    for j in range(w):
+        xc[j] = (np.float32(j * TOUCH_STRIDE) - cx) / fx
+    steps = np.float32(TOUCH_STEPS)
+    blocks = np.empty((3, h, n, w), np.int32)  # coordinate, row, sample, column
+    ok = np.empty((h, w), np.uint8)  # the pixel has depth in range
+    d = np.empty(w, np.float32)  # a row's depths, contiguous
+    big = np.iinfo(np.int32).max
+    lo = np.full(3, big, np.int64)
+    hi = np.full(3, -big, np.int64)
+    for i in range(h):
+        yc = (np.float32(i * TOUCH_STRIDE) - cy) / fy
+        line = depth[i * TOUCH_STRIDE]
+        for j in range(w):
+            d[j] = line[j * TOUCH_STRIDE]
+        valid = ok[i]
+        for j in range(w):
+            valid[j] = (d[j] > 0) & (d[j] < depth_max)
+        for c in range(3):  # a coordinate at a time: few enough arrays for the loop to vectorise
+            o, r0, r1, r2 = pose[c, 3], pose[c, 0], pose[c, 1], pose[c, 2]
+            out = blocks[c, i]
+            for j in range(w):
+                # the ray's direction: its point at z = 1 in the world, less the camera centre
+                ray = (xc[j] * r0 + yc * r1 + r2 + o) - o
+                t = max(d[j] - trunc, np.float32(0))
+                t_step = (min(d[j] + trunc, depth_max) - t) / steps
+                for s in range(n):
+                    out[s, j] = np.int32(np.floor((o + t * ray) / block_size))
+                    t += t_step
+            low, high = lo[c], hi[c]
+            for j in range(w):  # the samples run along the ray: the first and last bound them
+                first, last = out[0, j], out[n - 1, j]
+                low = min(low, min(first, last) if valid[j] else big)
+                high = max(high, max(first, last) if valid[j] else -big)
+            lo[c], hi[c] = low, high
+    if hi[0] < lo[0]:
+        return np.empty((0, 3), np.int32)
+    ex, ey, ez = hi[0] - lo[0] + 1, hi[1] - lo[1] + 1, hi[2] - lo[2] + 1
+    cells = ex * ey * ez
+    cell = np.empty(h * n * w, np.int64)  # each sample's cell of the box; ``cells``: no depth
+    k = 0
+    for i in range(h):
+        for s in range(n):
+            for j in range(w):
+                x = blocks[0, i, s, j] - lo[0]
+                y = blocks[1, i, s, j] - lo[1]
+                z = blocks[2, i, s, j] - lo[2]
+                cell[k] = (z * ey + y) * ex + x if ok[i, j] else cells
+                k += 1
+    if cells <= dense_cells:
+        seen = np.zeros(cells + 1, np.uint8)
+        for k in range(len(cell)):
+            seen[cell[k]] = 1
+        touched = np.flatnonzero(seen[:cells])
+    else:
+        touched = np.unique(cell)
+        touched = touched[touched < cells]
+    out = np.empty((len(touched), 3), np.int32)
+    for k in range(len(touched)):
+        q = touched[k]
+        out[k, 0] = q % ex + lo[0]
+        out[k, 1] = q // ex % ey + lo[1]
+        out[k, 2] = q // (ex * ey) + lo[2]
+    return out

@@ -19,7 +19,13 @@ from scenecl.mapping import (
     resize_labels,
     scale_intrinsics,
 )
-from scenecl.mapping.camera import pixel_correspondence, pixel_rays, subsample_intrinsics
+from scenecl.mapping.camera import (
+    pixel_correspondence,
+    pixel_rays,
+    subsample_intrinsics,
+    world_to_camera,
+)
+from scenecl.mapping.volume import TOUCH_DENSE_CELLS
 
 LO = np.array([0.0, 0.0, 0.0])
 HI = np.array([4.02, 3.13, 2.51])  # not on the voxel lattice
@@ -233,7 +239,7 @@ def test_invalid_poses_and_empty_depth_are_skipped(box_frames):
 
 
 def test_a_frame_with_a_few_valid_depth_pixels_is_skipped(box_frames):
-    # Open3D finds the touched blocks on a grid of sampled pixels and raises when it finds none
+    # the touched blocks are found on a grid of sampled pixels (Open3D's): none is touched here
     depth, K, pose, lab, K_lab = box_frames[0]
     vol = fuse_frames(box_frames[:2], voxel_size=VOXEL, device="cpu")
     before = (vol.num_voxels, vol.tsdf_block_count, vol.frames_integrated)
@@ -241,6 +247,35 @@ def test_a_frame_with_a_few_valid_depth_pixels_is_skipped(box_frames):
     sparse[31, 41] = depth[31, 41]
     assert vol.integrate(sparse, K, pose, lab, K_lab) is False
     assert (vol.num_voxels, vol.tsdf_block_count, vol.frames_integrated) == before
+
+
+@pytest.mark.parametrize("dense_cells", [TOUCH_DENSE_CELLS, 0])
+def test_the_touched_blocks_are_open3ds(box_frames, dense_cells):
+    """Our block search finds the blocks of Open3D's ``compute_unique_block_coordinates``, on
+    noisy depth with holes, readings at depth_max (Open3D leaves them out) and blocks on both
+    sides of 0, with the bitmap and with the sorting (``dense_cells=0``), sorted by (z, y, x)."""
+    vol = SemanticVolume(voxel_size=VOXEL, truncation_voxels=3.0, depth_max=3.0, device="cpu")
+    rng = np.random.default_rng(0)
+    shift = np.eye(4)
+    shift[:3, 3] = [-2.0, -1.5, -1.2]  # the box around the origin: negative block coordinates
+    found = []
+    for depth, K, pose, _, _ in box_frames[::3]:
+        depth = depth * rng.normal(1.0, 0.01, depth.shape).astype(np.float32)
+        depth[rng.random(depth.shape) < 0.1] = 0.0
+        depth[rng.random(depth.shape) < 0.05] = np.float32(vol.depth_max)
+        depth[depth > vol.depth_max] = 0.0  # as the volume masks it
+        extrinsic = world_to_camera(shift @ pose)
+        ours = vol.touched_blocks(depth, K, extrinsic, dense_cells=dense_cells)
+        theirs = vol.grid.compute_unique_block_coordinates(
+            o3d.t.geometry.Image(o3d.core.Tensor(depth)), o3d.core.Tensor(K),
+            o3d.core.Tensor(extrinsic), 1.0, vol.depth_max, vol.truncation_voxels,
+        ).numpy()
+        assert ours.dtype == np.int32 and len(ours) == len(np.unique(ours, axis=0))
+        assert set(map(tuple, ours.tolist())) == set(map(tuple, theirs.tolist()))
+        np.testing.assert_array_equal(np.lexsort(ours.T), np.arange(len(ours)))
+        found.append(ours)
+    assert min(map(len, found)) > 20
+    assert (np.concatenate(found) < 0).any() and (np.concatenate(found) >= 0).any()
 
 
 def test_counting_is_kimeras_bayesian_update():

@@ -136,6 +136,7 @@ executor:
   address: null
   cpus_per_job: 1
   workers: null
+  memory_per_job_gb: 3.0
   gpus_per_job: 0.0
   max_retries: 2
   on_error: stop

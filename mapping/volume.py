@@ -455,8 +455,6 @@ def _frame_votes(depth, stride, ray_x, ray_y, to_label, labels, M, vox, lab, cou
     return entries
 
 
-
-
 @njit(cache=True, nogil=True)
 def _touched_blocks(depth, fx, fy, cx, cy, pose, trunc, depth_max, block_size, dense_cells):
     """The TSDF blocks a frame touches, as ``(N, 3)`` int32 block coordinates sorted by

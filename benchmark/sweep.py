@@ -7,8 +7,8 @@ the same paths: the pre-training pool is shared (hard-linked) and so is the pre-
 A rerun resumes every run; the report is rewritten at the end.
 
 Per setting, the report (``results/<base>-shift-sweep/``) gives the map diagnostics and the
-paired gains, each with its 95% CI (percentile bootstrap over scene × seed units, one unit per
-scene where neither side depends on the seed): 1-Pse − 1-Pred on the adaptation and the test
+paired gains, each with its 95% CI (paired t-interval over scenes, the unit; a scene's seeds are
+averaged first): 1-Pse − 1-Pred on the adaptation and the test
 frames, 2-Pred − 1-Pred, and replay − fine-tuning on generalization (2-Pred − 2-FT); and a
 figure of the gains against the share of the network's errors that the map corrects.
 """
@@ -96,9 +96,8 @@ DIAGNOSTICS = ("corrected", "broken", "majority_share", "multi_view_share", "map
 
 
 def _paired(df: pd.DataFrame, a: str, b: str, stream: str) -> np.ndarray:
-    """Per scene × seed, accuracy of A − B in points (one unit per scene if seed-free)."""
-    from scenecl.benchmark.report.stats import is_seed_free
-
+    """Per scene, accuracy of A − B in points, averaged over the scene's seeds (the scene is the
+    unit: its seeds are not replicates)."""
     s = df[(df["stream"] == stream) & df["method"].isin([a, b])]
     if stream == "test":
         s = s[s["eval_scene"] == s["scene"]]
@@ -106,16 +105,14 @@ def _paired(df: pd.DataFrame, a: str, b: str, stream: str) -> np.ndarray:
                          aggfunc="mean")
     if a not in wide or b not in wide:
         return np.zeros(0)
-    pairs = wide[[a, b]].dropna().reset_index().rename(columns={"scene": "row", a: "a", b: "b"})
-    if is_seed_free(pairs):
-        pairs = pairs.drop_duplicates("row")
-    return 100.0 * (pairs["a"] - pairs["b"]).to_numpy(float)
+    per_scene = wide[[a, b]].dropna().groupby(level="scene").mean()
+    return 100.0 * (per_scene[a] - per_scene[b]).to_numpy(float)
 
 
 def summarise(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
     """One row per setting: diagnostics of the pre-trained network's map (1-Pse) and the gains
     with their 95% CIs."""
-    from scenecl.benchmark.report.stats import bootstrap_ci
+    from scenecl.benchmark.report.stats import t_interval
     from scenecl.benchmark.report.tables import check_metrics
 
     rows = []
@@ -132,7 +129,7 @@ def summarise(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
         row["1-Pred test"] = 100.0 * pred["accuracy"].mean()
         for label, a, b, stream in GAINS:
             d = _paired(df, a, b, stream)
-            lo, hi = bootstrap_ci(d) if len(d) else (np.nan, np.nan)
+            lo, hi = t_interval(d)
             row |= {label: d.mean() if len(d) else np.nan, f"{label} CI low": lo,
                     f"{label} CI high": hi, f"{label} n": len(d)}
         rows.append(row)
@@ -163,8 +160,8 @@ def to_markdown(summary: pd.DataFrame) -> str:
         "voxels seen from at least 3 frames, *mapped test pixels* = share of test-frame pixels "
         "that hit a labelled surface of the map.\n\n"
         + markdown_table(diag_header, diag, "lrrrrrr")
-        + "\nGains in accuracy points, mean [95% CI] over n paired units (scene × seed; one "
-        "per scene where neither side depends on the seed).\n\n"
+        + "\nGains in accuracy points, mean [95% CI] over n scenes (unit: the scene; a "
+        "scene's seeds are averaged first; paired t-interval).\n\n"
         + markdown_table(gain_header, gains, "l" + "r" * len(GAINS))
     )
 

@@ -12,7 +12,15 @@ import yaml
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.report import cost, paper, plots, sequential, stats, tables, write_report
+from scenecl.benchmark.report import (
+    cost,
+    paper,
+    plots,
+    sequential,
+    stats,
+    tables,
+    write_report,
+)
 from scenecl.benchmark.report.sources import RunData, from_results
 
 # the paper's LaTeX source, next to the repository: <repo root>/../shared/paper/
@@ -111,9 +119,11 @@ def test_cells_are_percent_means_and_sample_stds_over_seeds(table):
     assert mean == pytest.approx(61.0) and std == pytest.approx(np.sqrt(2))  # 60, 62
     mean, std, _ = table.cell("miou", tables.ADAPTATION, "2-Pred", S[1])
     assert mean == pytest.approx(24.0) and std == pytest.approx(np.std([23, 25], ddof=1))
-    # AVG: mean over scenes per seed (53, 56), then mean ± std over seeds
-    mean, std, _ = table.cell("accuracy", tables.ADAPTATION, "2-Pred", tables.AVG)
-    assert mean == pytest.approx(54.5) and std == pytest.approx(np.std([53, 56], ddof=1))
+    # AVG: the scenes' seed means (61, 48) averaged, ± the 95% t half-width over the 2 scenes
+    mean, half, _ = table.cell("accuracy", tables.ADAPTATION, "2-Pred", tables.AVG)
+    t1 = 12.706204736  # t(0.975, 1 df)
+    assert mean == pytest.approx(54.5) and half == pytest.approx(t1 * np.std([61, 48], ddof=1)
+                                                                 / np.sqrt(2))
     assert table.cell("accuracy", tables.GENERALIZATION, "1-Pred", tables.AVG)[0] == 70.0
     assert table.frames[S[0]] == (40, 10) and table.frames[S[1]] == (20, 5)
     assert table.rows == [*S, "AVG"]
@@ -156,9 +166,10 @@ def test_markdown_formatting(table):
     md = tables.to_markdown(table)
     assert "| **61.0 ± 1.4** |" in md  # 2-Pred, scene_a: bold mean ± std
     assert "<u>61.0 ± 0.0</u>" in md  # 2-Pse, scene_a
-    assert "**54.5 ± 2.1**" in md  # 2-Pred AVG
+    assert "**54.5 ± 82.6**" in md  # 2-Pred AVG: ± the t half-width over 2 scenes
     assert "URMA (oracle)" in md and "Gen. 2-LwF" in md and "2-Pse (finetune)" in md
-    assert "mean ± std over 2 seeds" in md
+    assert "mean ± std over its 2 seeds" in md
+    assert "95% t-interval (unit: scene, n = 2)" in md
     header = next(line for line in md.splitlines() if line.startswith("| Scene"))
     assert header.count("|") - 1 == 3 + len(table.columns)
     for line in md.splitlines():
@@ -166,10 +177,12 @@ def test_markdown_formatting(table):
             assert line.count("|") == header.count("|")
 
 
-def test_one_seed_has_no_spread():
+def test_one_seed_has_no_spread_in_the_scene_rows():
     t = tables.build_table(metrics_frame(seeds=(0,)), scenes=list(S))
     md = tables.to_markdown(t)
-    assert "±" not in md.split("Percent;")[0]
+    scene_rows = [line for line in md.splitlines() if line.startswith("| scene_")]
+    assert scene_rows and not any("±" in line for line in scene_rows)
+    assert all("±" in line for line in md.splitlines() if line.startswith("| **AVG"))
     assert "| **60.0** |" in md and "seed 0" in md
 
 
@@ -188,7 +201,10 @@ def test_csv_is_plain_numbers(table, tmp_path):
     assert len(back) == 2 * 3 and list(back["scene"][:3]) == [*S, "AVG"]
     row = back[(back["metric"] == "accuracy") & (back["scene"] == "AVG")].iloc[0]
     assert row["Adaptation:2-Pred"] == pytest.approx(54.5)
-    assert row["Adaptation:2-Pred:std"] == pytest.approx(2.1213, abs=1e-4)
+    assert np.isnan(row["Adaptation:2-Pred:std"])  # the spread over seeds is a scene row's
+    assert row["Adaptation:2-Pred:ci95"] == pytest.approx(82.5903, abs=1e-4)
+    first = back[(back["metric"] == "accuracy") & (back["scene"] == S[0])].iloc[0]
+    assert first["Adaptation:2-Pred:std"] == pytest.approx(np.sqrt(2), abs=1e-4)
     assert row["Generalization:2-LwF"] == pytest.approx(67.0)
     assert back["train_frames"].iloc[0] == 40 and np.isnan(row["train_frames"])
     assert list(out.columns) == list(back.columns)
@@ -383,49 +399,67 @@ def test_comparison_with_the_paper():
 # -- statistics --------------------------------------------------------------------------------
 
 
-def test_wilcoxon_and_bootstrap_on_a_hand_checkable_case():
-    d = np.array([1.0, 2, 3, 4, 5, 6])
-    p, note = stats.wilcoxon_p(d)
-    assert p == pytest.approx(2 / 2**6) and note == ""  # all positive: exact p = 2/64
-    lo, hi = stats.bootstrap_ci(d)
-    assert 1.0 <= lo < 3.5 < hi <= 6.0
-    assert stats.bootstrap_ci(d) == (lo, hi)  # seeded
-    assert stats.bootstrap_ci(np.full(5, 2.0)) == (2.0, 2.0)
-    p, note = stats.wilcoxon_p(np.array([1.0, 2, -3, 4]))
-    assert "too few" in note and "0.125" in note  # smallest attainable p = 2/2^4
-    assert p == pytest.approx(0.625)  # ranks: W- = 3 ⇒ P(W ≤ 3) two-sided = 10/16
-    assert stats.wilcoxon_p(np.zeros(4)) == (1.0, "all differences are zero")
+def test_sign_flip_p_is_exact_against_enumeration():
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 5, 9, 12):
+        d = np.round(rng.normal(1, 3, n), 1)
+        signs = np.array(np.meshgrid(*[[-1, 1]] * n)).reshape(n, -1).T
+        brute = np.mean(np.abs(signs @ np.abs(d)) >= abs(d.sum()) - 1e-9)
+        assert stats.sign_flip_p(d) == pytest.approx(brute), n
+    assert stats.sign_flip_p(np.arange(1.0, 6)) == pytest.approx(2 / 2**5)  # all positive
+    assert stats.sign_flip_p(np.arange(1.0, 25)) == pytest.approx(2 / 2**24)  # n = 24, exact
+    assert stats.sign_flip_p(np.zeros(4)) == 1.0
+    # 24 scenes, one against: |sum| ≥ observed for the patterns flipping at most the smallest
+    d = np.r_[np.full(23, 2.0), -1.0]
+    assert stats.sign_flip_p(d) < 1e-5
 
 
-def test_paired_comparisons_of_the_table(table):
+def test_t_interval_and_holm_on_hand_checkable_cases():
+    lo, hi = stats.t_interval([1.0, 2, 3, 4, 5, 6])
+    half = 2.5705818366 * np.std([1, 2, 3, 4, 5, 6], ddof=1) / np.sqrt(6)  # t(0.975, 5)
+    assert (lo, hi) == (pytest.approx(3.5 - half), pytest.approx(3.5 + half))
+    assert all(np.isnan(stats.t_interval([2.0])))
+    adjusted = stats.holm([0.01, 0.04, 0.03, np.nan, 0.5])
+    # sorted 0.01, 0.03, 0.04, 0.5 of m = 4: 0.04, 0.09, max(0.09, 0.08), 0.5
+    assert adjusted[[0, 2, 1, 4]] == pytest.approx([0.04, 0.09, 0.09, 0.5])
+    assert np.isnan(adjusted[3])
+
+
+def test_paired_comparisons_take_the_scene_as_the_unit(table):
     got = {(c.a, c.b, c.block, c.metric): c for c in stats.compare_all(table)}
     c = got[("2-Pred", "1-Pred", "Adaptation", "accuracy")]
-    # units (scene, seed): 60-50, 62-52, 46-40, 50-44 → 10, 10, 6, 6
-    assert c.n == 4 and c.diff == pytest.approx(8.0)
-    assert (c.wins, c.ties, c.losses) == (4, 0, 0)
-    assert 6.0 <= c.ci_low <= c.ci_high <= 10.0
-    assert "too few" in c.note
+    # per scene, seeds averaged: scene_a (60-50, 62-52) → 10, scene_b (46-40, 50-44) → 6
+    assert (c.n, c.seeds) == (2, 2) and c.diff == pytest.approx(8.0)
+    assert (c.wins, c.ties, c.losses) == (2, 0, 0)
+    half = 12.706204736 * np.std([10, 6], ddof=1) / np.sqrt(2)
+    assert (c.ci_low, c.ci_high) == (pytest.approx(8 - half), pytest.approx(8 + half))
+    assert c.p == pytest.approx(0.5)  # 2 of the 4 sign patterns reach |16|
+    assert "smallest attainable p is 0.5" in c.note
     g = got[("2-Pred", "2-FT", "Generalization", "accuracy")]
-    assert g.diff == pytest.approx(np.mean([18, 14, 19, 19]))
+    assert g.diff == pytest.approx(np.mean([(18 + 14) / 2, 19]))
     assert ("1-Pse", "1-Pred", "Adaptation", "miou") in got
     assert ("2-LwF", "2-Pred", "Generalization", "accuracy") in got  # extras vs 2-Pred
     assert ("3-Pred", "2-Pred", "Adaptation", "accuracy") not in got  # absent: skipped
+    ps = [x.p for x in got.values()]
+    assert [x.p_holm for x in got.values()] == pytest.approx(list(stats.holm(ps)))
     md = stats.to_markdown(list(got.values()))
-    assert "| 2-Pred − 1-Pred | Adaptation | accuracy | 4 | 54.5 | 46.5 | +8.00 |" in md
+    assert "| 2-Pred − 1-Pred | Adaptation | accuracy | 2 | 54.5 | 46.5 | +8.00 |" in md
+    assert "Unit: the scene (n = 2 scenes" in md and "Holm" in md
 
 
-def test_seed_free_comparisons_count_each_scene_once():
-    """1-Pred and 1-Pse do not depend on the adaptation seed: copies are not extra evidence."""
+def test_seeds_are_not_counted_as_replicates():
+    """More seeds of the same scenes narrow nothing: n stays the number of scenes."""
+    two = tables.build_table(metrics_frame(), scenes=list(S), title="hand")
     df = metrics_frame()
-    ref = df["method"].isin(["1-Pred", "1-Pse"])
-    seed0 = df[ref & (df["seed"] == 0)].set_index(["method", "stream", "scene"])["accuracy"]
-    for i in df.index[ref & (df["seed"] == 1)]:
-        df.loc[i, "accuracy"] = seed0[(df.at[i, "method"], df.at[i, "stream"], df.at[i, "scene"])]
-    t = tables.build_table(df, scenes=list(S), title="hand")
-    pse = stats.compare(t, "1-Pse", "1-Pred", tables.ADAPTATION, "accuracy")
-    assert pse.n == 2 and pse.diff == pytest.approx(np.mean([5.0, 1.0]))
-    assert "one unit per scene" in pse.note
-    assert stats.compare(t, "2-Pred", "1-Pred", tables.ADAPTATION, "accuracy").n == 4
+    copies = pd.concat([df.assign(seed=df["seed"] + 2 * k) for k in range(5)], ignore_index=True)
+    ten = tables.build_table(copies, scenes=list(S), title="hand")
+    for t in (two, ten):
+        c = stats.compare(t, "2-Pred", "1-Pred", tables.ADAPTATION, "accuracy")
+        assert c.n == 2
+    a = stats.compare(two, "2-Pred", "1-Pred", tables.ADAPTATION, "accuracy")
+    b = stats.compare(ten, "2-Pred", "1-Pred", tables.ADAPTATION, "accuracy")
+    assert (a.ci_low, a.ci_high, a.p) == pytest.approx((b.ci_low, b.ci_high, b.p))
+    assert b.seeds == 10
 
 
 # -- cost --------------------------------------------------------------------------------------
@@ -617,3 +651,4 @@ def test_report_from_mlflow(tmp_path, capsys, monkeypatch):
     # the same report as from the results folder
     local = write_report(from_results(tmp_path / "results", "tracked"), tmp_path / "local")
     assert (local.out / "table.md").read_text() == (out / "table.md").read_text()
+

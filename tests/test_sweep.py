@@ -85,13 +85,13 @@ def _metrics(gain: float, seeds=(0, 1, 2)) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def test_summary_pairs_units_and_counts_seed_free_pairs_once():
+def test_summary_takes_the_scene_as_the_unit():
     s = summarise({"a": _metrics(4.0), "b": _metrics(-1.0)}).set_index("setting")
     adapt, test, rounds, gen = (g[0] for g in GAINS)
     assert s.loc["a", test] == pytest.approx(4.0) and s.loc["b", test] == pytest.approx(-1.0)
     assert s.loc["a", adapt] == pytest.approx(8.0)
-    assert s.loc["a", f"{test} n"] == 5  # seed-free: one unit per scene, not 15
-    assert s.loc["a", f"{rounds} n"] == 15 and s.loc["a", rounds] == pytest.approx(2.0)
+    assert s.loc["a", f"{test} n"] == 5  # one unit per scene, not 15 scene × seed units
+    assert s.loc["a", f"{rounds} n"] == 5 and s.loc["a", rounds] == pytest.approx(2.0)
     assert s.loc["a", gen] == pytest.approx(2.0)
     assert s.loc["a", f"{test} CI low"] > 0 and s.loc["b", f"{test} CI high"] < 0
     assert s.loc["a", "corrected"] == pytest.approx(30.0)

@@ -5,7 +5,7 @@ Outputs, in ``<results-dir>/<run>/`` unless ``--out`` says otherwise:
 
 - ``table.md`` / ``table.tex`` / ``table.csv``: Table tab:verify (``tables``), plus in table.md
   the pseudo-labels' quality on the adaptation frames;
-- ``stats.md`` / ``stats.csv``: paired comparisons over scene × seed (``stats``);
+- ``stats.md`` / ``stats.csv``: paired comparisons with the scene as the unit (``stats``);
 - ``cost.md`` / ``cost.csv``: time, steps, samples, memory per strategy and round (``cost``);
 - ``diagnostics.md`` / ``diagnostics.csv``: per scene and label source, the labelling network
   next to its pseudo-labels and the map's consistency (``diagnostics``; not for a metrics.csv

@@ -3,8 +3,9 @@ LaTeX and CSV renderings.
 
 A table has one row per scene plus ``AVG`` and, per metric (accuracy, mIoU), column blocks:
 *Adaptation* (each scene's test frames, stream ``test``) and *Generalization* (the pre-training
-test split, stream ``pretrain_test``). Values are percentages. With several seeds a cell is the
-mean ± sample std over seeds; the AVG row averages the scenes per seed first, then over seeds.
+test split, stream ``pretrain_test``). Values are percentages. A scene's cell is the mean over
+seeds (± their sample std with several seeds). The scene is the statistical unit: the AVG row is
+the mean over scenes of those seed means, ± the half-width of its 95% t-interval over scenes.
 
 Marks, per row and block, compared at the displayed precision (ties are all marked):
 **bold** = best network (Pred/FT/URMA/other strategies; in Generalization the un-adapted 1-Pred,
@@ -166,11 +167,16 @@ class ResultTable:
     oracles: frozenset[str] = frozenset()  # networks trained on ground truth: no competitors
     notes: list[str] = field(default_factory=list)
     title: str = "results"
+    # AVG from the scene rows, ± its 95% t half-width over scenes; False keeps given AVG values
+    # (the paper's published table)
+    avg_over_scenes: bool = False
     cells: pd.DataFrame = field(init=False)
 
     def __post_init__(self):
         g = self.values.groupby(["block", "metric", "method", "row"], sort=False)["value"]
         cells = g.agg(mean="mean", std="std", n="count").reset_index()
+        if self.avg_over_scenes:
+            cells = _scene_level_avg(cells)
         cells["mark"] = _marks(cells, self.blocks, self.is_pse, self.oracles)
         self.cells = cells.set_index(["metric", "block", "method", "row"]).sort_index()
 
@@ -194,8 +200,14 @@ class ResultTable:
     def columns(self) -> list[tuple[Block, str]]:
         return [(b, m) for b in self.blocks for m in self.methods(b)]
 
+    @property
+    def n_scenes(self) -> int:
+        return len(self.scenes)
+
     def cell(self, metric: str, block: Block | str, method: str, row: str):
-        """(mean, std, mark) or None where there is no value."""
+        """(mean, spread, mark) or None where there is no value. The spread is the std over
+        seeds in a scene's row and, in AVG, the 95% t half-width over scenes (with
+        ``avg_over_scenes``)."""
         name = block.name if isinstance(block, Block) else block
         key = (metric, name, method, row)
         if key not in self.cells.index:
@@ -205,6 +217,20 @@ class ResultTable:
 
     def header(self, method: str) -> str:
         return self.display.get(method, method)
+
+
+def _scene_level_avg(cells: pd.DataFrame) -> pd.DataFrame:
+    """AVG cells as the mean of the scene cells (each a mean over seeds), with the half-width of
+    the 95% t-interval over scenes as their spread and the number of scenes as n."""
+    from scipy import stats as scipy_stats
+
+    scenes = cells[cells["row"] != AVG]
+    g = scenes.groupby(["block", "metric", "method"], sort=False)["mean"]
+    avg = g.agg(mean="mean", sd="std", n="count").reset_index()
+    t = scipy_stats.t.ppf(0.975, (avg["n"] - 1).clip(lower=1))
+    avg["std"] = np.where(avg["n"] >= 2, t * avg["sd"] / np.sqrt(avg["n"]), np.nan)
+    avg = avg.drop(columns="sd").assign(row=AVG)[cells.columns]
+    return pd.concat([scenes, avg], ignore_index=True)
 
 
 def _marks(cells: pd.DataFrame, blocks: tuple[Block, ...], is_pse_method,
@@ -297,7 +323,7 @@ def build_table(
             )
     return ResultTable(
         values=values, scenes=order, blocks=blocks, frames=frame_counts(df), display=display,
-        meta=method_meta(df), oracles=oracles, notes=notes, title=title,
+        meta=method_meta(df), oracles=oracles, notes=notes, title=title, avg_over_scenes=True,
     )  # fmt: skip
 
 
@@ -344,10 +370,19 @@ def markdown_table(header: list[str], rows: list[list[str]], align: str | None =
     return "\n".join("| " + " | ".join(cells) + " |" for cells in lines) + "\n"
 
 
-def legend(table: ResultTable) -> str:
+def spread_text(table: ResultTable) -> str:
+    """What the ± of the scene rows and of AVG are, with the unit and n."""
     seeds = table.seeds
-    spread = f"mean ± std over {len(seeds)} seeds" if len(seeds) > 1 else f"seed {seeds[0]}"
-    parts = [f"Percent; {spread}."]
+    rows = (f"a scene's cell is the mean ± std over its {len(seeds)} seeds"
+            if len(seeds) > 1 else f"seed {seeds[0]}")
+    if not table.avg_over_scenes:
+        return rows
+    return (f"{rows}; AVG: mean over the {table.n_scenes} scenes ± the half-width of its 95% "
+            f"t-interval (unit: scene, n = {table.n_scenes})")
+
+
+def legend(table: ResultTable) -> str:
+    parts = [f"Percent; {spread_text(table)}."]
     names = {b.name for b in table.blocks}
     if ADAPTATION.name in names:
         parts.append("Adaptation: each scene's test frames.")
@@ -390,7 +425,8 @@ def to_markdown(table: ResultTable, heading_level: int = 3) -> str:
 
 def to_csv(table: ResultTable, path: str | Path | None = None) -> pd.DataFrame:
     """The table as plain numbers: one line per metric and row, a column per block:method
-    (``…:std`` columns too when there are several seeds)."""
+    (``…:std`` columns, the std over seeds of a scene's row, when there are several seeds, and
+    ``…:ci95``, the AVG row's 95% t half-width over scenes)."""
     several = len(table.seeds) > 1
     recs = []
     for metric in METRICS:
@@ -400,8 +436,11 @@ def to_csv(table: ResultTable, path: str | Path | None = None) -> pd.DataFrame:
             for b, m in table.columns:
                 c = table.cell(metric, b, m, row)
                 rec[f"{b.name}:{m}"] = round(c[0], 4) if c else np.nan
+                spread = round(c[1], 4) if c else np.nan
                 if several:
-                    rec[f"{b.name}:{m}:std"] = round(c[1], 4) if c else np.nan
+                    rec[f"{b.name}:{m}:std"] = np.nan if row == AVG else spread
+                if table.avg_over_scenes:
+                    rec[f"{b.name}:{m}:ci95"] = spread if row == AVG else np.nan
             recs.append(rec)
     out = pd.DataFrame(recs)
     out[["train_frames", "test_frames"]] = out[["train_frames", "test_frames"]].astype("Int64")
@@ -513,10 +552,7 @@ def to_latex(table: ResultTable, caption: str | None = None, label: str | None =
         "(bottom) in percent, on each scene's test frames (Adaptation) and on the pre-training "
         "test split (Generalization). In bold the best network, underlined the best generated "
         "pseudo-label (GT-Pse is the upper bound)."
-        + (
-            f" Mean {{\\scriptsize$\\pm$std}} over {len(table.seeds)} seeds."
-            if len(table.seeds) > 1 else ""
-        )
+        + " " + tex_escape(spread_text(table)[0].upper() + spread_text(table)[1:]) + "."
         + "".join(" " + tex_escape(n) + "." for n in table.notes if "oracle" in n)
     )
     label = label or "tab:" + re.sub(r"[^A-Za-z0-9-]", "-", table.title)

@@ -14,6 +14,7 @@ from scenecl.benchmark.cli import main
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.report import (
     cost,
+    findings,
     paper,
     plots,
     sequential,
@@ -584,12 +585,13 @@ def test_cli_writes_every_output(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| **61.0 ± 1.4** |" in printed
     for name in ["table.md", "table.tex", "table.csv", "stats.md", "stats.csv", "cost.md",
-                 "sequential.md", "paper.md", "bars_accuracy.png", "bars_miou.png",
+                 "findings.md", "findings.csv", "sequential.md", "paper.md", "bars_accuracy.png", "bars_miou.png",
                  "sequential_accuracy.png", "qualitative_scene_a.png",
                  "consistency_scene_a.png"]:  # fmt: skip
         assert (folder / name).is_file(), name
     assert "Pseudo-labels on the adaptation frames" in (folder / "table.md").read_text()
     assert "61.0 ± 1.4 / 66.9 (-5.9)" in (folder / "paper.md").read_text()
+    assert len(pd.read_csv(folder / "findings.csv")) == len(findings.CLAIMS)
     check_latex_structure((folder / "table.tex").read_text())
 
 
@@ -652,3 +654,44 @@ def test_report_from_mlflow(tmp_path, capsys, monkeypatch):
     local = write_report(from_results(tmp_path / "results", "tracked"), tmp_path / "local")
     assert (local.out / "table.md").read_text() == (out / "table.md").read_text()
 
+
+# -- findings ----------------------------------------------------------------------------------
+
+
+def test_verdicts_follow_the_fixed_rules():
+    by_kind = {c.kind: c for c in findings.CLAIMS}
+    greater, same, above, level = (by_kind[k] for k in ("greater", "equivalent", "above",
+                                                        "level"))
+    assert findings.verdict(greater, 3.4, 0.1, 5.0) == "reproduced"
+    assert findings.verdict(greater, 3.4, -0.1, 5.0) == "inconclusive"
+    assert findings.verdict(greater, 3.4, -4.0, 0.0) == "not reproduced"
+    assert findings.verdict(greater, 3.4, np.nan, np.nan) == "inconclusive"
+    assert findings.verdict(same, 1.1, -1.9, 1.9) == "reproduced"
+    assert findings.verdict(same, 1.1, -1.0, 2.5) == "inconclusive"
+    assert findings.verdict(same, 1.1, 2.1, 6.0) == "not reproduced"
+    assert findings.verdict(above, -2.5, -4.9, -1.0) == "reproduced"  # bound −5
+    assert findings.verdict(above, -2.5, -10.0, -6.0) == "not reproduced"
+    assert findings.verdict(level, 93.0, 89.0, 97.0) == "reproduced"
+    assert findings.verdict(level, 93.0, 97.0, 99.0) == "inconclusive"
+    assert findings.verdict(level, 93.0, 98.5, 99.5) == "not reproduced"
+
+
+def test_findings_of_a_run_match_the_scene_level_comparisons(table, tmp_path):
+    rows = {r.finding: r for r in findings.findings(table)}
+    assert len(rows) >= 8 and {r.verdict for r in rows.values()} <= {
+        "reproduced", "not reproduced", "inconclusive"}
+    pse = rows["1-Pse > 1-Pred (Adaptation, accuracy)"]
+    c = stats.compare(table, "1-Pse", "1-Pred", tables.ADAPTATION, "accuracy")
+    # scene_a (55-50, 57-52) → 5, scene_b (41-40, 41-44) → -1
+    assert pse.measured == pytest.approx(2.0) == pytest.approx(c.diff)
+    assert (pse.lo, pse.hi, pse.n) == (pytest.approx(c.ci_low), pytest.approx(c.ci_high), 2)
+    assert pse.paper == pytest.approx(54.9 - 51.5) and pse.verdict == "inconclusive"
+    assert rows["a third round does not help: 2-Pred > 3-Pred (Adaptation, accuracy)"].n == 0
+    gt = next(r for k, r in rows.items() if k.startswith("GT-Pse level"))
+    assert gt.measured == pytest.approx(87.5) and gt.paper == pytest.approx(93.0)
+    frame = findings.to_frame(list(rows.values()))
+    assert list(frame.columns) == ["finding", "paper", "measured", "lo", "hi", "unit", "n",
+                                   "verdict"]
+    md = findings.to_markdown(list(rows.values()), table)
+    assert "Unit: the scene" in md and "| 1-Pse > 1-Pred (Adaptation, accuracy) | +3.4 | +2.0 |" \
+        in md

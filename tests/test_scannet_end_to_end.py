@@ -182,7 +182,8 @@ def test_report_has_the_paper_tables(scannet_run):
     tmp, _, proc = scannet_run
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
     results = tmp / "results" / RUN
-    for name in ("table.md", "table.tex", "table.csv", "paper.md", "stats.md", "cost.md"):
+    for name in ("table.md", "table.tex", "table.csv", "paper.md", "stats.md", "cost.md",
+                 "findings.md", "findings.csv"):
         assert (results / name).stat().st_size > 0, name
 
     md = (results / "table.md").read_text()

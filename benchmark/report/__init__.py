@@ -6,6 +6,8 @@ Outputs, in ``<results-dir>/<run>/`` unless ``--out`` says otherwise:
 - ``table.md`` / ``table.tex`` / ``table.csv``: Table tab:verify (``tables``), plus in table.md
   the pseudo-labels' quality on the adaptation frames;
 - ``stats.md`` / ``stats.csv``: paired comparisons with the scene as the unit (``stats``);
+- ``findings.md`` / ``findings.csv``: the paper's findings tested on the run, with verdicts
+  (``findings``);
 - ``cost.md`` / ``cost.csv``: time, steps, samples, memory per strategy and round (``cost``);
 - ``diagnostics.md`` / ``diagnostics.csv``: per scene and label source, the labelling network
   next to its pseudo-labels and the map's consistency (``diagnostics``; not for a metrics.csv
@@ -28,7 +30,16 @@ from pathlib import Path
 
 from scenecl.benchmark import provenance
 from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.report import cost, diagnostics, paper, plots, sequential, stats, tables
+from scenecl.benchmark.report import (
+    cost,
+    diagnostics,
+    findings,
+    paper,
+    plots,
+    sequential,
+    stats,
+    tables,
+)
 from scenecl.benchmark.report.sources import RunData, from_mlflow, from_results
 
 log = logging.getLogger(__name__)
@@ -69,6 +80,12 @@ def write_report(run: RunData, out: str | Path) -> Report:
     write("stats.md", f"## Paired comparisons, run {run.name}\n\n" + stats.to_markdown(comparisons))
     stats.to_frame(comparisons).to_csv(out / "stats.csv", index=False)
     files.append(out / "stats.csv")
+
+    tested = findings.findings(table)
+    write("findings.md", f"## Findings of the paper, run {run.name}\n\n"
+          + findings.to_markdown(tested, table))  # fmt: skip
+    findings.to_frame(tested).to_csv(out / "findings.csv", index=False)
+    files.append(out / "findings.csv")
 
     costs = cost.cost_table(run.metrics)
     write("cost.md", f"## Cost, run {run.name}\n\n" + cost.to_markdown(costs))

@@ -9,7 +9,7 @@ CONFIG ?= configs/synthetic.yaml
 # Debian packages the stack needs at run time (open3d loads libusb-1.0).
 SYSTEM_LIBS := libusb-1.0-0
 
-.PHONY: setup system-libs run sweep test lint clean
+.PHONY: setup system-libs run sweep calibration test lint clean
 
 setup: system-libs $(STAMP)
 
@@ -38,6 +38,10 @@ run: setup
 
 sweep: setup
 	$(BIN)/scenecl sweep --config $(CONFIG)
+
+# the shift strength from properties of the data on the dev scenes: results/calibration/
+calibration: setup
+	$(BIN)/scenecl calibrate --config $(CONFIG)
 
 # one worker per core (at most 4), a test file per worker at a time: tests/conftest.py orders
 # the files, slowest first, so that the workers end together

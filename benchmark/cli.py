@@ -24,6 +24,7 @@ COMMANDS = {
     "evaluate": "scenecl.benchmark.evaluate:cli",
     "run": "scenecl.benchmark.runner:cli",
     "sweep": "scenecl.benchmark.sweep:cli",
+    "calibrate": "scenecl.benchmark.calibration:cli",
     "report": "scenecl.benchmark.report:cli",
     "bench": "scenecl.benchmark.bench:cli",
 }
@@ -96,6 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="which settings (default: all): materials, view, both, default")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2],
                    help="seeds: each pre-trains and adapts its own networks")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI (default: sqlite in the run dir)")
+
+    p = add("calibrate", help="choose the synthetic shift strength from properties of the data "
+            "(dev scenes, no adaptation): results/calibration/")
+    _config_args(p, required=True)
+    p.add_argument("--strengths", nargs="+", type=float, metavar="S",
+                   help="candidate shares of every factor's full strength (default: 0.35 0.5 "
+                   "0.65 0.8)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default: sqlite in the run dir)")
 
     p = add("report", help="tables and figures from a run")

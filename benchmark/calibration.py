@@ -1,0 +1,180 @@
+"""``scenecl calibrate``: choose the synthetic benchmark's shift strength from properties of the
+data and of the pre-trained network only, on the development scenes.
+
+The dev set is the preset's own scenes (``synthetic.seed: 0``); held-out benchmarks use a
+generator seed that calibration never saw. Each candidate scales every shift factor by one
+strength ``s`` (materials: ``s`` × 0.3, the others ``s``) and is an ordinary run of the base
+config with no adaptation (``adapt.strategies=[]``: the pre-trained network, its map and the map
+of the ground truth), so no method's outcome can enter the choice.
+
+Measured per candidate, with ScanNet's values as published in the paper's Table I (Frey et al.,
+RA-L 2022: 5 ScanNet scenes, Fast-SCNN pre-trained on ScanNet):
+
+- source accuracy: the pre-trained network on the pre-training test split (ScanNet 60.7);
+- domain gap: source accuracy − its accuracy on the adaptation scenes' test frames (60.7 − 51.5
+  = 9.2 points);
+- GT-Pse: the ground truth fused and rendered back, on all labelled test pixels (93.0), its
+  coverage (share of labelled test pixels that hit a labelled surface) and its accuracy on those
+  mapped pixels.
+
+The rule, fixed before any candidate is run: the strength whose domain gap (mean over the dev
+scenes) is nearest ScanNet's 9.2 points, among candidates whose source accuracy lies in
+:data:`SOURCE_RANGE`; a tie goes to the weaker shift. GT-Pse is reported against ScanNet's, not
+targeted: it follows from the realism factors (pose error, label-filt holes, revisits).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from scenecl.benchmark.config import Config, load_config
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.sweep import FACTORS, share_pool
+
+log = logging.getLogger(__name__)
+
+FULL = {f: (0.3 if f == "materials" else 1.0) for f in FACTORS}  # each factor's full strength
+STRENGTHS = (0.35, 0.5, 0.65, 0.8)
+SCANNET = {"source accuracy": 60.7, "domain gap": 60.7 - 51.5, "GT-Pse": 93.0}
+SOURCE_RANGE = (55.0, 70.0)
+FOLDER = "calibration"
+
+
+def candidate_name(strength: float) -> str:
+    return f"shift-{strength:.2f}"
+
+
+def candidate_config(path, overrides: list[str], strength: float) -> Config:
+    """The base config with every factor at ``strength`` of its full strength, no adaptation,
+    its own data root and run name, in ``results/calibration/``."""
+    base = load_config(path, overrides)
+    name = candidate_name(strength)
+    shift = [f"synthetic.shift.{f}={round(strength * FULL[f], 6)}" for f in FACTORS]
+    return load_config(path, [
+        "adapt.strategies=[]", *overrides, *shift, f"name={name}",
+        f"data.root={base.data.root}-calibration-{name}",
+        f"results_dir={Path(base.results_dir) / FOLDER}",
+    ])  # fmt: skip
+
+
+def _scene_means(df: pd.DataFrame, method: str, stream: str, column: str) -> pd.Series:
+    rows = df[(df["method"] == method) & (df["stream"] == stream)]
+    if stream == "test" and "eval_scene" in rows:
+        rows = rows[rows["eval_scene"].isna() | (rows["eval_scene"] == rows["scene"])]
+    if column not in rows:
+        return pd.Series(dtype=float)
+    return 100.0 * pd.to_numeric(rows[column], errors="coerce").groupby(rows["scene"]).mean()
+
+
+def properties(df: pd.DataFrame) -> dict[str, float]:
+    """The data's and the pre-trained network's properties from a run's checked metrics, as means
+    over scenes (%): source accuracy, 1-Pred on the test frames, the gap, GT-Pse and its
+    coverage and accuracy on mapped pixels."""
+    source = _scene_means(df, "1-Pred", "pretrain_test", "accuracy")
+    target = _scene_means(df, "1-Pred", "test", "accuracy")
+    gap = (source - target).dropna()
+    out = {
+        "source accuracy": source.mean(), "1-Pred test": target.mean(),
+        "domain gap": gap.mean(), "domain gap sd": gap.std(ddof=1),
+        "GT-Pse": _scene_means(df, "GT-Pse", "test", "accuracy").mean(),
+        "GT-Pse coverage": _scene_means(df, "GT-Pse", "test", "mapped_share").mean(),
+        "GT-Pse on mapped": _scene_means(df, "GT-Pse", "test", "mapped_accuracy").mean(),
+        "1-Pse test": _scene_means(df, "1-Pse", "test", "accuracy").mean(),
+        "scenes": float(len(gap)),
+    }  # fmt: skip
+    return {k: float(v) for k, v in out.items()}
+
+
+def choose(summary: pd.DataFrame) -> float:
+    """The rule: the gap nearest ScanNet's among candidates with a plausible source accuracy;
+    ties to the weaker shift."""
+    lo, hi = SOURCE_RANGE
+    ok = summary[summary["source accuracy"].between(lo, hi)]
+    if ok.empty:
+        raise UserError(f"calibration: no candidate has a source accuracy in [{lo:g}, {hi:g}]; "
+                        "change the pre-training before calibrating the shift")
+    distance = (ok["domain gap"] - SCANNET["domain gap"]).abs().round(6)
+    best = ok.assign(distance=distance).sort_values(["distance", "strength"], kind="stable")
+    return float(best["strength"].iloc[0])
+
+
+def summarise(metrics: dict[float, pd.DataFrame]) -> pd.DataFrame:
+    from scenecl.benchmark.report.tables import check_metrics
+
+    rows = [{"strength": s, **properties(check_metrics(raw, candidate_name(s)))}
+            for s, raw in sorted(metrics.items())]
+    return pd.DataFrame(rows)
+
+
+def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
+    from scenecl.benchmark.report.tables import markdown_table
+
+    cols = ["source accuracy", "1-Pred test", "domain gap", "GT-Pse", "GT-Pse coverage",
+            "GT-Pse on mapped", "1-Pse test"]
+
+    def pct(v) -> str:
+        return "–" if not np.isfinite(v) else f"{v:.1f}"
+
+    rows = [[f"**{r['strength']:.2f}**" if r["strength"] == chosen else f"{r['strength']:.2f}",
+             *(pct(r[c]) for c in cols), f"{int(r['scenes'])}"]
+            for _, r in summary.iterrows()]
+    scannet = ["ScanNet (paper)", pct(SCANNET["source accuracy"]), pct(51.5),
+               pct(SCANNET["domain gap"]), pct(SCANNET["GT-Pse"]), "–", "–", pct(54.9), "5"]
+    lo, hi = SOURCE_RANGE
+    return (
+        "# Calibration of the shift strength on the dev scenes\n\n"
+        "Each candidate scales every shift factor by one strength (materials × 0.3). Properties "
+        "of the data and of the pre-trained network only, in %, means over the dev scenes (n in "
+        "the last column; unit: scene): no adaptation ran. Domain gap = source accuracy − "
+        "1-Pred on the test frames. GT-Pse: ground truth fused and rendered back, on all "
+        "labelled test pixels; coverage: labelled test pixels that hit a labelled surface; on "
+        "mapped: its accuracy there.\n\n"
+        f"Rule (fixed before the runs): the domain gap nearest ScanNet's "
+        f"{SCANNET['domain gap']:.1f} points among candidates with a source accuracy in "
+        f"[{lo:g}, {hi:g}]; ties to the weaker shift. **Chosen: {chosen:.2f}.**\n\n"
+        + markdown_table(["Strength", *cols, "n"], [*rows, scannet], "l" + "r" * (len(cols) + 1))
+    )
+
+
+def write_calibration(results: Path, runs: dict[float, Path]) -> list[Path]:
+    from scenecl.benchmark.report.sources import read_csv
+
+    metrics = {s: read_csv(folder / "metrics.csv", f"{folder}/metrics.csv")
+               for s, folder in runs.items()}
+    summary = summarise(metrics)
+    chosen = choose(summary)
+    results.mkdir(parents=True, exist_ok=True)
+    out = [results / "calibration.csv", results / "calibration.md"]
+    summary.assign(chosen=summary["strength"] == chosen).to_csv(out[0], index=False,
+                                                                float_format="%.4f")
+    out[1].write_text(to_markdown(summary, chosen))
+    return out
+
+
+def cli(args) -> int:
+    from scenecl.benchmark.runner import Runner
+    from scenecl.benchmark.tracking import check_reachable, tracking_uri
+    from scenecl.strategies.spec import resolve_all
+
+    strengths = sorted(set(args.strengths or STRENGTHS))
+    if any(not 0.0 <= s <= 1.0 for s in strengths):
+        raise UserError("--strengths: each must lie in [0, 1] (a share of full strength)")
+    cfgs = {s: candidate_config(args.config, args.overrides, s) for s in strengths}
+    base = load_config(args.config, args.overrides)
+    uri = tracking_uri(base, args.tracking_uri)
+    check_reachable(uri)
+    roots = [Path(base.data.root)]
+    runs = {}
+    for s, cfg in cfgs.items():
+        print(f"calibration: strength {s:.2f} ({cfg.synthetic.shift.model_dump()})")
+        share_pool(roots, Path(cfg.data.root))
+        runs[s] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run().parent
+        roots.append(Path(cfg.data.root))
+    out = write_calibration(Path(base.results_dir) / FOLDER, runs)
+    print(out[1].read_text())
+    print("calibration: " + ", ".join(str(p) for p in out))
+    return 0

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from scenecl.benchmark.pipeline.evaluation import pseudo_label_measurements
-from scenecl.benchmark.pipeline.labelling import correction
+from scenecl.benchmark.pipeline.labelling import _diagnostics, correction, mapped_pixels
 from scenecl.benchmark.pipeline.measurement import COLUMNS, DIAGNOSTICS, Measurement
 from scenecl.benchmark.report import cost, diagnostics, tables, write_report
 from scenecl.benchmark.report.sources import RunData
@@ -49,10 +49,24 @@ def test_corrected_and_broken_pixels():
     assert correction(gt, gt, np.zeros_like(gt)) == {"corrected": None, "broken": None}
 
 
+def test_mapped_pixels_and_accuracy_on_a_tiny_case():
+    gt = np.array([[1, 1, 2, 2], [0, 3, 3, 3]])
+    rendered = np.array([[1, 2, 2, 0], [4, 3, 0, 0]])  # 4 labelled pixels mapped, 3 right
+    assert mapped_pixels(rendered, gt).tolist() == [4, 3]
+    frames = SimpleNamespace(scene="s", adapt=SimpleNamespace(labels=gt),
+                             test=SimpleNamespace(labels=gt))
+    d = _diagnostics(frames, {"adapt": rendered, "test": rendered}, None,
+                     {"adapt": np.array([4, 3]), "test": np.array([0, 0])},
+                     {"voxels": 0, "majority": 0.0, "multi_view": 0})
+    assert d["adapt"] == {"mapped_share": 4 / 7, "mapped_accuracy": 3 / 4}
+    assert d["test"] == {"mapped_share": 0.0, "mapped_accuracy": None}  # nothing mapped
+
+
 def labelling(with_network: bool):
     scores = {s: {"accuracy": a, "miou": a / 2} for s, a in (("adapt", 0.8), ("test", 0.7))}
     diag = {"map": {"majority_share": 0.9, "multi_view_share": 0.6},
-            "adapt": {"mapped_share": 0.95}, "test": {"mapped_share": 0.85}}
+            "adapt": {"mapped_share": 0.95, "mapped_accuracy": 0.84},
+            "test": {"mapped_share": 0.85, "mapped_accuracy": 0.82}}
     if with_network:
         diag["adapt"] |= {"corrected": 0.4, "broken": 0.05}
         diag["test"] |= {"corrected": 0.3, "broken": 0.1}
@@ -95,9 +109,9 @@ def row(job, strategy, rnd, kind, stream, acc, scene="s0", **extra):
             "accuracy": acc, "miou": acc / 2, **extra}
 
 
-def map_diag(corrected, broken, mapped):
+def map_diag(corrected, broken, mapped, mapped_accuracy=0.75):
     return {"majority_share": 0.9, "multi_view_share": 0.6, "mapped_share": mapped,
-            "corrected": corrected, "broken": broken}
+            "mapped_accuracy": mapped_accuracy, "corrected": corrected, "broken": broken}
 
 
 def metrics(scene="s0", shift=0.0):
@@ -110,7 +124,8 @@ def metrics(scene="s0", shift=0.0):
         row(ref, "pretrained", 0, "pse", "test", 0.55 + shift, scene, **map_diag(0.3, 0.02, 0.8)),
         row(ref, "pretrained", 0, "pse", "adapt", 0.65, scene, **map_diag(0.4, 0.05, 0.9)),
         row(ref, "pretrained", 0, "pred", "adapt", 0.60, scene),
-        row(ref, "ground_truth", 0, "pse", "test", 0.90, scene, **map_diag(None, None, 0.85)),
+        row(ref, "ground_truth", 0, "pse", "test", 0.90, scene,
+            **map_diag(None, None, 0.85, 0.97)),
         row(ref, "ground_truth", 0, "pse", "adapt", 0.95, scene, **map_diag(None, None, 0.95)),
         row(r1, "replay", 1, "pred", "test", 0.62, scene, wall_s=100.0, grad_steps=10),
         row(r1, "replay", 1, "pred", "pretrain_test", 0.68, scene, wall_s=100.0, grad_steps=10),
@@ -143,11 +158,17 @@ def test_diagnostics_table_per_scene_and_label_source(frame):
     assert s0.loc["2-Pse", ["net_adapt", "net_test"]].tolist() == pytest.approx([66, 62])
     assert s0.loc["3-Pse", ["net_adapt", "net_test"]].tolist() == pytest.approx([69, 64])
     assert s0.loc["GT-Pse", ["net_adapt", "corrected_adapt"]].isna().all()
+    assert s0.loc["GT-Pse", ["pse_test", "mapped_accuracy_test"]].tolist() == pytest.approx(
+        [90, 97])
     mean = t[t["scene"] == "mean"].set_index("labels")
     assert mean.loc["1-Pse", "net_test"] == pytest.approx(55)  # (50 + 60) / 2
     md = diagnostics.to_markdown(t)
     assert "| s0 | 1-Pse | 60.0 | 65.0 | +5.0 | 50.0 | 55.0 | +5.0 | 40.0 | 5.0 |" in md
     assert "- **Corrected**:" in md and "| **mean** | GT-Pse | – |" in md
+    assert "| s0 | GT-Pse |" in md and "| 85.0 | 97.0 |" in md
+    # a metrics.csv from before mapped_accuracy keeps its table, that column empty
+    older = diagnostics.diagnostics_table(frame.drop(columns=["mapped_accuracy"]))
+    assert older["mapped_accuracy_test"].isna().all() and older["pse_test"].notna().all()
 
 
 def test_labelling_network_rows_leave_the_other_tables_alone(frame):
@@ -196,7 +217,7 @@ def test_label_scene_diagnostics_on_a_smoke_scene(smoke_cfg, tmp_path):
     cm.update(preds[id(frames.adapt.images)], frames.adapt.labels)
     assert d["pred"]["adapt"]["accuracy"] == pytest.approx(cm.compute()["accuracy"])
     assert d["adapt"]["corrected"] > 0.5 and d["adapt"]["broken"] < 0.2
-    assert set(d["test"]) == {"corrected", "broken", "mapped_share"}
+    assert set(d["test"]) == {"corrected", "broken", "mapped_share", "mapped_accuracy"}
     assert 0.5 < d["map"]["majority_share"] < 1 and 0 < d["map"]["multi_view_share"] <= 1
     cached = label_scene(frames, lambda x: pytest.fail("not cached"), smoke_cfg.mapping,
                          tmp_path, "corrupt")
@@ -206,7 +227,16 @@ def test_label_scene_diagnostics_on_a_smoke_scene(smoke_cfg, tmp_path):
     assert "corrected" not in gt.diagnostics["adapt"]
     # GT-Pse fills nothing (fallback "ignore"): what the map defines is what it covers
     for split in ("adapt", "test"):
-        assert gt.diagnostics[split]["mapped_share"] == pytest.approx(gt.scores[split]["coverage"])
+        diag = gt.diagnostics[split]
+        assert diag["mapped_share"] == pytest.approx(gt.scores[split]["coverage"])
+        # and what is right is right where it mapped: accuracy = mapped share x mapped accuracy
+        assert gt.scores[split]["accuracy"] == pytest.approx(
+            diag["mapped_share"] * diag["mapped_accuracy"])
+        assert diag["mapped_accuracy"] > gt.scores[split]["accuracy"]
+    # a network's pseudo-labels are scored where mapped before the fallback fills the rest
+    cm = ConfusionMatrix()
+    cm.update(pl.test, frames.test.labels)
+    assert d["test"]["mapped_accuracy"] != pytest.approx(cm.compute()["accuracy"])
     assert gt.diagnostics["map"]["majority_share"] > d["map"]["majority_share"]
 
 

@@ -77,7 +77,8 @@ class PseudoLabels:
     summary: dict  # mapping statistics (frames, voxels, map bytes, mean confidence)
     # Why the pseudo-labels score as they do (shares in [0, 1], None where nothing to count):
     # "map": majority_share, multi_view_share of the labelled voxels; per split ("adapt",
-    # "test"): mapped_share, and with a network corrected, broken (:func:`correction`);
+    # "test"): mapped_share, mapped_accuracy (:func:`mapped_pixels`), and with a network
+    # corrected, broken (:func:`correction`);
     # "pred" (a network only): its own metrics per split.
     diagnostics: dict = field(default_factory=dict)
 
@@ -107,16 +108,26 @@ def correction(pred: np.ndarray, pseudo: np.ndarray, gt: np.ndarray) -> dict:
     }
 
 
+def mapped_pixels(rendered: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Of the labelled pixels (``gt > 0``): those the map defined (``rendered > 0``, before any
+    fallback fills the rest) and, of those, the right ones; ``[mapped, right]``."""
+    mapped = (rendered > 0) & (gt > 0)
+    return np.array([np.count_nonzero(mapped), np.count_nonzero(mapped & (rendered == gt))])
+
+
 def _diagnostics(frames: SceneFrames, pseudo: dict, pred: dict | None, mapped: dict,
                  views: dict) -> dict:
     """:attr:`PseudoLabels.diagnostics` from the per-split pseudo-labels and predictions, the
-    labelled pixels the map defined (``mapped``) and the voxel sums of the maps (``views``)."""
+    sums of :func:`mapped_pixels` (``mapped``) and the voxel sums of the maps (``views``).
+    ``mapped_accuracy`` is the accuracy where the map defined a label: the pseudo-labels'
+    accuracy less what coverage and the fallback do to it."""
     n = views["voxels"]
     out: dict = {"map": {"majority_share": _share(views["majority"], n),
                          "multi_view_share": _share(views["multi_view"], n)}}
     for split, pse in pseudo.items():
         gt = getattr(frames, split).labels
-        out[split] = {"mapped_share": _share(mapped[split], np.count_nonzero(gt))}
+        out[split] = {"mapped_share": _share(mapped[split][0], np.count_nonzero(gt)),
+                      "mapped_accuracy": _share(mapped[split][1], mapped[split][0])}
         if pred is not None:
             out[split] |= correction(pred[split], pse, gt)
     if pred is not None:
@@ -167,8 +178,8 @@ def _cached_labels(path: Path, scene: str, source: str) -> PseudoLabels | None:
         return None
     with np.load(path) as z:
         meta = json.loads(str(z["meta"]))
-        if "diagnostics" not in meta:  # written before diagnostics: make it again
-            return None
+        if "mapped_accuracy" not in meta.get("diagnostics", {}).get("test", {}):
+            return None  # written before these diagnostics: make it again
         arrays = {k: z[k] for k in ("adapt", "test", "confidence", "voxel_confidence")}
     return PseudoLabels(scene, source, **arrays, **meta)
 
@@ -184,7 +195,7 @@ def _label_scene(frames: SceneFrames, predict, mapping: MappingConfig, path: Pat
     confidence = np.zeros(adapt.shape, np.float16)
     voxel_confidence = []
     summary = {"sequences": {}, "voxels": 0, "map_bytes": 0, "frames_integrated": 0}
-    mapped = {"adapt": 0, "test": 0}  # labelled pixels with a rendered label (before fallback)
+    mapped = {"adapt": np.zeros(2, np.int64), "test": np.zeros(2, np.int64)}  # mapped_pixels
     views = {"voxels": 0, "majority": 0.0, "multi_view": 0}  # sums over the maps' voxels
     for seq in sorted({r.scene_dir for r in frames.adapt.refs}):
         scene = open_scene(seq)
@@ -208,7 +219,7 @@ def _label_scene(frames: SceneFrames, predict, mapping: MappingConfig, path: Pat
                 if r.scene_dir != seq:
                     continue
                 lab, conf = renderer.render(arrays.poses[i], k_label, size)
-                mapped[split] += np.count_nonzero(lab[arrays.labels[i] > 0])
+                mapped[split] += mapped_pixels(lab, arrays.labels[i])
                 out[i] = lab if pred is None else apply_fallback(lab, pred[i], fallback)
                 if conf_out is not None:
                     conf_out[i] = conf

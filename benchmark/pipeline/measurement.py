@@ -29,7 +29,8 @@ LABELLED = "adapt"  # the stream of the frames a labelling labels (the adaptatio
 # The pseudo-label diagnostics (shares in [0, 1], of a labelling's pse rows; empty where they do
 # not apply; see labelling.PseudoLabels.diagnostics), the scores metrics.csv keeps, and those
 # logged to MLflow
-DIAGNOSTICS = ("corrected", "broken", "majority_share", "multi_view_share", "mapped_share")
+DIAGNOSTICS = ("corrected", "broken", "majority_share", "multi_view_share", "mapped_share",
+               "mapped_accuracy")
 SCORES = ("accuracy", "miou", "mean_class_accuracy", "coverage", "pixels", *DIAGNOSTICS)
 TRACKED = ("accuracy", "miou", *DIAGNOSTICS)
 

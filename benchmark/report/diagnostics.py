@@ -6,7 +6,8 @@ and complete the map is (``diagnostics.md`` / ``diagnostics.csv``).
 Read from the ``pse`` rows of metrics.csv (with their diagnostic columns,
 :data:`scenecl.benchmark.pipeline.measurement.DIAGNOSTICS`), the labelling network's ``pred``
 row on the adaptation frames, and its ``pred`` row on the test frames. A metrics.csv written
-before the diagnostic columns existed has no such table.
+before the diagnostic columns existed has no such table; one written before
+:data:`LATER_DIAGNOSTICS` has those columns empty.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from scenecl.benchmark.report.names import primary_selection
 from scenecl.benchmark.report.tables import markdown_table, method_meta, method_order
 
 KEYS = ["scene", "strategy", "round", "seed"]  # one labelling
+LATER_DIAGNOSTICS = ("mapped_accuracy",)  # added to metrics.csv after the others
 MEAN = "mean"
 # column → (Markdown header, explanation); values are percentages
 COLUMNS = {
@@ -50,8 +52,11 @@ COLUMNS = {
                          "voted in: how much of the map multi-view fusion could correct."),
     "mapped_test": ("Mapped test", "share of the labelled test pixels that hit a labelled "
                     "surface of the map (the rest is filled with the network's prediction)."),
+    "mapped_accuracy_test": ("Pse test mapped", "accuracy of the map on those pixels alone: "
+                             "Pse test without what the unmapped pixels add or cost."),
 }
-CSV_ONLY = ("corrected_test", "broken_test", "mapped_adapt")  # the same for the other split
+# the same for the other split
+CSV_ONLY = ("corrected_test", "broken_test", "mapped_adapt", "mapped_accuracy_adapt")
 
 
 def _per_labelling(rows: pd.DataFrame, columns: dict[str, str]) -> pd.DataFrame:
@@ -68,9 +73,12 @@ def diagnostics_table(df: pd.DataFrame, scenes: list[str] | None = None) -> pd.D
     """One row per scene and label source (mean over seeds) and a ``mean`` row per label
     source (over scenes), in percent; None without diagnostic columns or pseudo-labels.
     ``df``: checked metrics (:func:`scenecl.benchmark.report.tables.check_metrics`)."""
-    if not set(DIAGNOSTICS) <= set(df.columns) or not (df["kind"] == PSE).any():
+    if not set(DIAGNOSTICS) - set(LATER_DIAGNOSTICS) <= set(df.columns) \
+            or not (df["kind"] == PSE).any():
         return None
     d = df.copy()
+    for c in set(LATER_DIAGNOSTICS) - set(d.columns):
+        d[c] = np.nan
     for c in ("accuracy", *DIAGNOSTICS):
         d[c] = pd.to_numeric(d[c], errors="coerce")
     pse, pred = d[d["kind"] == PSE], d[d["kind"] == PRED]
@@ -82,10 +90,10 @@ def diagnostics_table(df: pd.DataFrame, scenes: list[str] | None = None) -> pd.D
         _per_labelling(pse[pse["stream"] == LABELLED], {
             "accuracy": "pse_adapt", "corrected": "corrected_adapt", "broken": "broken_adapt",
             "majority_share": "majority_share", "multi_view_share": "multi_view_share",
-            "mapped_share": "mapped_adapt"}),
+            "mapped_share": "mapped_adapt", "mapped_accuracy": "mapped_accuracy_adapt"}),
         _per_labelling(pse[pse["stream"] == "test"], {
             "accuracy": "pse_test", "corrected": "corrected_test", "broken": "broken_test",
-            "mapped_share": "mapped_test"}),
+            "mapped_share": "mapped_test", "mapped_accuracy": "mapped_accuracy_test"}),
         _per_labelling(pred[pred["stream"] == LABELLED], {"accuracy": "net_adapt"}),
         _per_labelling(net_test, {"accuracy": "net_test"}),
     ], axis=1).reset_index()  # fmt: skip

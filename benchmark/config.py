@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, Field, ValidationError, field_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_serializer
 
 from scenecl.benchmark.errors import ConfigError
 from scenecl.benchmark.section import Section
@@ -43,6 +43,43 @@ class ShiftConfig(Section):
                            description="extra objects on the floor that occlude the furniture")
 
 
+class PoseErrorConfig(Section):
+    """How far the poses the adaptation scenes' files record (``pose/<n>.txt``) are from the
+    poses their frames were rendered from, as a reconstruction system leaves them: a drift that
+    wanders along the trajectory plus per-frame jitter. All 0 (the default): exact poses. A
+    ScanNet-like setting (an estimate, README "Realism factors"): drift_cm 2, drift_deg 0.5,
+    jitter_mm 2, jitter_deg 0.1. See :mod:`scenecl.benchmark.data.synthetic.pose_error`."""
+
+    drift_cm: float = Field(0.0, ge=0.0, le=50.0, description="RMS over a sequence of the "
+                            "position drift (cm; 0 at the first frame, a random walk in the "
+                            "distance walked)")
+    drift_deg: float = Field(0.0, ge=0.0, le=10.0, description="RMS over a sequence of the "
+                             "orientation drift (degrees)")
+    jitter_mm: float = Field(0.0, ge=0.0, le=50.0, description="RMS per-frame position error "
+                             "on top of the drift (mm)")
+    jitter_deg: float = Field(0.0, ge=0.0, le=5.0, description="RMS per-frame orientation "
+                              "error on top of the drift (degrees)")
+
+
+class LabelFiltConfig(Section):
+    """Unlabelled (0) pixels in the written ``label-filt/`` images of every scene (pre-training
+    rooms included), as ScanNet's 2D labels have them. 0 = unknown, never a class: losses,
+    scores and the map ignore it. All 0 (the default): every surface of an annotated object is
+    labelled. A ScanNet-like setting (an estimate, README "Realism factors"): boundary_px 6,
+    unannotated 0.1. See :mod:`scenecl.benchmark.data.synthetic.label_filt`."""
+
+    boundary_px: float = Field(0.0, ge=0.0, le=50.0, description="pixels on either side of a "
+                               "boundary between two objects left unlabelled, at ScanNet's "
+                               "1296-pixel-wide colour resolution (scaled to the written width)")
+    unannotated: float = Field(0.0, ge=0.0, le=1.0, description="probability that an object or "
+                               "surface (wall, floor, ...) is left unannotated in a sequence")
+
+
+# factors added after data had been generated: left out of the config's dump while off, so the
+# config hashes, cache keys and run records of that data stay what they were
+_OFF_UNLESS_SET = ("pose_error", "label_filt")
+
+
 class SyntheticConfig(Section):
     """The embedded benchmark written in ScanNet's layout by ``scenecl generate``."""
 
@@ -58,11 +95,27 @@ class SyntheticConfig(Section):
                                description="the adaptation scenes' domain shift, by factor")
     revisit: float = Field(0.25, ge=0.0, lt=1.0,
                            description="share of each adaptation sequence that walks back along "
-                                       "its path (real scans return through the room)")
+                                       "its path (real scans return through the room), so the "
+                                       "held-out end sees surfaces its start mapped; 0 = the "
+                                       "control: no return walk")
+    pose_error: PoseErrorConfig = Field(
+        default_factory=PoseErrorConfig,
+        description="error of the adaptation scenes' recorded poses (default: exact)")
+    label_filt: LabelFiltConfig = Field(
+        default_factory=LabelFiltConfig,
+        description="unlabelled pixels in every scene's 2D labels (default: none)")
     invalid_pose_fraction: float = Field(0.02, ge=0.0, lt=0.5)
     noise: float = Field(1.0, ge=0.0, description="scales every sensor effect; 0 = clean")
     max_depth: float = Field(5.0, gt=0.0, description="depth sensor range (m); beyond = missing")
     workers: int = Field(0, ge=0, description="generator processes; 0 = one per CPU core")
+
+    @model_serializer(mode="wrap")
+    def _leave_out_what_is_off(self, handler):
+        d = handler(self)
+        for k in _OFF_UNLESS_SET:
+            if getattr(self, k) == type(getattr(self, k))():
+                d.pop(k)
+        return d
 
 
 class DataConfig(Section):

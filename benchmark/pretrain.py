@@ -71,6 +71,7 @@ def pretrain_key(cfg: Config) -> str:
         # the adaptation scenes' settings leave the pool as it is; the generator's version not
         for k in ("shift", "revisit", "sequences_per_scene", "frames_per_sequence", "workers"):
             synthetic.pop(k)
+        synthetic.pop("pose_error", None)  # in the config only when on (SyntheticConfig)
         key["synthetic"] = synthetic | {"generator_version": GENERATOR_VERSION}
         data.pop("root")  # the generator's settings fix the pool's content wherever it is
     blob = json.dumps(key, sort_keys=True).encode()

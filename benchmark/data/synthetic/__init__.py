@@ -9,6 +9,8 @@ Modules, in data-flow order:
 - :mod:`.camera` — intrinsics and handheld trajectories.
 - :mod:`.render` — Open3D ray casting, shadow map and vectorised shading.
 - :mod:`.sensor` — colour camera (exposure, white balance, blur, noise) and depth sensor.
+- :mod:`.pose_error`, :mod:`.label_filt` — realism factors (off by default): the recorded poses'
+  error, unlabelled pixels in the written labels.
 - :mod:`.writer` — atomic ScanNet-layout output; :mod:`.categories` — raw ids and the tsv.
 - :mod:`.generate` — orchestration, ``generate_dataset``, ``generate_scene``, ``cli``;
   :mod:`.preview` — ``preview.png``.

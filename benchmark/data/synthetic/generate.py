@@ -18,8 +18,11 @@ Python API::
         Writes the label tsv if missing. Returns the sequence's statistics.
 
 Randomness: every sequence draws from ``np.random.default_rng([seed, scene, stream, seq])``
-streams (room layout, style, trajectory, sensor, invalid poses), so output is byte-identical for a
-seed whatever the order or number of worker processes.
+streams (room layout, style, trajectory, sensor, invalid poses, clutter, pose error, label
+filtering), so output is byte-identical for a seed whatever the order or number of worker
+processes. The realism factors (``synthetic.pose_error``, ``synthetic.label_filt``) draw from
+streams of their own and only when on: while off, the output is what it was before they existed,
+and so are the sequences' fingerprints (they list a factor only when it is on).
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ from tqdm import tqdm
 from scenecl.benchmark.config import SyntheticConfig, load_config
 from scenecl.benchmark.data.scannet import LABELS_TSV
 from scenecl.benchmark.data.synthetic.categories import RAW_ID, nyu40_lookup, write_label_tsv
+from scenecl.benchmark.data.synthetic.label_filt import LabelFilt
+from scenecl.benchmark.data.synthetic.pose_error import PoseError
 from scenecl.benchmark.data.synthetic.shift import CLUTTER_ITEMS, Shift
 from scenecl.benchmark.errors import UserError
 from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
@@ -54,7 +59,9 @@ KINDS = ("adaptation", "pretrain")
 _NAME = re.compile(r"^scene(\d{4})_(\d{2})$")
 
 # random streams of a sequence
-_LAYOUT, _STYLE, _TRAJECTORY, _SENSOR, _INVALID, _CLUTTER = range(6)
+_LAYOUT, _STYLE, _TRAJECTORY, _SENSOR, _INVALID, _CLUTTER, _POSE_ERROR, _LABEL_FILT = range(8)
+# the realism factors: in a sequence's fingerprint only when on
+_REALISM = ("pose_error", "label_filt")
 
 
 @dataclass(frozen=True)
@@ -73,6 +80,8 @@ class SequenceJob:
     invalid_pose_fraction: float
     max_depth: float
     version: int = GENERATOR_VERSION
+    pose_error: PoseError = PoseError()
+    label_filt: LabelFilt = LabelFilt()
 
     @property
     def scene_number(self) -> int:
@@ -89,12 +98,26 @@ class SequenceJob:
     def fingerprint(self) -> dict:
         d = asdict(self)  # the shift as a dict of its factors
         d["depth_size"] = list(d["depth_size"])
+        for k in _REALISM:
+            if not getattr(self, k).on:
+                del d[k]
         return d
 
 
 def target_shift(cfg: SyntheticConfig) -> Shift:
     """The adaptation scenes' shift factors (the pre-training rooms have none)."""
     return Shift(**cfg.shift.model_dump())
+
+
+def target_pose_error(cfg: SyntheticConfig) -> PoseError:
+    """The adaptation scenes' pose error (the pre-training rooms' poses stay exact: pre-training
+    never reads them)."""
+    return PoseError(**cfg.pose_error.model_dump())
+
+
+def label_filt(cfg: SyntheticConfig) -> LabelFilt:
+    """Every scene's unlabelled pixels (ScanNet's 2D labels are all of this kind)."""
+    return LabelFilt(**cfg.label_filt.model_dump())
 
 
 def first_pretrain_scene(cfg: SyntheticConfig) -> int:
@@ -116,12 +139,13 @@ def plan(cfg: SyntheticConfig) -> list[SequenceJob]:
     """All sequences of the data set: adaptation scenes first, then the pre-training pool."""
     common = dict(seed=cfg.seed, depth_size=tuple(cfg.depth_size), color_scale=cfg.color_scale,
                   noise=cfg.noise, invalid_pose_fraction=cfg.invalid_pose_fraction,
-                  max_depth=cfg.max_depth)
+                  max_depth=cfg.max_depth, label_filt=label_filt(cfg))
     jobs = []
     for i, scene in enumerate(adaptation_scene_ids(cfg)):
         for s in range(sequences_of_scene(cfg, i)):
             jobs.append(SequenceJob(f"{scene}_{s:02d}", "adaptation", shift=target_shift(cfg),
-                                    revisit=cfg.revisit, frames=cfg.frames_per_sequence, **common))
+                                    revisit=cfg.revisit, frames=cfg.frames_per_sequence,
+                                    pose_error=target_pose_error(cfg), **common))
     first = first_pretrain_scene(cfg)
     for i in range(first, first + cfg.pretrain_rooms):
         jobs.append(SequenceJob(f"scene{i:04d}_00", "pretrain", shift=Shift(), revisit=0.0,
@@ -153,6 +177,8 @@ def _render_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame=None)
 
 def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> dict:
     from scenecl.benchmark.data.synthetic.camera import intrinsics, trajectory
+    from scenecl.benchmark.data.synthetic.label_filt import filtered_labels, unannotated_objects
+    from scenecl.benchmark.data.synthetic.pose_error import recorded_poses
     from scenecl.benchmark.data.synthetic.render import ViewGrid, build_scene, render
     from scenecl.benchmark.data.synthetic.rooms import build_room
     from scenecl.benchmark.data.synthetic.sensor import ColorCamera, blur_flow, depth_measurement
@@ -168,6 +194,8 @@ def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> di
     scene = build_scene(room, materials, part_materials,
                         sample_lighting(style, shift.illumination), style, nthreads)
     poses = trajectory(room, job.frames, job.rng(_TRAJECTORY), shift.viewpoint, job.revisit)
+    recorded = (recorded_poses(poses, job.pose_error, job.rng(_POSE_ERROR))
+                if job.pose_error.on else poses)
     invalid = _invalid_frames(job)
 
     k_depth, k_color = intrinsics(job.depth_size, job.color_scale)
@@ -176,6 +204,10 @@ def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> di
     camera = ColorCamera(sensor_rng, job.noise, grid.color_size, shift.sensor)
     writer = SequenceWriter(root, job.name)
     writer.write_intrinsics(k_color, k_depth)
+    filt = job.label_filt
+    radius = filt.band_radius(grid.color_size[1])
+    left_out = (unannotated_objects(len(room.objects), filt.unannotated, job.rng(_LABEL_FILT))
+                if filt.unannotated > 0 else [])
     pixels = np.zeros(NUM_CLASSES + 1, np.int64)
     lut = nyu40_lookup()
     for i, pose in enumerate(poses):
@@ -184,8 +216,9 @@ def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> di
         flow = blur_flow(view.depth_points, pose, neighbour, camera.blur_amount(), k_color, grid)
         color = camera.capture(view, flow)
         depth = depth_measurement(view, sensor_rng, job.noise, job.max_depth, job.depth_size[1])
-        writer.write_frame(i, color, depth, None if i in invalid else pose, view.label)
-        pixels += np.bincount(lut[view.label.ravel()], minlength=NUM_CLASSES + 1)
+        label = filtered_labels(view.label, view.instance, radius, left_out)
+        writer.write_frame(i, color, depth, None if i in invalid else recorded[i], label)
+        pixels += np.bincount(lut[label.ravel()], minlength=NUM_CLASSES + 1)
         if on_frame:
             on_frame()
     writer.write_meta(k_color, k_depth, grid.color_size, job.depth_size, job.frames,
@@ -245,7 +278,9 @@ def _job_for(name: str, cfg: SyntheticConfig, kind, depth_size, frames, noise) -
         frames=frames or (cfg.frames_per_sequence if adaptation else cfg.pretrain_frames_per_room),
         depth_size=tuple(depth_size or cfg.depth_size), color_scale=cfg.color_scale,
         noise=cfg.noise if noise is None else noise,
-        invalid_pose_fraction=cfg.invalid_pose_fraction, max_depth=cfg.max_depth)
+        invalid_pose_fraction=cfg.invalid_pose_fraction, max_depth=cfg.max_depth,
+        pose_error=target_pose_error(cfg) if adaptation else PoseError(),
+        label_filt=label_filt(cfg))
 
 
 def generate_scene(out_root, name: str, cfg: SyntheticConfig, kind: str | None = None,

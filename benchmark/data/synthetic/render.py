@@ -42,6 +42,7 @@ class RoomScene:
     tri_plane: np.ndarray  # (T,) int64 global face id
     tri_material: np.ndarray  # (T,) int16
     tri_label: np.ndarray  # (T,) uint16 raw category id (0 = unannotated)
+    tri_object: np.ndarray  # (T,) int32 index of the triangle's object in the room
     materials: list[Material]
     lighting: Lighting
     light_pos: np.ndarray  # ceiling light
@@ -65,11 +66,11 @@ class RoomScene:
 def build_scene(room: Room, materials: list[Material], part_materials: list[list[int]],
                 lighting: Lighting, rng: np.random.Generator, nthreads: int = 0) -> RoomScene:
     """Triangles of every part, with their material, face and label; lamps switched on/off."""
-    verts, tris, planes, mats, labels = [], [], [], [], []
+    verts, tris, planes, mats, labels, objects = [], [], [], [], [], []
     nv = nplanes = 0
     lamps = []
     materials = list(materials)
-    for obj, mids in zip(room.objects, part_materials, strict=True):
+    for index, (obj, mids) in enumerate(zip(room.objects, part_materials, strict=True)):
         label = raw_id(obj.category) if obj.annotated else 0
         lamp_on = obj.light is not None and rng.random() < 0.7
         if lamp_on:
@@ -81,6 +82,7 @@ def build_scene(room: Room, materials: list[Material], part_materials: list[list
             planes.append(s.planes + nplanes)
             mats.append(np.full(len(s.triangles), mid))
             labels.append(np.full(len(s.triangles), label))
+            objects.append(np.full(len(s.triangles), index))
             nv += len(s.vertices)
             nplanes += s.num_planes
             if part.family == "lampshade":
@@ -108,6 +110,7 @@ def build_scene(room: Room, materials: list[Material], part_materials: list[list
         tri_plane=np.concatenate(planes),
         tri_material=np.concatenate(mats).astype(np.int16),
         tri_label=np.concatenate(labels).astype(np.uint16),
+        tri_object=np.concatenate(objects).astype(np.int32),
         materials=materials,
         lighting=lighting,
         light_pos=room.main_light,
@@ -198,6 +201,7 @@ class View:
     samples: np.ndarray  # (3, h·w + R) float32 linear radiance
     rest: np.ndarray  # (R,) flat colour-pixel indices of the extra samples
     label: np.ndarray  # (H, W) uint16 raw category ids
+    instance: np.ndarray  # (H, W) int32 object index in the room, -1 = no surface
 
     def compose(self, values: np.ndarray) -> np.ndarray:
         """Per-sample values (N, c) → (H, W, c) image at colour resolution."""
@@ -344,9 +348,8 @@ def render(scene: RoomScene, grid: ViewGrid, pose: np.ndarray, nthreads: int = 1
     rad_s = _shade(scene, alb, mat_s, x_s, n_s, vis, origin)
     rad_s[:, ~ok_s] = 0
 
-    label_d = np.where(ok_d, scene.tri_label[prim_d], 0).reshape(h, w)
-    label = label_d[grid.v0][:, grid.u0].ravel()
-    label[rest] = np.where(ok_r, scene.tri_label[prim_r], 0)
+    label = _at_color_pixels(scene.tri_label, 0, grid, prim_d, ok_d, prim_r, ok_r, rest)
+    instance = _at_color_pixels(scene.tri_object, -1, grid, prim_d, ok_d, prim_r, ok_r, rest)
 
     return View(
         grid=grid,
@@ -358,7 +361,19 @@ def render(scene: RoomScene, grid: ViewGrid, pose: np.ndarray, nthreads: int = 1
         samples=rad_s,
         rest=rest,
         label=label.reshape(H, W).astype(np.uint16),
+        instance=instance.reshape(H, W),
     )
+
+
+def _at_color_pixels(per_triangle: np.ndarray, missing, grid: ViewGrid, prim_d, ok_d, prim_r,
+                     ok_r, rest) -> np.ndarray:
+    """A per-triangle value at every colour pixel (flat): a pixel inside one face takes the
+    face's value from the depth grid, the others their own ray's; ``missing`` where no hit."""
+    h, w = grid.depth_size
+    at_depth = np.where(ok_d, per_triangle[prim_d], missing).reshape(h, w)
+    out = at_depth[grid.v0][:, grid.u0].ravel()
+    out[rest] = np.where(ok_r, per_triangle[prim_r], missing)
+    return out
 
 
 def _albedo(scene: RoomScene, mat: np.ndarray, x: np.ndarray, n: np.ndarray) -> np.ndarray:

@@ -89,6 +89,23 @@ def properties(df: pd.DataFrame) -> dict[str, float]:
     return {k: float(v) for k, v in out.items()}
 
 
+def unlabelled_share(root: str | Path, scenes: list[str]) -> float:
+    """Share (%) of the dev scenes' label pixels that are unlabelled (0), a mean over scenes of
+    their sequences' label-filt images: the label holes the realism factor leaves."""
+    from PIL import Image
+
+    per_scene = []
+    for scene in scenes:
+        zero = total = 0
+        for png in sorted(Path(root).glob(f"scans/{scene}_*/label-filt/*.png")):
+            labels = np.asarray(Image.open(png))
+            zero += int(np.count_nonzero(labels == 0))
+            total += labels.size
+        if total:
+            per_scene.append(100.0 * zero / total)
+    return float(np.mean(per_scene)) if per_scene else float("nan")
+
+
 def choose(summary: pd.DataFrame) -> float:
     """The rule: the gap nearest ScanNet's among candidates with a plausible source accuracy;
     ties to the weaker shift."""
@@ -102,10 +119,13 @@ def choose(summary: pd.DataFrame) -> float:
     return float(best["strength"].iloc[0])
 
 
-def summarise(metrics: dict[float, pd.DataFrame]) -> pd.DataFrame:
+def summarise(metrics: dict[float, pd.DataFrame],
+              unlabelled: dict[float, float] | None = None) -> pd.DataFrame:
     from scenecl.benchmark.report.tables import check_metrics
 
-    rows = [{"strength": s, **properties(check_metrics(raw, candidate_name(s)))}
+    unlabelled = unlabelled or {}
+    rows = [{"strength": s, **properties(check_metrics(raw, candidate_name(s))),
+             "unlabelled": unlabelled.get(s, np.nan)}
             for s, raw in sorted(metrics.items())]
     return pd.DataFrame(rows)
 
@@ -114,7 +134,7 @@ def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
     from scenecl.benchmark.report.tables import markdown_table
 
     cols = ["source accuracy", "1-Pred test", "domain gap", "GT-Pse", "GT-Pse coverage",
-            "GT-Pse on mapped", "1-Pse test"]
+            "GT-Pse on mapped", "1-Pse test", "unlabelled"]
 
     def pct(v) -> str:
         return "–" if not np.isfinite(v) else f"{v:.1f}"
@@ -123,7 +143,7 @@ def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
              *(pct(r[c]) for c in cols), f"{int(r['scenes'])}"]
             for _, r in summary.iterrows()]
     scannet = ["ScanNet (paper)", pct(SCANNET["source accuracy"]), pct(51.5),
-               pct(SCANNET["domain gap"]), pct(SCANNET["GT-Pse"]), "–", "–", pct(54.9), "5"]
+               pct(SCANNET["domain gap"]), pct(SCANNET["GT-Pse"]), "–", "–", pct(54.9), "–", "5"]
     lo, hi = SOURCE_RANGE
     return (
         "# Calibration of the shift strength on the dev scenes\n\n"
@@ -132,7 +152,7 @@ def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
         "the last column; unit: scene): no adaptation ran. Domain gap = source accuracy − "
         "1-Pred on the test frames. GT-Pse: ground truth fused and rendered back, on all "
         "labelled test pixels; coverage: labelled test pixels that hit a labelled surface; on "
-        "mapped: its accuracy there.\n\n"
+        "mapped: its accuracy there; unlabelled: label pixels left 0 (label-filt holes).\n\n"
         f"Rule (fixed before the runs): the domain gap nearest ScanNet's "
         f"{SCANNET['domain gap']:.1f} points among candidates with a source accuracy in "
         f"[{lo:g}, {hi:g}]; ties to the weaker shift. **Chosen: {chosen:.2f}.**\n\n"
@@ -140,12 +160,14 @@ def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
     )
 
 
-def write_calibration(results: Path, runs: dict[float, Path]) -> list[Path]:
+def write_calibration(results: Path, runs: dict[float, Path],
+                      cfgs: dict[float, Config] | None = None) -> list[Path]:
     from scenecl.benchmark.report.sources import read_csv
 
     metrics = {s: read_csv(folder / "metrics.csv", f"{folder}/metrics.csv")
                for s, folder in runs.items()}
-    summary = summarise(metrics)
+    unlabelled = {s: unlabelled_share(c.data.root, c.data.scenes) for s, c in (cfgs or {}).items()}
+    summary = summarise(metrics, unlabelled)
     chosen = choose(summary)
     results.mkdir(parents=True, exist_ok=True)
     out = [results / "calibration.csv", results / "calibration.md"]
@@ -174,7 +196,7 @@ def cli(args) -> int:
         share_pool(roots, Path(cfg.data.root))
         runs[s] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run().parent
         roots.append(Path(cfg.data.root))
-    out = write_calibration(Path(base.results_dir) / FOLDER, runs)
+    out = write_calibration(Path(base.results_dir) / FOLDER, runs, cfgs)
     print(out[1].read_text())
     print("calibration: " + ", ".join(str(p) for p in out))
     return 0

@@ -62,3 +62,17 @@ def test_candidates_scale_every_factor_and_never_adapt():
     assert cfg.synthetic.shift.viewpoint == pytest.approx(0.5)
     assert cfg.data.root.endswith("-calibration-shift-0.50")
     assert cfg.results_dir.endswith("calibration")
+
+
+def test_unlabelled_share_counts_label_holes(tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    for seq, zeros in (("scene0000_00", 10), ("scene0000_01", 30), ("scene0001_00", 0)):
+        folder = tmp_path / "scans" / seq / "label-filt"
+        folder.mkdir(parents=True)
+        labels = np.ones((10, 10), np.uint16)
+        labels.flat[:zeros] = 0
+        Image.fromarray(labels).save(folder / "0.png")
+    # scene0000: 40 of 200 pixels, scene0001: none → mean over scenes 10 %
+    assert calibration.unlabelled_share(tmp_path, list(SCENES)) == pytest.approx(10.0)

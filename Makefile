@@ -1,5 +1,6 @@
-# scenecl — `make run` runs the default benchmark, `make test` runs the test suite.
-# Both install what is missing first; `make setup` is a no-op once done.
+# scenecl — `make demo` runs the smoke benchmark (about 2 minutes), `make run` the default
+# benchmark, `make test` the test suite.
+# Each installs what is missing first; `make setup` is a no-op once done.
 
 PYTHON ?= python3
 VENV   := .venv
@@ -9,7 +10,7 @@ CONFIG ?= configs/synthetic.yaml
 # Debian packages the stack needs at run time (open3d loads libusb-1.0).
 SYSTEM_LIBS := libusb-1.0-0
 
-.PHONY: setup system-libs run sweep calibration test lint clean
+.PHONY: setup system-libs demo run sweep calibration test lint clean
 
 setup: system-libs $(STAMP)
 
@@ -32,6 +33,12 @@ $(STAMP): setup.cfg pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test,ray]'
 	touch $(STAMP)
+
+# the smoke preset end to end: data, pre-training, the grid, the report in results/smoke/
+demo: setup
+	$(BIN)/scenecl run --config smoke
+	@echo "demo done: the report is in results/smoke/ (table.md first);" \
+	  "for the scenecl command: source $(BIN)/activate"
 
 run: setup
 	$(BIN)/scenecl run --config $(CONFIG)

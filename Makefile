@@ -1,16 +1,22 @@
 # scenecl — `make demo` runs the smoke benchmark (about 2 minutes), `make run` the default
-# benchmark, `make test` the test suite.
+# benchmark, `make test` the test suite, `make docs` serves the documentation.
 # Each installs what is missing first; `make setup` is a no-op once done.
 
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.scenecl-installed
+DOCS_STAMP := $(VENV)/.scenecl-docs-installed
+# mkdocstrings finds the package as a folder named scenecl and reads every file under it; the
+# repository root (the package) also holds .venv and the data, so it gets a folder of links to
+# the package's sources: __init__.py and the top-level sub-packages that setup.cfg lists
+DOCS_SRC := build/docs-src/scenecl
+SUBPACKAGES = $(shell sed -n 's/^ *scenecl\.\([a-z_]*\)$$/\1/p' setup.cfg)
 CONFIG ?= configs/synthetic.yaml
 # Debian packages the stack needs at run time (open3d loads libusb-1.0).
 SYSTEM_LIBS := libusb-1.0-0
 
-.PHONY: setup system-libs demo run sweep calibration test lint clean
+.PHONY: setup system-libs demo run sweep calibration test lint docs docs-build docs-src clean
 
 setup: system-libs $(STAMP)
 
@@ -58,5 +64,21 @@ test: setup
 lint: setup
 	$(BIN)/ruff check .
 
+$(DOCS_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[docs]'
+	touch $(DOCS_STAMP)
+
+docs-src:
+	rm -rf $(DOCS_SRC) && mkdir -p $(DOCS_SRC)
+	for f in __init__.py $(SUBPACKAGES); do ln -sfn ../../../$$f $(DOCS_SRC)/$$f; done
+
+# the site at http://127.0.0.1:8000, rebuilt on every edit
+docs: $(DOCS_STAMP) docs-src
+	$(BIN)/mkdocs serve
+
+# what CI builds: a broken link, a missing page or an API entry that cannot be found fails it
+docs-build: $(DOCS_STAMP) docs-src
+	$(BIN)/mkdocs build --strict
+
 clean:
-	rm -rf $(VENV) .cache runs *.egg-info
+	rm -rf $(VENV) .cache runs *.egg-info build site

@@ -43,6 +43,8 @@ def register_model(name: str):
 
 
 def available_models() -> list[str]:
+    """The registered network names, sorted: what ``model.name`` takes besides the
+    ``"package.module:name"`` form."""
     return sorted(_REGISTRY)
 
 

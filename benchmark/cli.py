@@ -14,7 +14,8 @@ import traceback
 from scenecl import __version__
 from scenecl.benchmark.allocator import keep_freed_memory
 from scenecl.benchmark.config import preset_names
-from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.errors import DiskFullError, UserError
+from scenecl.benchmark.files import DISK_FULL
 
 # subcommand → "module:function"; each function takes the parsed args and returns an exit code.
 COMMANDS = {
@@ -153,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(args, str(e))
     except OSError as e:  # an output or cache location: read-only, full, a file for a folder
         where = e.filename2 or e.filename or "a file"  # a rename names its target second
+        if e.errno in DISK_FULL:
+            return _fail(args, str(DiskFullError(where)))
         return _fail(args, f"{where}: {e.strerror or e}. Make it a writable folder with free "
                      "space (or point runs_dir / results_dir / data.cache_dir elsewhere), then "
                      "rerun the same command to resume")

@@ -16,6 +16,7 @@ import yaml
 from pydantic import BaseModel, Field, ValidationError, field_validator, model_serializer
 
 from scenecl.benchmark.errors import ConfigError
+from scenecl.benchmark.files import write_text_atomic
 from scenecl.benchmark.section import Section
 from scenecl.mapping.camera import Size
 from scenecl.mapping.nyu40 import NUM_CLASSES
@@ -289,6 +290,10 @@ class ExecutorConfig(Section):
     on_error: Literal["stop", "continue"] = Field(
         "stop", description="a job that raised: stop the run, or run every job that does not "
         "depend on it, then stop")
+    wait_timeout_s: float = Field(
+        30.0, gt=0, description="the longest wait for another process to answer: the Ray "
+        "cluster at ``address``, the MLflow server of ``tracking.uri`` (each call, its retries "
+        "included); then one line says what to try")
 
 
 # sections that say how a run is executed, not what it computes
@@ -446,5 +451,4 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 
 def save_config(cfg: Config, path: str | Path) -> None:
     """Write the fully resolved config (what a run actually used)."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+    write_text_atomic(path, yaml.safe_dump(cfg.to_dict(), sort_keys=False))

@@ -11,3 +11,17 @@ class ConfigError(UserError):
 
 class BadFrameError(UserError):
     """A missing or unreadable frame file. The message names the file."""
+
+
+class DiskFullError(UserError):
+    """No space left (or over quota) where ``path`` was being written; nothing half-written is
+    kept, so the same command resumes once there is space."""
+
+    def __init__(self, path):
+        super().__init__(path)  # the only argument: what a pickle (a worker's error) keeps
+        self.path = path
+
+    def __str__(self) -> str:
+        return (f"{self.path}: the disk is full (no space left or over quota). Free space "
+                "there (or point runs_dir / results_dir / data.cache_dir / --tracking-uri "
+                "elsewhere), then rerun the same command: it resumes where it stopped")

@@ -98,7 +98,7 @@ class PretrainRun:
 
     def __init__(self, cfg: Config, key: str, run_id: str | None):
         self.uri = tracking.tracking_uri(cfg)
-        self.client = tracking.client(self.uri)
+        self.client = tracking.client(self.uri, cfg.executor.wait_timeout_s)
         exp_id = self._call("open the experiment", tracking.experiment_id, self.client,
                             cfg.tracking.experiment or tracking.EXPERIMENT,
                             tracking.local_artifacts(self.uri, cfg.runs_dir))

@@ -21,6 +21,7 @@ import logging
 import os
 import secrets
 import signal
+import socket
 import threading
 from pathlib import Path
 from urllib.parse import urlparse
@@ -35,6 +36,25 @@ log = logging.getLogger(__name__)
 
 INSTALL = "pip install 'scenecl[ray]' (`make setup` installs it)"
 STORAGE_CHECK = ".scenecl-storage-check"
+
+
+def check_address(address: str | None, timeout: float) -> None:
+    """Fail within ``timeout`` seconds, before any work, if nothing listens at a Ray cluster's
+    ``HOST:PORT`` (or ``ray://HOST:PORT``): Ray itself retries for minutes."""
+    if address is None or address in ("auto", "local"):
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not port.isdigit():
+        raise UserError(f"--ray-address {address!r}: expected auto or HOST:PORT (e.g. "
+                        "127.0.0.1:6379, what `ray start --head` prints)")
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout).close()
+    except OSError as e:
+        reason = "no answer" if isinstance(e, TimeoutError) else e.strerror or e
+        raise UserError(
+            f"cannot reach the Ray cluster at {address} ({reason} within {timeout:g} s): start "
+            f"it with `ray start --head --port={port}` on {host or 'this machine'}, or fix "
+            "--ray-address (executor.address); executor.wait_timeout_s sets the wait") from None
 
 
 def import_ray():

@@ -70,11 +70,12 @@ def cli(args) -> int:
     cfg = load_config(args.config, [*args.overrides, *executor])
     specs = resolve_all(cfg)  # every strategy and its settings, before any work
     if cfg.executor.kind == "ray":
-        from scenecl.benchmark.ray_executor import import_ray
+        from scenecl.benchmark.ray_executor import check_address, import_ray
 
         import_ray()  # installed?
+        check_address(cfg.executor.address, cfg.executor.wait_timeout_s)
     uri = tracking_uri(cfg, args.tracking_uri)
-    check_reachable(uri)
+    check_reachable(uri, cfg.executor.wait_timeout_s)
     print(f"MLflow tracking: {uri}")
     Runner(cfg, args.run_name or cfg.name, uri, specs, force=args.force).run()
     return 0
@@ -202,7 +203,8 @@ class Runner:
         is redone by a rerun, so a run interrupted there is completed."""
         with run_lock(self.run_dir.parent / f".{self.run_name}.lock", self.run_name):
             self.tracker = Tracker(self.tracking_uri, self.run_name, self.cfg.tracking.experiment,
-                                   local_artifacts(self.tracking_uri, self.cfg.runs_dir))
+                                   local_artifacts(self.tracking_uri, self.cfg.runs_dir),
+                                   self.cfg.executor.wait_timeout_s)
             try:
                 if self.force:
                     self._move_aside()
@@ -383,17 +385,19 @@ class Runner:
         self._track(job, run_id, tags, result, record)
 
     def _track(self, job: Job, run_id: str, tags: dict, result: JobResult, record: dict) -> None:
-        """Log a job's result into its MLflow run, end it, and mark its record as tracked."""
+        """Log a job's result into its MLflow run, end it, and mark its record as tracked: with
+        the id of the run's parent run, which a fresh store does not have."""
         self._log(job, run_id, result, tags)
         self.tracker.end_run(run_id)
-        write_json_atomic(self.record_path(job), {**record, "tracked": True})
+        write_json_atomic(self.record_path(job), {**record, "tracked": self.tracker.parent_id})
 
     def _log_untracked(self) -> None:
-        """Log the jobs whose records MLflow never received (the server was lost after the job
-        finished): from their records, without redoing them."""
+        """Log the jobs whose records this store never received (the server was lost after the
+        job finished, or the store is a fresh one): from their records, without redoing them."""
         for job in self.jobs:
             rec = read_record(self.record_path(job))
-            if rec is None or rec.get("tracked", True):
+            # True: tracked by a version that did not say where
+            if rec is None or rec.get("tracked", True) in (True, self.tracker.parent_id):
                 continue
             run_id, tags = self.start_job(job)
             result = JobResult([Measurement.from_row(r) for r in rec["rows"]])

@@ -13,14 +13,17 @@ The default store is ``sqlite:///<runs_dir>/mlflow.db``; open it with
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sqlite3
 import time
 import urllib.error
 import urllib.request
 from pathlib import Path
 from urllib.parse import urlparse
 
-from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.errors import DiskFullError, UserError
+from scenecl.benchmark.files import DISK_FULL, file_lock
 from scenecl.benchmark.interrupts import deferred_interrupts
 
 RUN_NAME_TAG = "scenecl.run_name"
@@ -48,6 +51,7 @@ class TrackingError(UserError):
 SCHEMES = ("http", "https", "sqlite", "file", "postgresql", "mysql", "mssql", "databricks")
 RETRIES = 3  # attempts of each tracking call before giving up
 RETRY_WAIT_S = 1.0  # doubled after every failed attempt
+WAIT_S = 30.0  # the default bound on one call, its retries included (executor.wait_timeout_s)
 
 
 def _check_local_store(uri: str, path: Path) -> None:
@@ -90,13 +94,82 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
         ) from None
 
 
-def client(uri: str):
-    # Fail quickly instead of MLflow's default minutes of retries against a dead server.
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///`` URI (None for other stores)."""
+    return Path(uri.split(":///", 1)[1].split("?")[0]) if uri.startswith("sqlite:///") else None
+
+
+class StoreError(UserError):
+    """A local tracking store that this MLflow cannot use: damaged, another program's database,
+    or of another MLflow version. The job records keep the results: a rerun logs them again."""
+
+
+def _unusable_store(path: Path, problem: str, fix: str = "") -> StoreError:
+    return StoreError(
+        f"tracking store {path} {problem}: {fix}move it aside (mv {path} {path}.old) and rerun "
+        "the same command, which logs the finished jobs to a fresh store, or point "
+        "--tracking-uri (or tracking.uri) elsewhere")
+
+
+def check_sqlite_store(path: Path) -> None:
+    """A :class:`StoreError` unless ``path`` is new, empty, or an intact MLflow store of this
+    MLflow's schema."""
+    if not path.is_file() or path.stat().st_size == 0:
+        return
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = "
+                                               "'table'")}
+            check = db.execute("PRAGMA quick_check").fetchone()[0]
+            version = (db.execute("SELECT version_num FROM alembic_version").fetchone()
+                       if "alembic_version" in tables else None)
+    except sqlite3.DatabaseError as e:  # not a database, or torn where its header is
+        raise _unusable_store(path, f"is damaged or not a database ({e})") from None
+    if check != "ok":
+        raise _unusable_store(path, f"is damaged (SQLite's check: {check[:100]})")
+    if tables and ("experiments" not in tables or version is None):
+        raise _unusable_store(path, "is another program's database, not an MLflow store "
+                              f"(its tables: {', '.join(sorted(tables)[:5])})")
+    import mlflow
+    import mlflow.store
+    from alembic.script import ScriptDirectory
+    from alembic.util import CommandError
+
+    migrations = ScriptDirectory(str(Path(mlflow.store.__file__).parent / "db_migrations"))
+    if version[0] == migrations.get_current_head():
+        return
+    try:
+        migrations.get_revision(version[0])
+    except CommandError:
+        raise _unusable_store(path, f"was made by a newer MLflow (schema {version[0]}; this "
+                              f"is MLflow {mlflow.__version__})", "upgrade MLflow, or ") from None
+    raise _unusable_store(path, f"was made by an older MLflow (schema {version[0]})",
+                          f"upgrade it with `mlflow db upgrade sqlite:///{path}` (after a "
+                          "backup), or ")
+
+
+def client(uri: str, wait_s: float = WAIT_S):
+    """An ``MlflowClient`` of ``uri`` whose calls, retried by :func:`retried`, end within about
+    ``wait_s`` seconds. A local SQLite store is checked first, and made (its tables) by one
+    process at a time: runs started together would race to create them."""
+    # Fail in bounded time instead of MLflow's default minutes of retries against a dead server.
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+    sleeps = RETRY_WAIT_S * (2 ** (RETRIES - 1) - 1)  # between the attempts
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT",
+                          f"{max(1.0, (wait_s - sleeps) / RETRIES):g}")
     from mlflow.tracking import MlflowClient
 
-    return MlflowClient(tracking_uri=uri)
+    path = sqlite_path(uri)
+    if path is None:
+        return MlflowClient(tracking_uri=uri)
+    with file_lock(path):
+        check_sqlite_store(path)
+        try:
+            return MlflowClient(tracking_uri=uri)
+        except Exception as e:  # noqa: BLE001 - whatever the store's layers raise: one line
+            if _full_disk(uri, e):
+                raise DiskFullError(path) from None
+            raise _unusable_store(path, f"cannot be opened ({_first_line(e)})") from None
 
 
 def flatten_params(d: dict, prefix: str = "") -> dict[str, str]:
@@ -122,8 +195,15 @@ def experiment_id(client, name: str, artifacts: str | Path | None = None) -> str
     exp = client.get_experiment_by_name(name)
     if exp is not None:
         return exp.experiment_id
+    from mlflow.exceptions import MlflowException
+
     location = Path(artifacts).resolve().as_uri() if artifacts else None
-    return client.create_experiment(name, location, tags=EXPERIMENT_KIND)
+    try:
+        return client.create_experiment(name, location, tags=EXPERIMENT_KIND)
+    except MlflowException as e:
+        if e.error_code != "RESOURCE_ALREADY_EXISTS":
+            raise
+        return client.get_experiment_by_name(name).experiment_id  # a run beside this one made it
 
 
 def source_tags(entry_point: str) -> dict[str, str]:
@@ -176,21 +256,36 @@ def measurement_metrics(measurements, job_scene: str) -> list[tuple[dict[str, fl
     return out
 
 
+def _first_line(e: BaseException) -> str:
+    return str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+
+
+def _full_disk(uri: str, e: BaseException) -> str | None:
+    """Where the disk is full, if that is why a call to the store at ``uri`` failed: the file
+    an OSError names (an artifact's copy), or a SQLite store's database."""
+    if isinstance(e, OSError) and e.errno in DISK_FULL:
+        return e.filename or "MLflow's artifact folder"
+    if "database or disk is full" in str(e):
+        return str(sqlite_path(uri) or uri)
+    return None
+
+
 def retried(uri: str, what: str, fn, *args, **kwargs):
     """``fn(*args, **kwargs)``, a call to the store at ``uri``, tried :data:`RETRIES` times; then
-    a :class:`TrackingError` says which server failed at ``what``."""
+    a :class:`TrackingError` says which server failed at ``what``. A full disk is not retried."""
     wait = RETRY_WAIT_S
     for attempt in range(RETRIES):
         try:
             with deferred_interrupts():  # a stop inside the store's client could be lost
                 return fn(*args, **kwargs)
         except Exception as e:  # noqa: BLE001 - any store failure: retried, then reported
+            if full := _full_disk(uri, e):
+                raise TrackingError(f"MLflow tracking failed to {what}: "
+                                    f"{DiskFullError(full)}") from None
             if attempt == RETRIES - 1:
-                reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else \
-                    type(e).__name__
                 raise TrackingError(
-                    f"MLflow tracking at {uri} failed to {what} ({reason}); the finished "
-                    "work is saved: rerun the same command to resume"
+                    f"MLflow tracking at {uri} failed to {what} ({_first_line(e)}); the "
+                    "finished work is saved: rerun the same command to resume"
                 ) from None
             time.sleep(wait)
             wait *= 2
@@ -203,9 +298,9 @@ class Tracker:
     failed at what (the run's job records keep everything: a rerun logs what is missing)."""
 
     def __init__(self, uri: str, run_name: str, experiment: str | None = None,
-                 artifacts: str | Path | None = None):
+                 artifacts: str | Path | None = None, wait_s: float = WAIT_S):
         self.uri = uri
-        self.client = client(uri)
+        self.client = client(uri, wait_s)
         self.run_name = run_name
         self.experiment_id = self._retry("open the experiment", experiment_id, self.client,
                                          experiment or EXPERIMENT, artifacts)

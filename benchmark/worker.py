@@ -23,7 +23,8 @@ def worker_state(cfg: Config, run_name: str, uri: str):
     key = (cfg.hash(), run_name, uri)
     if _STATE.get("key") != key:
         _STATE.update(key=key, frames=FrameStore(cfg), tracker=Tracker(
-            uri, run_name, cfg.tracking.experiment, local_artifacts(uri, cfg.runs_dir)))
+            uri, run_name, cfg.tracking.experiment, local_artifacts(uri, cfg.runs_dir),
+            cfg.executor.wait_timeout_s))
     return _STATE["frames"], _STATE["tracker"]
 
 

@@ -3,6 +3,7 @@
 Process and file-system faults are real: subprocesses that are killed or sent SIGTERM, a real
 ``mlflow server`` stopped by PID mid-run, an output path blocked by a folder in its place."""
 
+import contextlib
 import csv
 import json
 import os
@@ -257,3 +258,211 @@ def test_unwritable_locations_are_one_line(smoke_cfg, tmp_path, capsys):
     save_config(cfg, tmp_path / "ok.yaml")
     assert main(["run", "--config", str(tmp_path / "ok.yaml"), "--tracking-uri", store]) == 2
     one_line_error(capsys.readouterr().err, "is a file, not a folder")
+
+
+# -- resource exhaustion, damaged stores, bounded waits, concurrent starts ---------------------
+@contextlib.contextmanager
+def small_disk(folder: Path, size: str):
+    """A tmpfs of ``size`` at ``folder`` (a disk that fills); skips where mounting is refused."""
+    folder.mkdir(parents=True, exist_ok=True)
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
+                           capture_output=True, text=True, timeout=30)
+    if mount.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {mount.stderr.strip()}")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], capture_output=True, timeout=30)
+
+
+def grow(folder: Path, size: str) -> None:
+    """Free space on a :func:`small_disk`."""
+    subprocess.run(["mount", "-o", f"remount,size={size}", str(folder)], check=True,
+                   timeout=30)
+
+
+def checkpoint_writer(path):
+    from scenecl.benchmark.checkpoint import save_checkpoint
+    from scenecl.benchmark.config import ModelConfig
+    from scenecl.benchmark.models import build_model
+
+    model_cfg = ModelConfig()
+    save_checkpoint(path, build_model(model_cfg), model_cfg, (64, 96))
+
+
+def arrays_writer(path):
+    import numpy as np
+
+    from scenecl.benchmark.files import save_npz_atomic
+
+    save_npz_atomic(path, compressed=False, a=np.ones(1 << 20))
+
+
+def frames_writer(path):
+    import numpy as np
+
+    from scenecl.benchmark.data.cache import _decode_all
+
+    with pytest.MonkeyPatch.context() as mp:  # decoded frames, written as a cache entry
+        mp.setattr("scenecl.benchmark.data.cache._decode", lambda ref, size: (
+            np.ones((*size, 3), np.uint8), np.ones(size, np.uint8), np.eye(4)))
+        mp.setattr("scenecl.benchmark.data.cache._issues", lambda refs, ok, desc: ({}, []))
+        _decode_all([None] * 40, (120, 160), path, "error", "frames")
+
+
+@pytest.mark.parametrize("writer, name", [(checkpoint_writer, "model.pt"),
+                                          (arrays_writer, "arrays.npz"),
+                                          (frames_writer, "frames")])
+def test_a_write_that_fills_the_disk_names_the_file(tmp_path, writer, name):
+    from scenecl.benchmark.errors import DiskFullError
+
+    with small_disk(tmp_path / "disk", "1m") as disk:
+        target = disk / "out" / name
+        with pytest.raises(DiskFullError) as e:
+            writer(target)
+        assert e.value.path == target and "the disk is full" in str(e.value)
+        assert not target.exists() and not list(disk.rglob(".*.tmp*")), "a half-written file"
+
+
+def test_a_full_disk_stops_the_run_in_one_line_and_the_rerun_resumes(cfg_file, tmp_path,
+                                                                     capsys):
+    """runs_dir on a disk with room for the job records but not for a network's weights."""
+    cfg, path = cfg_file
+    runs = tmp_path / "runs"
+    store = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+    with small_disk(runs, "1m"):
+        argv = ["run", "--config", str(path), f"runs_dir={runs}", f"tracking.uri={store}"]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        one_line_error(err, "the disk is full", "rerun the same command")
+        assert "checkpoints/finetune__" in err, err
+        assert not list(runs.rglob(".*.tmp*")), "a half-written file was left"
+        assert [r["job"]["strategy"] for r in records(runs / "smoke")] == ["pretrained"]
+        grow(runs, "64m")
+        assert main(argv) == 0
+        assert len(records(runs / "smoke")) == 2
+
+
+def finished_jobs(db: Path) -> set[tuple[str, str]]:
+    """(run name, job) of the finished job runs in the SQLite store ``db`` (read afresh: this
+    process's MLflow keeps its connections to a store's file)."""
+    import sqlite3
+
+    with contextlib.closing(sqlite3.connect(db)) as con:
+        return set(con.execute(
+            "SELECT n.value, j.value FROM runs"
+            " JOIN tags k ON k.run_uuid = runs.run_uuid AND k.key = 'scenecl.kind'"
+            " JOIN tags j ON j.run_uuid = runs.run_uuid AND j.key = 'scenecl.job'"
+            " JOIN tags n ON n.run_uuid = runs.run_uuid AND n.key = 'scenecl.run_name'"
+            " WHERE k.value = 'job' AND runs.status = 'FINISHED'"))
+
+
+def test_a_damaged_store_is_one_line_and_a_fresh_one_gets_the_finished_jobs(cfg_file, capsys):
+    cfg, path = cfg_file
+    assert main(["run", "--config", str(path)]) == 0
+    db = Path(cfg.runs_dir) / "mlflow.db"
+    jobs = finished_jobs(db)
+    db.write_bytes(db.read_bytes()[: db.stat().st_size // 3])  # truncated
+    capsys.readouterr()
+    assert main(["run", "--config", str(path)]) == 2
+    one_line_error(capsys.readouterr().err, f"tracking store {db.resolve()} is damaged",
+                   "move it aside", "--tracking-uri")
+    db.rename(db.with_name("mlflow.db.old"))
+    # in a process of its own: this one's MLflow keeps a connection to the old file
+    rerun = subprocess.run(cli(path), capture_output=True, text=True, timeout=TIMEOUT)
+    assert rerun.returncode == 0, rerun.stderr
+    assert "finished earlier" in rerun.stdout  # nothing redone
+    assert finished_jobs(db) == jobs and len(jobs) == 2  # logged again from the records
+
+
+def foreign_store(db: Path) -> None:
+    import sqlite3
+
+    with contextlib.closing(sqlite3.connect(db)) as con:
+        con.execute("CREATE TABLE photos (id INTEGER)")
+        con.commit()
+
+
+def newer_store(db: Path) -> None:
+    import sqlite3
+
+    from scenecl.benchmark.tracking import Tracker
+
+    Tracker(f"sqlite:///{db}", "made")
+    with contextlib.closing(sqlite3.connect(db)) as con:
+        con.execute("UPDATE alembic_version SET version_num = 'ffffffffffff'")
+        con.commit()
+
+
+@pytest.mark.parametrize("make, expected", [
+    (foreign_store, "is another program's database, not an MLflow store (its tables: photos)"),
+    (newer_store, "was made by a newer MLflow (schema ffffffffffff"),
+    (lambda db: db.write_text("not a database at all" * 100), "is damaged or not a database"),
+])  # fmt: skip
+def test_a_store_of_another_kind_is_refused_before_any_work(cfg_file, tmp_path, capsys, make,
+                                                            expected):
+    cfg, path = cfg_file
+    db = tmp_path / "other" / "mlflow.db"
+    db.parent.mkdir()
+    make(db)
+    before = db.read_bytes()
+    assert main(["run", "--config", str(path), "--tracking-uri", f"sqlite:///{db}"]) == 2
+    one_line_error(capsys.readouterr().err, f"tracking store {db} {expected}", "move it aside")
+    assert db.read_bytes() == before  # left as it was
+    assert not list((Path(cfg.runs_dir) / "smoke" / "jobs").glob("*.json"))
+
+
+def test_a_ray_address_where_nothing_listens_is_one_line_within_the_bound(cfg_file, capsys):
+    pytest.importorskip("ray")
+    cfg, path = cfg_file
+    address = f"127.0.0.1:{free_port()}"
+    start = time.monotonic()
+    assert main(["run", "--config", str(path), "--executor", "ray", "--ray-address", address,
+                 "executor.wait_timeout_s=5"]) == 2
+    assert time.monotonic() - start < 30
+    one_line_error(capsys.readouterr().err, f"cannot reach the Ray cluster at {address}",
+                   "ray start --head")
+
+
+def test_a_lock_held_elsewhere_is_answered_naming_its_holder(tmp_path, caplog):
+    import threading
+
+    from scenecl.benchmark.files import file_lock
+
+    entry = tmp_path / "entry"
+    got = threading.Event()
+
+    def wait_for_it():
+        with file_lock(entry, notice_s=0.5):
+            got.set()
+
+    with file_lock(entry):
+        waiter = threading.Thread(target=wait_for_it)
+        waiter.start()
+        deadline = time.monotonic() + 20
+        while "waiting for" not in caplog.text and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not got.is_set()
+    waiter.join(timeout=20)
+    assert got.is_set()
+    assert f"{entry}.lock: PID {os.getpid()} on {HOST} holds it" in caplog.text
+
+
+def test_runs_started_together_on_a_fresh_folder_all_finish_alike(cfg_file, tmp_path):
+    """Two runs of different names at the same instant: one store, one fresh cache (the store's
+    tables, the pre-trained network and every cache entry made once), the same numbers."""
+    cfg, path = cfg_file
+    fresh = tmp_path / "fresh"
+    overrides = [f"runs_dir={fresh / 'runs'}", f"results_dir={fresh / 'results'}",
+                 f"data.cache_dir={fresh / 'cache'}"]
+    procs = [subprocess.Popen(cli(path, "--run-name", name, *overrides), text=True,
+                              stderr=subprocess.PIPE) for name in ("a", "b")]
+    for proc in procs:
+        with killed_on_exit(proc):
+            err = proc.communicate(timeout=TIMEOUT)[1]
+        assert proc.returncode == 0, err
+    a, b = ([{k: v for k, v in r.items() if k != "run"} for r in
+             read_rows(fresh / "results" / name / "metrics.csv")] for name in ("a", "b"))
+    assert a == b and len(a) > 0
+    jobs = finished_jobs(fresh / "runs" / "mlflow.db")
+    assert {run for run, _ in jobs} == {"a", "b"} and len(jobs) == 4  # each run's two jobs

@@ -30,7 +30,7 @@ from tqdm import tqdm
 from scenecl.benchmark.data.scannet import ScanNetScene, add_issues, describe_issues
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import BadFrameError
-from scenecl.benchmark.files import file_lock, temp_path
+from scenecl.benchmark.files import file_lock, reported_full, temp_path
 from scenecl.mapping.camera import resize_labels
 
 log = logging.getLogger(__name__)
@@ -181,15 +181,17 @@ def _decode_all(refs: list[FrameRef], size: tuple[int, int], folder: Path, on_ba
     # A whole folder appears at once (atomic_path replaces single files only).
     tmp = temp_path(folder)
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
     try:
-        np.save(tmp / "images.npy", arrays.images)
-        np.save(tmp / "labels.npy", arrays.labels)
-        np.save(tmp / "poses.npy", arrays.poses)
-        (tmp / "issues.json").write_text(json.dumps({"issues": issues, "warnings": warnings}))
-        (tmp / "refs.json").write_text(json.dumps([[r.scene_dir, r.name] for r in kept]))
-        with contextlib.suppress(OSError):  # another process finished the same cache first
-            os.replace(tmp, folder)
+        with reported_full(folder):  # checked while the temp folder still takes the space
+            tmp.mkdir(parents=True)
+            np.save(tmp / "images.npy", arrays.images)
+            np.save(tmp / "labels.npy", arrays.labels)
+            np.save(tmp / "poses.npy", arrays.poses)
+            (tmp / "issues.json").write_text(json.dumps({"issues": issues,
+                                                         "warnings": warnings}))
+            (tmp / "refs.json").write_text(json.dumps([[r.scene_dir, r.name] for r in kept]))
+            with contextlib.suppress(OSError):  # another process finished the same cache first
+                os.replace(tmp, folder)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return arrays

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.files import file_lock, reported_full
 
 
 def ensure_dataset(cfg: Config) -> Path:
@@ -15,7 +16,9 @@ def ensure_dataset(cfg: Config) -> Path:
     if cfg.data.source == "synthetic":
         from scenecl.benchmark.data.synthetic.generate import generate_dataset
 
-        generate_dataset(cfg.synthetic, root)
+        # runs started together generate it once; a full disk is one line naming the data
+        with file_lock(root), reported_full(root):
+            generate_dataset(cfg.synthetic, root)
     elif not (root / "scans").is_dir():
         raise UserError(
             f"no ScanNet export at {root} (expected {root}/scans/<scene>/...). "

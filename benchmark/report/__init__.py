@@ -30,6 +30,7 @@ from pathlib import Path
 
 from scenecl.benchmark import provenance
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.files import reported_full
 from scenecl.benchmark.report import (
     cost,
     diagnostics,
@@ -54,7 +55,12 @@ class Report:
 
 
 def write_report(run: RunData, out: str | Path) -> Report:
-    out = Path(out)
+    """The run's tables, statistics and figures into ``out``."""
+    with reported_full(out):  # a full disk: one line naming the report's folder
+        return _write_report(run, Path(out))
+
+
+def _write_report(run: RunData, out: Path) -> Report:
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
 

@@ -49,6 +49,7 @@ from scenecl.benchmark.data.synthetic.label_filt import LabelFilt
 from scenecl.benchmark.data.synthetic.pose_error import PoseError
 from scenecl.benchmark.data.synthetic.shift import CLUTTER_ITEMS, Shift
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.files import reported_full
 from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
 
 log = logging.getLogger(__name__)
@@ -409,6 +410,7 @@ def format_summary(s: dict) -> str:
 def cli(args) -> int:
     cfg = load_config(args.config, args.overrides)
     out = args.out or cfg.data.root
-    summary = generate_dataset(cfg.synthetic, out)
+    with reported_full(out):
+        summary = generate_dataset(cfg.synthetic, out)
     print(format_summary(summary))
     return 0

@@ -388,20 +388,23 @@ RENAMED = {"synthetic.domain_shift": "synthetic.shift.<factor> (materials, illum
 
 
 def _format_error(err: ValidationError, source: str) -> str:
-    lines = [f"invalid config {source}:"]
+    """One line: every problem, each naming its key."""
+    problems = []
     for e in err.errors():
-        loc = tuple(p for p in e["loc"] if not isinstance(p, int))
-        key = ".".join(str(p) for p in e["loc"]) or "<root>"
+        # a union's branches add their type to the location (list[...], literal[...])
+        parts = [p for p in e["loc"] if not (isinstance(p, str) and "[" in p)]
+        loc = tuple(p for p in parts if not isinstance(p, int))
+        key = ".".join(str(p) for p in parts) or "<root>"
         if e["type"] == "extra_forbidden":
             valid = ", ".join(_section_model(loc[:-1]).model_fields)
             moved = RENAMED.get(key)
-            lines.append(f"  unknown key {key!r}; " + (
+            problems.append(f"unknown key {key!r}; " + (
                 f"it is now {moved}" if moved else f"valid keys here: {valid}"))
         else:
             got = e.get("input")
             shown = "" if isinstance(got, dict) else f" (got {got!r})"
-            lines.append(f"  {key}: {e['msg']}{shown}")
-    return "\n".join(lines)
+            problems.append(f"{key}: {e['msg'].removeprefix('Value error, ')}{shown}")
+    return f"invalid config {source}: " + "; ".join(problems)
 
 
 def preset_names() -> list[str]:

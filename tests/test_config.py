@@ -123,3 +123,11 @@ def test_overrides_may_follow_the_options_of_any_command():
     assert parse_args(["run", "--config", "smoke", "seeds=[1]"]).overrides == ["seeds=[1]"]
     with pytest.raises(SystemExit):
         parse_args(["bench", "executor", "--config", "smoke", "not-an-override"])
+
+
+def test_a_config_error_is_one_line_on_the_command_line(capsys):
+    assert main(["run", "--config", "smoke", "protocol=sideways", "adapt.epoch=3"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("scenecl run: error: invalid config smoke")
+    assert "protocol: Input should be 'independent' or 'sequential'" in line
+    assert "unknown key 'adapt.epoch'" in line

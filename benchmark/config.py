@@ -17,6 +17,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator, model_s
 
 from scenecl.benchmark.errors import ConfigError
 from scenecl.benchmark.files import write_text_atomic
+from scenecl.benchmark.path_names import Name, StrategyName
 from scenecl.benchmark.section import Section
 from scenecl.mapping.camera import Size
 from scenecl.mapping.nyu40 import NUM_CLASSES
@@ -125,9 +126,9 @@ class DataConfig(Section):
     source: Literal["synthetic", "scannet"] = "synthetic"
     root: str = "data/synthetic"
     labels_tsv: str = "scannetv2-labels.combined.tsv"
-    scenes: list[str] = Field(["scene0000", "scene0001", "scene0002", "scene0003", "scene0004"],
-                              min_length=1, description="the adaptation scenes, in order")
-    pretrain_scenes: list[str] | Literal["rest"] = "rest"
+    scenes: list[Name] = Field(["scene0000", "scene0001", "scene0002", "scene0003", "scene0004"],
+                               min_length=1, description="the adaptation scenes, in order")
+    pretrain_scenes: list[Name] | Literal["rest"] = "rest"
     pretrain_scene_range: tuple[int, int] | None = Field(
         None, description="inclusive scene numbers for 'rest', e.g. (11, 706) on ScanNet"
     )
@@ -232,7 +233,7 @@ class PretrainConfig(Section):
 
 
 class AdaptConfig(Section):
-    strategies: list[str] = ["finetune", "replay", "urma"]
+    strategies: list[StrategyName] = ["finetune", "replay", "urma"]
     rounds: int | dict[str, int] = Field(
         default_factory=lambda: {"replay": 2},
         description="map-labelling rounds: one number for every strategy, or per strategy name "
@@ -266,7 +267,7 @@ class AdaptConfig(Section):
 
 class TrackingConfig(Section):
     uri: str | None = Field(None, description="None = the project's store, <runs_dir>/mlflow.db")
-    experiment: str | None = None
+    experiment: Name | None = None
 
 
 class ExecutorConfig(Section):
@@ -301,7 +302,7 @@ EXECUTION_SECTIONS = ("executor",)
 
 
 class Config(Section):
-    name: str = "synthetic"
+    name: Name = "synthetic"
     seeds: list[int] = Field([0], min_length=1, description="every job runs once per seed")
     device: str = "auto"
     protocol: Literal["independent", "sequential"] = "independent"

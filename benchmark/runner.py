@@ -33,6 +33,7 @@ from scenecl.benchmark.files import (
     sweep_temp_files,
     write_json_atomic,
 )
+from scenecl.benchmark.path_names import check_name
 from scenecl.benchmark.pipeline.job import (
     Job,
     JobInputs,
@@ -64,11 +65,7 @@ log = logging.getLogger(__name__)
 
 
 def cli(args) -> int:
-    executor = [f"executor.kind={args.executor}"] if args.executor else []
-    if args.ray_address:
-        executor.append(f"executor.address={args.ray_address}")
-    cfg = load_config(args.config, [*args.overrides, *executor])
-    specs = resolve_all(cfg)  # every strategy and its settings, before any work
+    cfg, run_name, specs = check_run(args)
     if cfg.executor.kind == "ray":
         from scenecl.benchmark.ray_executor import check_address, import_ray
 
@@ -77,8 +74,19 @@ def cli(args) -> int:
     uri = tracking_uri(cfg, args.tracking_uri)
     check_reachable(uri, cfg.executor.wait_timeout_s)
     print(f"MLflow tracking: {uri}")
-    Runner(cfg, args.run_name or cfg.name, uri, specs, force=args.force).run()
+    Runner(cfg, run_name, uri, specs, force=args.force).run()
     return 0
+
+
+def check_run(args) -> tuple[Config, str, dict[str, StrategySpec]]:
+    """What ``scenecl run`` checks before any work, each fault a :class:`UserError`: the config
+    (its keys, types, ranges and names), the run name, every strategy and its settings."""
+    executor = [f"executor.kind={args.executor}"] if args.executor else []
+    if args.ray_address:
+        executor.append(f"executor.address={args.ray_address}")
+    cfg = load_config(args.config, [*args.overrides, *executor])
+    run_name = cfg.name if args.run_name is None else check_name(args.run_name, "--run-name")
+    return cfg, run_name, resolve_all(cfg)
 
 
 def read_record(path: Path) -> dict | None:

@@ -31,6 +31,7 @@ from pathlib import Path
 from scenecl.benchmark import provenance
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import reported_full
+from scenecl.benchmark.path_names import check_name
 from scenecl.benchmark.report import (
     cost,
     diagnostics,
@@ -157,9 +158,13 @@ def _log_to_mlflow(run: RunData, report: Report) -> None:
 def cli(args) -> int:
     if args.check:
         return provenance.check(args.check)
+    if args.run is not None:
+        check_name(args.run, "--run")
     if args.tracking_uri:
         with tempfile.TemporaryDirectory(prefix="scenecl-report-") as tmp:
             runs = from_mlflow(args.tracking_uri, args.experiment or "scenecl", args.run, Path(tmp))
+            for run in runs:  # each run's name, as the store has it, becomes a folder
+                check_name(run.name, f"run name at {args.tracking_uri}")
             for run in runs:
                 if args.out:
                     out = Path(args.out) / run.name if len(runs) > 1 else Path(args.out)

@@ -10,18 +10,51 @@ import hashlib
 import json
 from importlib.resources import files
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, Field, ValidationError, field_validator, model_serializer
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    Field,
+    ValidationError,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 
 from scenecl.benchmark.errors import ConfigError
 from scenecl.benchmark.files import write_text_atomic
 from scenecl.benchmark.path_names import Name, StrategyName
 from scenecl.benchmark.section import Section
-from scenecl.mapping.camera import Size
 from scenecl.mapping.nyu40 import NUM_CLASSES
 from scenecl.strategies.settings import ReplayConfig, UrmaConfig
+
+
+def _no_duplicates(items: list) -> list:
+    # lists that are sets (seeds, scenes): a repeat would run its jobs twice and count them twice
+    repeated = list(dict.fromkeys(x for x in items if items.count(x) > 1))
+    if repeated:
+        raise ValueError(f"{', '.join(map(str, repeated))} listed more than once")
+    return items
+
+
+def _ordered(low: str, high: str, strict: bool = False):
+    """A section's check that field ``low`` is at most (``strict``: below) field ``high``."""
+    def check(section):
+        a, b = getattr(section, low), getattr(section, high)
+        if a > b or (strict and a == b):
+            raise ValueError(f"{low} ({a}) must be {'below' if strict else 'at most'} "
+                             f"{high} ({b})")
+        return section
+
+    return model_validator(mode="after")(check)
+
+
+Seed = Annotated[int, Field(ge=0, le=2**32 - 1)]  # what every RNG's seeding takes
+FrameSize = tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]]  # (height, width)
+NameSet = Annotated[list[Name], AfterValidator(_no_duplicates)]
+SceneNumber = Annotated[int, Field(ge=0)]
 
 
 class ShiftConfig(Section):
@@ -85,13 +118,13 @@ _OFF_UNLESS_SET = ("pose_error", "label_filt")
 class SyntheticConfig(Section):
     """The embedded benchmark written in ScanNet's layout by ``scenecl generate``."""
 
-    seed: int = 0
+    seed: Seed = 0
     pretrain_rooms: int = Field(40, ge=2)
     pretrain_frames_per_room: int = Field(60, ge=1)
     adaptation_scenes: int = Field(5, ge=1, le=100)
     sequences_per_scene: int = Field(3, ge=1, le=3)
     frames_per_sequence: int = Field(60, ge=5)
-    depth_size: Size = (240, 320)
+    depth_size: FrameSize = (240, 320)
     color_scale: int = Field(2, ge=1, description="colour resolution = depth resolution × this")
     shift: ShiftConfig = Field(default_factory=ShiftConfig,
                                description="the adaptation scenes' domain shift, by factor")
@@ -126,16 +159,16 @@ class DataConfig(Section):
     source: Literal["synthetic", "scannet"] = "synthetic"
     root: str = "data/synthetic"
     labels_tsv: str = "scannetv2-labels.combined.tsv"
-    scenes: list[Name] = Field(["scene0000", "scene0001", "scene0002", "scene0003", "scene0004"],
-                               min_length=1, description="the adaptation scenes, in order")
-    pretrain_scenes: list[Name] | Literal["rest"] = "rest"
-    pretrain_scene_range: tuple[int, int] | None = Field(
+    scenes: NameSet = Field(["scene0000", "scene0001", "scene0002", "scene0003", "scene0004"],
+                            min_length=1, description="the adaptation scenes, in order")
+    pretrain_scenes: NameSet | Literal["rest"] = "rest"
+    pretrain_scene_range: tuple[SceneNumber, SceneNumber] | None = Field(
         None, description="inclusive scene numbers for 'rest', e.g. (11, 706) on ScanNet"
     )
     frame_step: int = Field(1, ge=1, description="use every n-th frame of adaptation sequences")
     pretrain_frame_step: int = Field(1, ge=1)
     pretrain_max_frames: int | None = Field(None, ge=1)
-    image_size: Size = (128, 160)
+    image_size: FrameSize = (128, 160)
     adapt_fraction: float = Field(0.8, gt=0.0, lt=1.0)
     pretrain_test_fraction: float = Field(0.2, gt=0.0, lt=1.0)
     on_bad_frame: Literal["error", "skip"] = "error"
@@ -143,10 +176,17 @@ class DataConfig(Section):
 
     @field_validator("image_size")
     @classmethod
-    def _multiple_of_32(cls, v: Size) -> Size:
+    def _multiple_of_32(cls, v: tuple[int, int]) -> tuple[int, int]:
         # Fast-SCNN fuses a 1/32 map upsampled x4 into a 1/8 map.
         if v[0] % 32 or v[1] % 32:
             raise ValueError(f"{v[0]}x{v[1]}: height and width must be multiples of 32")
+        return v
+
+    @field_validator("pretrain_scene_range")
+    @classmethod
+    def _range_order(cls, v):
+        if v is not None and v[0] > v[1]:
+            raise ValueError(f"{v}: the first scene number must not be above the last")
         return v
 
 
@@ -173,6 +213,8 @@ class MappingConfig(Section):
         "(a voxel at depth_max keeps 1.5 votes per side: 2 for 640-wide depth at 3 cm), 1 = all"
     )
     device: str = Field("auto", description="TSDF device: cpu, cuda, cuda:N or auto")
+
+    _depth_range = _ordered("depth_min", "depth_max", strict=True)
 
 
 class ModelConfig(Section):
@@ -220,16 +262,18 @@ class PretrainConfig(Section):
     batch_size: int = Field(8, ge=1)
     lr: float = Field(1e-3, gt=0.0)
     lr_end: float = Field(1e-6, ge=0.0)
-    poly_power: float = 0.9
+    poly_power: float = Field(0.9, ge=0.0)
     weight_decay: float = Field(0.0, ge=0.0)
     augment: AugmentConfig = AugmentConfig()
     num_workers: int = Field(0, ge=0)
-    seed: int = Field(0, description="initialisation, data order and augmentation draws")
+    seed: Seed = Field(0, description="initialisation, data order and augmentation draws")
     per_seed: bool = Field(
         True, description="each of the run's seeds pre-trains its own network (seeded "
         "pretrain.seed + the run's seed), so seeds measure the whole pipeline's spread; false: one "
         "network for every seed, which then varies the adaptation only")
     log_mlflow: bool = Field(True, description="log params/metrics (tracking.uri or the cache)")
+
+    _lr_range = _ordered("lr_end", "lr")
 
 
 class AdaptConfig(Section):
@@ -245,13 +289,16 @@ class AdaptConfig(Section):
     lr_max: float = Field(0.05, gt=0.0, description="the 1cycle peak; lr_start, lr_end ≤ it")
     lr_end: float = Field(1e-3, ge=0.0)
     warmup_fraction: float = Field(0.1, gt=0.0, lt=1.0)
-    momentum: float = 0.9
-    weight_decay: float = 4e-5
+    momentum: float = Field(0.9, ge=0.0, lt=1.0)
+    weight_decay: float = Field(4e-5, ge=0.0)
     augment: AugmentConfig = AugmentConfig()
     # the sections of the strategies that have one (StrategySpec.settings)
     replay: ReplayConfig = ReplayConfig()
     urma: UrmaConfig = UrmaConfig()
     plugin_args: dict[str, dict[str, Any]] = {}
+
+    _warmup_below_peak = _ordered("lr_start", "lr_max")
+    _end_below_peak = _ordered("lr_end", "lr_max")
 
     @field_validator("rounds")
     @classmethod
@@ -303,7 +350,8 @@ EXECUTION_SECTIONS = ("executor",)
 
 class Config(Section):
     name: Name = "synthetic"
-    seeds: list[int] = Field([0], min_length=1, description="every job runs once per seed")
+    seeds: Annotated[list[Seed], AfterValidator(_no_duplicates)] = Field(
+        [0], min_length=1, description="every job runs once per seed")
     device: str = "auto"
     protocol: Literal["independent", "sequential"] = "independent"
     runs_dir: str = "runs"

@@ -45,9 +45,9 @@ class UrmaConfig(Section):
     epochs: int = Field(10, ge=1)
     aux_decoders: int = Field(4, ge=1)
     dropout: float = Field(0.5, ge=0.0, lt=1.0)
-    lambda_ent: float = 1.0
-    lambda_unc: float = 0.1
-    aux_lr_mult: float = 10.0
+    lambda_ent: float = Field(1.0, ge=0.0)
+    lambda_unc: float = Field(0.1, ge=0.0)
+    aux_lr_mult: float = Field(10.0, gt=0.0)
     confident_top: float = Field(0.2, gt=0.0, le=1.0, description="kept fraction per class")
     lr: float = Field(1e-3, gt=0.0)
     poly_power: float = Field(0.9, ge=0.0, description="lr = lr·(1 − step/steps)^power")

@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(getattr(importlib.import_module(module), func)(args) or 0)
     except UserError as e:
-        return _fail(args, str(e))
+        return _fail(args, str(e), getattr(e, "trace", ""))
     except OSError as e:  # an output or cache location: read-only, full, a file for a folder
         where = e.filename2 or e.filename or "a file"  # a rename names its target second
         if e.errno in DISK_FULL:
@@ -171,9 +171,12 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def _fail(args, message: str) -> int:
-    """One line on stderr (the traceback too with -v), exit code 2."""
-    if args.verbose:
+def _fail(args, message: str, trace: str = "") -> int:
+    """One line on stderr, exit code 2. With -v the traceback first: ``trace`` (a failed job's,
+    from wherever it ran), else this process's."""
+    if args.verbose and trace:
+        print(trace, end="", file=sys.stderr)
+    elif args.verbose:
         traceback.print_exc()
     print(f"scenecl {args.command}: error: {message}", file=sys.stderr)
     return 2

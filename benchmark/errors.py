@@ -9,6 +9,15 @@ class ConfigError(UserError):
     """An invalid config file or override."""
 
 
+class JobFailedError(UserError):
+    """A job raised (the user's strategy or model, or bad data): the message is one line, and
+    ``trace`` the job's traceback, which ``-v`` shows."""
+
+    def __init__(self, message: str, trace: str = ""):
+        super().__init__(message)
+        self.trace = trace
+
+
 class BadFrameError(UserError):
     """A missing or unreadable frame file. The message names the file."""
 

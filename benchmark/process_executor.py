@@ -26,10 +26,9 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, dependency
-from scenecl.benchmark.worker import WORKER_ENV, JobError, describe, job_env
+from scenecl.benchmark.worker import WORKER_ENV, JobError, job_env
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +81,7 @@ def job_in_worker(cfg: Config, run_name: str, uri: str, job: Job, inputs: JobInp
     try:
         return run_job(cfg, job, inputs, outputs, env)
     except Exception as e:
-        raise JobError(job.id, HOST, describe(e)) from None
+        raise JobError.caught(job.id, HOST, e) from None
 
 
 # -- in the driver -----------------------------------------------------------------------------
@@ -162,11 +161,11 @@ class ProcessExecutor:
                                 pool.shutdown(wait=False)
                                 pool = self._pool()
                             continue
-                        self._failed(it.job, JobError(it.job.id, HOST, f"{error}: out of "
+                        r.job_failed(it.job, JobError(it.job.id, HOST, f"{error}: out of "
                                                       "memory, or killed?"), failed)
                     except JobError as e:
                         r.fail_job(it.run_id, "FAILED", error=e.error, node=e.node)
-                        self._failed(it.job, e, failed)
+                        r.job_failed(it.job, e, failed)
                     else:
                         r.record_job(it.job, it.run_id, it.tags, result)
                     bar.update()
@@ -197,13 +196,6 @@ class ProcessExecutor:
                                  r.inputs(job), r.outputs(job), run_id)
             running[future] = Running(job, run_id, tags, pool)
             busy.add(job)  # its dependents wait for it
-
-    def _failed(self, job: Job, e: JobError, failed: dict[Job, str]) -> None:
-        log.error("%s", e)
-        if self.cfg.executor.on_error == "stop":
-            raise UserError(f"{e}; the jobs that finished are kept: fix the cause and rerun the "
-                            "same command")
-        failed[job] = e.error
 
     def _stop(self, pool: ProcessPoolExecutor, running: dict[Future, Running]) -> None:
         """Stop every worker now (their jobs are redone by a rerun) and mark their runs KILLED."""

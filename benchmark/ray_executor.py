@@ -30,7 +30,7 @@ from scenecl.benchmark.config import Config
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, dependency
-from scenecl.benchmark.worker import WORKER_ENV, JobError, describe, job_env, worker_state
+from scenecl.benchmark.worker import WORKER_ENV, JobError, job_env, worker_state
 
 log = logging.getLogger(__name__)
 
@@ -105,10 +105,10 @@ def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, input
     try:
         result = run_job(cfg, job, inputs, outputs, env)
     except Exception as e:
-        error = describe(e)
+        failure = JobError.caught(job.id, node, e)
         with contextlib.suppress(Exception):  # a tracking failure: the job's error matters more
-            tracker.fail_run(run_id, "FAILED", error=error)
-        raise JobError(job.id, node, error) from None
+            tracker.fail_run(run_id, "FAILED", error=failure.error)
+        raise failure from None
     return job.id, (run_id, node, result)
 
 
@@ -279,11 +279,7 @@ class RayExecutor:
                     try:
                         run_id, node, result = self._get(ready[0], job.id)
                     except JobError as e:
-                        log.error("%s", e)
-                        if self.cfg.executor.on_error == "stop":
-                            raise UserError(f"{e}; the jobs that finished are kept: fix the "
-                                            "cause and rerun the same command") from None
-                        failed[job] = e.error
+                        r.job_failed(job, e, failed)
                         continue
                     r.record_job(job, run_id, r.job_tags(job), result)
                     bar.write(f"{job.id}: done on {node}")
@@ -304,6 +300,6 @@ class RayExecutor:
             if isinstance(cause, (JobError, UserError)):
                 raise cause from None
             raise JobError(what, "?", f"{type(cause).__name__ if cause else 'RayTaskError'}: "
-                           f"{cause or e}") from None
+                           f"{cause or e}", str(e)) from None
         except RayError as e:  # the worker died more often than max_retries allows
             raise JobError(what, "?", f"{type(e).__name__}: {str(e).splitlines()[0]}") from None

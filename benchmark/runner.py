@@ -25,13 +25,14 @@ from pathlib import Path
 import yaml
 
 from scenecl.benchmark.config import EXECUTION_SECTIONS, Config, load_config, save_config
-from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.errors import JobFailedError, UserError
 from scenecl.benchmark.files import (
     HOST,
     atomic_open,
     save_npz_atomic,
     sweep_temp_files,
     write_json_atomic,
+    write_text_atomic,
 )
 from scenecl.benchmark.path_names import check_name
 from scenecl.benchmark.pipeline.job import (
@@ -58,7 +59,7 @@ from scenecl.benchmark.tracking import (
     measurement_metrics,
     tracking_uri,
 )
-from scenecl.benchmark.worker import describe
+from scenecl.benchmark.worker import JobError
 from scenecl.strategies.spec import StrategySpec, resolve_all
 
 log = logging.getLogger(__name__)
@@ -180,6 +181,10 @@ class Runner:
 
     def ckpt_path(self, job: Job) -> Path:
         return self.run_dir / "checkpoints" / f"{job.id}.pt"
+
+    def log_path(self, job: Job) -> Path:
+        """The traceback of the job's last failure (removed once it finishes)."""
+        return self.run_dir / "jobs" / f"{job.id}.log"
 
     def memory_path(self, job: Job) -> Path:
         return self.run_dir / "memory" / f"{job.id}.npz"
@@ -341,15 +346,30 @@ class Runner:
                 self.fail_job(run_id, "KILLED", error="interrupted")
                 raise
             except Exception as e:
-                error = describe(e)
-                self.fail_job(run_id, "FAILED", error=error, node=HOST)
-                if self.cfg.executor.on_error == "stop":
-                    raise
-                log.error("job %s failed on %s: %s", job.id, HOST, error)
-                failed[job] = error
+                failure = JobError.caught(job.id, HOST, e)
+                self.fail_job(run_id, "FAILED", error=failure.error, node=HOST)
+                self.job_failed(job, failure, failed)
                 continue
             self.record_job(job, run_id, tags, result)
         self.raise_failures(failed)
+
+    def job_failed(self, job: Job, e: JobError, failed: dict[Job, str]) -> None:
+        """A job that raised, the same on every executor: its traceback into
+        ``runs/<run>/jobs/<job>.log`` (on the console with ``-v``), one line naming the job, the
+        error and that file; then the run stops, or goes on without the jobs that start from it
+        (``on_error``)."""
+        error = e.error
+        if e.trace:
+            path = self.log_path(job)
+            write_text_atomic(path, e.trace)
+            error += f" (traceback: {path})"
+        line = f"job {job.id} failed on {e.node}: {error}"
+        if self.cfg.executor.on_error == "stop":
+            raise JobFailedError(f"{line}; the jobs that finished are kept: fix the cause and "
+                                 "rerun the same command", e.trace) from None
+        log.error("%s", line)
+        log.debug("job %s: %s", job.id, e.trace or "no traceback")
+        failed[job] = error
 
     def after_failure(self, job: Job, failed: dict[Job, str]) -> bool:
         """A job that starts from a failed job's checkpoint is not run (``on_error: continue``);
@@ -364,8 +384,8 @@ class Runner:
         if failed:
             first = next(iter(failed.items()))
             raise UserError(
-                f"run {self.run_name}: {len(failed)} job(s) did not finish, first {first[0].id} "
-                f"({first[1]}); the others finished and are kept. See the log and their MLflow "
+                f"run {self.run_name}: {len(failed)} job(s) did not finish, first {first[0].id}: "
+                f"{first[1]}; the others finished and are kept. See the log and their MLflow "
                 "runs (FAILED), fix the cause and rerun the same command to finish")
 
     def outputs(self, job: Job) -> JobOutputs:
@@ -390,6 +410,7 @@ class Runner:
                   "pseudo_labels_from": result.labelled_by, "data_issues": result.data_issues,
                   "tracked": False}
         write_json_atomic(self.record_path(job), record)
+        self.log_path(job).unlink(missing_ok=True)  # an earlier failure's, now fixed
         self._track(job, run_id, tags, result, record)
 
     def _track(self, job: Job, run_id: str, tags: dict, result: JobResult, record: dict) -> None:

@@ -3,6 +3,8 @@ it reports a job that raised."""
 
 from __future__ import annotations
 
+import traceback
+
 from scenecl.benchmark.allocator import MALLOC_ENV
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.errors import UserError
@@ -46,11 +48,17 @@ def describe(e: Exception) -> str:
 
 
 class JobError(Exception):
-    """A job raised: not retried (the same inputs raise again). Carries where and what."""
+    """A job raised: not retried (the same inputs raise again). Carries where and what, and the
+    traceback (text: it travels from a worker process or node to the driver)."""
 
-    def __init__(self, job: str, node: str, error: str):
-        super().__init__(job, node, error)  # the arguments are what a pickle keeps
-        self.job, self.node, self.error = job, node, error
+    def __init__(self, job: str, node: str, error: str, trace: str = ""):
+        super().__init__(job, node, error, trace)  # the arguments are what a pickle keeps
+        self.job, self.node, self.error, self.trace = job, node, error, trace
+
+    @classmethod
+    def caught(cls, job: str, node: str, e: Exception) -> JobError:
+        """The error of a job that raised ``e``, with its traceback."""
+        return cls(job, node, describe(e), "".join(traceback.format_exception(e)))
 
     def __str__(self) -> str:
         return f"job {self.job} failed on {self.node}: {self.error}"

@@ -1,9 +1,9 @@
 """The local executor with two worker processes (``executor.workers: 2``, one thread per job) on
 the smoke grid's fine-tuning jobs, against the whole grid run one job at a time: the same
 ``metrics.csv`` lines to the byte; a job that raises (the run going on, or stopping in one
-line); a worker killed mid-job, its jobs run again; SIGTERM stopping the workers at once, and
-the rerun finishing the run. Workers are real spawned processes, found through ``/proc`` and
-killed by PID."""
+line, the one of a job run in the driver, and its traceback in a file); a worker killed
+mid-job, its jobs run again; SIGTERM stopping the workers at once, and the rerun finishing the
+run. Workers are real spawned processes, found through ``/proc`` and killed by PID."""
 
 import json
 import os
@@ -13,10 +13,12 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from servers import killed_on_exit
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
+from scenecl.benchmark.files import HOST
 
 TIMEOUT = 600
 HERE = Path(__file__).resolve().parent
@@ -130,6 +132,32 @@ def test_a_job_that_raises_stops_the_run_with_one_line(smoke_cfg, tmp_path):
     last = err.strip().splitlines()[-1]
     assert last.startswith("scenecl run: error: job testlab.failing") and MESSAGE in last, err
     assert "Traceback" not in err and "leaked" not in err, err
+
+
+@pytest.mark.parametrize("workers", [1, 2], ids=["in-process", "worker-processes"])
+def test_a_job_that_raises_is_one_line_and_its_traceback_a_file(smoke_cfg, tmp_path, capsys,
+                                                                workers):
+    """The same line whether the job ran in this process or in a worker: the job, the error,
+    the file with its traceback; ``-v`` shows the traceback too."""
+    from testlab.failing import MESSAGE
+
+    one_scene = smoke_cfg.model_copy(update={
+        "data": smoke_cfg.data.model_copy(update={"scenes": ["scene0000"]})})
+    path = finetune_grid(one_scene, tmp_path, ["testlab.failing:make_failing"], workers=workers)
+    job = "testlab.failing-make_failing__scene0000__r1__s0"
+    log = tmp_path / "runs" / "smoke" / "jobs" / f"{job}.log"
+    assert main(["run", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == (
+        f"scenecl run: error: job {job} failed on {HOST}: RuntimeError: {MESSAGE} (traceback: "
+        f"{log}); the jobs that finished are kept: fix the cause and rerun the same command")
+    trace = log.read_text()
+    assert trace.startswith("Traceback (most recent call last)") and MESSAGE in trace
+    assert "in make_failing" in trace  # the user's own function, where it raised
+
+    assert main(["-v", "run", "--config", str(path)]) == 2  # the same job, raising again
+    assert "in make_failing" in capsys.readouterr().err
 
 
 def test_a_worker_killed_mid_job_has_its_jobs_run_again(smoke_cfg, tmp_path, smoke_grid):

@@ -204,7 +204,8 @@ def failing_grid(smoke_cfg, tmp_path: Path, name: str) -> Path:
 def test_a_job_that_raises_is_not_retried_and_its_run_says_why(cluster, mlflow_server,
                                                                smoke_cfg, tmp_path, capsys):
     """``on_error: continue``: the reference jobs finish, each failing job is FAILED in MLflow
-    once (no retry) with its error and node, and the run ends with one line naming it."""
+    once (no retry) with its error and node, its traceback from the worker is in its file, and
+    the run ends with one line naming it and that file."""
     from mlflow.tracking import MlflowClient
     from testlab.failing import MESSAGE
 
@@ -215,6 +216,12 @@ def test_a_job_that_raises_is_not_retried_and_its_run_says_why(cluster, mlflow_s
     assert "job(s) did not finish" in err and MESSAGE in err and "Traceback" not in err
     jobs = tmp_path / "failing" / "runs" / "smoke" / "jobs"
     assert sorted(p.stem.split("__")[0] for p in jobs.glob("*.json")) == ["pretrained"] * 2
+    logs = sorted(jobs.glob("*.log"))
+    assert [p.stem for p in logs] == [f"testlab.failing-make_failing__{scene}__r1__s0"
+                                      for scene in ("scene0000", "scene0001")]
+    assert all("in make_failing" in p.read_text() for p in logs)
+    last = err.strip().splitlines()[-1]  # the first to fail: either scene's, on either node
+    assert any(f"first {p.stem}: RuntimeError: {MESSAGE} (traceback: {p})" in last for p in logs)
 
     client = MlflowClient(mlflow_server)
     exp = client.get_experiment_by_name("scenecl")

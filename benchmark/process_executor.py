@@ -26,6 +26,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 from scenecl.benchmark.config import Config
+from scenecl.benchmark.errors import DiskFullError
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, dependency
 from scenecl.benchmark.worker import WORKER_ENV, JobError, job_env
@@ -80,6 +81,8 @@ def job_in_worker(cfg: Config, run_name: str, uri: str, job: Job, inputs: JobInp
     env = job_env(cfg, run_name, uri, run_id)
     try:
         return run_job(cfg, job, inputs, outputs, env)
+    except DiskFullError:  # the machine's fault, not the job's: the driver says it in one line
+        raise
     except Exception as e:
         raise JobError.caught(job.id, HOST, e) from None
 

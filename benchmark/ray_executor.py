@@ -27,7 +27,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.errors import DiskFullError, UserError
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, dependency
 from scenecl.benchmark.worker import WORKER_ENV, JobError, job_env, worker_state
@@ -104,6 +104,10 @@ def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, input
     env = job_env(cfg, run_name, uri, run_id)
     try:
         result = run_job(cfg, job, inputs, outputs, env)
+    except DiskFullError:  # the node's fault, not the job's: the driver says it in one line
+        with contextlib.suppress(Exception):
+            tracker.fail_run(run_id, "FAILED", error="disk full")
+        raise
     except Exception as e:
         failure = JobError.caught(job.id, node, e)
         with contextlib.suppress(Exception):  # a tracking failure: the job's error matters more

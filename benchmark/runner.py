@@ -25,7 +25,7 @@ from pathlib import Path
 import yaml
 
 from scenecl.benchmark.config import EXECUTION_SECTIONS, Config, load_config, save_config
-from scenecl.benchmark.errors import JobFailedError, UserError
+from scenecl.benchmark.errors import DiskFullError, JobFailedError, UserError
 from scenecl.benchmark.files import (
     HOST,
     atomic_open,
@@ -344,6 +344,9 @@ class Runner:
                 result = run_job(self.cfg, job, self.inputs(job), self.outputs(job), env)
             except KeyboardInterrupt:
                 self.fail_job(run_id, "KILLED", error="interrupted")
+                raise
+            except DiskFullError:  # the machine's fault, not the job's: one line, then resume
+                self.fail_job(run_id, "FAILED", error="disk full", node=HOST)
                 raise
             except Exception as e:
                 failure = JobError.caught(job.id, HOST, e)

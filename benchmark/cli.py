@@ -115,7 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default: results/<run>)")
     p.add_argument("--results-dir", default="results", help="where runs' metrics.csv live")
     p.add_argument("--check", metavar="RESULTS_FOLDER", help="only say whether the results in "
-                   "RESULTS_FOLDER were made by the current commit (its provenance.json)")
+                   "RESULTS_FOLDER may be stale: whether the code changed since its "
+                   "provenance.json (exit 1), comments and formatting apart; a sweep's folder "
+                   "setting by setting")
 
     p = add("bench", help="reproducible speed benchmarks, ratios against a baseline")
     p.add_argument("target", choices=["mapping", "train", "executor"])

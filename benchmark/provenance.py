@@ -3,20 +3,27 @@ the package versions, the config and pre-trained weights hashes, and the machine
 
 ``scenecl run`` writes them as ``results/<run>/provenance.json`` (:func:`write_provenance`), the
 report renders them as ``provenance.md`` (:func:`to_markdown`), and ``scenecl report --check``
-says whether the results still match the code (:func:`check`).
+says whether the results may be stale (:func:`check`): whether the code that can move a number
+changed since, by a hash of the package's Python source and presets with comments, docstrings
+and formatting normalised away (:func:`code_hash`).
 """
 
 from __future__ import annotations
 
+import ast
 import collections
 import functools
+import hashlib
 import json
 import logging
 import os
 import platform
 import subprocess
 import time
+from collections.abc import Iterable
 from pathlib import Path
+
+import yaml
 
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import write_json_atomic
@@ -29,6 +36,7 @@ CODE = (".", ":(exclude)results", ":(exclude)*.md")
 VERSIONED = ("torch", "avalanche-lib", "open3d", "numba", "numpy", "mlflow", "pandas", "scenecl")
 LISTED = 20  # uncommitted files named, at most
 FILE = "provenance.json"
+PRESETS = "configs"  # the package's YAML presets: their values are defaults of a run
 
 
 def _git(*args: str, repo: Path = PACKAGE_ROOT) -> str | None:
@@ -54,6 +62,7 @@ def code_state(repo: Path = PACKAGE_ROOT) -> tuple[str | None, list[str]]:
 def _running_code() -> tuple[str | None, list[str]]:
     """The state of this process's code, taken once at first use (the runner's tracker asks
     first): an edit or a commit made while a long run goes on is not the code that ran."""
+    running_code_hash()  # taken with it
     return code_state()
 
 
@@ -61,6 +70,104 @@ def git_commit() -> tuple[str | None, bool]:
     """(commit of the code that runs, whether it has uncommitted changes outside results/)."""
     commit, changed = _running_code()
     return commit, bool(changed)
+
+
+def code_files(paths: Iterable[str]) -> list[str]:
+    """The files among ``paths`` (relative to the package root, ``/``-separated) whose content can
+    move a number: the modules of the root and of its sub-packages (folders with an
+    ``__init__.py``; not ``tests/``) and the presets; sorted."""
+    paths = set(paths)
+
+    def in_package(folder: list[str]) -> bool:
+        return (not folder or folder[0] != "tests") and all(
+            "/".join([*folder[:i], "__init__.py"]) in paths for i in range(1, len(folder) + 1))
+
+    out = []
+    for p in paths:
+        *folder, name = p.split("/")
+        if (name.endswith(".py") and in_package(folder)) or (folder == [PRESETS]
+                                                             and name.endswith(".yaml")):
+            out.append(p)
+    return sorted(out)
+
+
+def _strip_docstrings(tree: ast.AST) -> ast.AST:
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef) \
+                and node.body and isinstance(node.body[0], ast.Expr) \
+                and isinstance(node.body[0].value, ast.Constant) \
+                and isinstance(node.body[0].value.value, str):
+            node.body = node.body[1:] or [ast.Pass()]
+    return tree
+
+
+def _normalised(path: str, source: bytes) -> bytes:
+    """What of a file can move a number: a module's AST without docstrings (no comments,
+    formatting or line numbers), a preset's values; the bytes of one that does not parse."""
+    try:
+        if path.endswith(".py"):
+            return ast.dump(_strip_docstrings(ast.parse(source))).encode()
+        return json.dumps(yaml.safe_load(source), sort_keys=True).encode()
+    except (SyntaxError, ValueError, yaml.YAMLError):
+        return source
+
+
+def code_hash(sources: dict[str, bytes]) -> str:
+    """Hash of the code :func:`code_files` picks out of ``sources`` (path → content),
+    normalised: a change to comments, docstrings or formatting keeps it. An AST is that of this
+    Python version: compare hashes made by the same minor version."""
+    h = hashlib.sha256()
+    for path in code_files(sources):
+        h.update(path.encode() + b"\0" + _normalised(path, sources[path]) + b"\0")
+    return h.hexdigest()[:16]
+
+
+def package_sources(root: Path) -> dict[str, bytes]:
+    """The package's files under ``root`` that :func:`code_files` may pick."""
+    out = {}
+    for folder, dirs, files in os.walk(root):
+        rel = Path(folder).relative_to(root)
+        dirs[:] = sorted(d for d in dirs if (Path(folder, d, "__init__.py").is_file()
+                                              or rel == Path() and d == PRESETS))
+        for f in files:
+            out[(rel / f).as_posix()] = Path(folder, f).read_bytes()
+    return out
+
+
+def commit_sources(repo: Path, commit: str) -> dict[str, bytes] | None:
+    """The files of ``commit`` in the checkout ``repo`` that :func:`code_files` picks (None
+    when git cannot give them)."""
+    names = _git("ls-tree", "-r", "--name-only", commit, repo=repo)
+    if names is None:
+        return None
+    wanted = code_files(names.splitlines())
+    try:  # one process for all the files: each is "<sha> blob <size>\n<content>\n"
+        out = subprocess.run(["git", "-C", str(repo), "cat-file", "--batch"], check=True,
+                             input="".join(f"{commit}:{p}\n" for p in wanted).encode(),
+                             capture_output=True, timeout=60).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    sources, at = {}, 0
+    for path in wanted:
+        header_end = out.index(b"\n", at)
+        size = int(out[at:header_end].split()[2])
+        sources[path] = out[header_end + 1:header_end + 1 + size]
+        at = header_end + 1 + size + 1
+    return sources
+
+
+@functools.cache
+def commit_code_hash(repo: Path, commit: str) -> str | None:
+    """:func:`code_hash` of a commit's files (None when git cannot give them)."""
+    sources = commit_sources(repo, commit)
+    return None if sources is None else code_hash(sources)
+
+
+@functools.cache
+def running_code_hash() -> str:
+    """:func:`code_hash` of this process's code, taken once at first use (see
+    :func:`_running_code`)."""
+    return code_hash(package_sources(PACKAGE_ROOT))
 
 
 def versions() -> dict[str, str | None]:
@@ -125,6 +232,7 @@ def collect(cfg, jobs: tuple[int, int] = (0, 0), nodes: list[dict] | None = None
     return {
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "git": {"commit": commit, "dirty": bool(changed), "dirty_files": changed[:LISTED]},
+        "code_hash": running_code_hash(),  # of versions' python; --check compares it
         "jobs": {"run": jobs[0], "total": jobs[1]},
         "versions": versions(),
         "config_hash": cfg.hash(),  # = the job records' config_hash
@@ -242,12 +350,40 @@ def _code_commits(repo: Path, since: str) -> list[tuple[str, list[str]]]:
     return [(b[0], [f for f in b[1:] if f]) for b in blocks]
 
 
+def _minor(version: str | None) -> str | None:
+    return ".".join(version.split(".")[:2]) if version else None
+
+
+def _made_by_hash(prov: dict, top: Path, commit: str) -> str | None:
+    """:func:`code_hash` of the code that made the results, as this Python parses it: the
+    recorded one (made by the same minor version), else, for a clean tree, that of its commit
+    (a record older than the hash); None when neither is known."""
+    recorded = prov.get("code_hash")
+    if recorded and _minor(prov["versions"].get("python")) == _minor(platform.python_version()):
+        return recorded
+    return None if prov["git"].get("dirty") else commit_code_hash(top, commit)
+
+
+def sweep_settings(folder: Path) -> list[Path]:
+    """The setting folders of a sweep's results (each with its own provenance), sorted."""
+    return sorted(p.parent for p in Path(folder).glob(f"*/{FILE}"))
+
+
 def check(folder: str | Path) -> int:
-    """``scenecl report --check``: whether the results in ``folder`` were made by the code of
-    HEAD of the checkout holding ``folder`` (else of the one holding this package). Prints the
-    verdict and the record; returns 0 (same code), 1 (the code changed since, or was not
-    committed) or raises UserError."""
+    """``scenecl report --check``: whether the results in ``folder`` may be stale, i.e. were
+    made by other code than HEAD's of the checkout holding ``folder`` (else of the one holding
+    this package): other code is a different :func:`code_hash`, or, where it cannot be compared,
+    a commit since that touches code. A sweep's folder is checked setting by setting. Prints
+    the verdict and the record; returns 0 (the same code), 1 (the code changed since, or was
+    not committed) or raises UserError."""
     path = Path(folder) / FILE
+    if not path.is_file() and (settings := sweep_settings(Path(folder))):
+        rcs = [check(s) for s in settings]
+        stale = [s.name for s, rc in zip(settings, rcs, strict=True) if rc]
+        print(f"{folder}: {len(settings)} settings, " + (
+            f"{len(stale)} may be stale ({', '.join(stale)})" if stale
+            else "all made by the current code"))
+        return max(rcs)
     prov = read_provenance(path)
     # results kept outside a checkout (results_dir elsewhere) were made by this package's code
     top = (_git("rev-parse", "--show-toplevel", repo=Path(folder))
@@ -267,19 +403,29 @@ def check(folder: str | Path) -> int:
         raise UserError(f"{path} was written by a rerun that ran none of the run's jobs: the "
                         "code that made them is unknown; `scenecl run --force` remakes them")
     head = _git("rev-parse", "HEAD", repo=Path(top))
+    made_by = _made_by_hash(prov, Path(top), rec)
+    same_ast = made_by is not None and made_by == commit_code_hash(Path(top), head)
     lines, rc = [], 0
+    commits = _code_commits(Path(top), rec) if rec != head else []
     if rec == head:
         lines.append(f"{folder}: made by the current commit {rec}")
-    elif commits := _code_commits(Path(top), rec):
+    elif not commits:
+        lines.append(f"{folder}: made by commit {rec}; the commits since change only results/ "
+                     f"and *.md docs: the same code as the current commit {head}")
+    elif same_ast:
+        lines.append(f"{folder}: made by commit {rec}; {len(commits)} commit(s) since touch the "
+                     "code, none changes its AST (only comments, docstrings, formatting or "
+                     f"tests): the same code as the current commit {head}")
+    else:
         rc = 1
         lines.append(f"{folder}: made by commit {rec}; {len(commits)} commit(s) since change the "
                      "code:")
         for header, files in commits:
             lines += [f"  {header}", *(f"      {f}" for f in files)]
-    else:
-        lines.append(f"{folder}: made by commit {rec}; the commits since change only results/ "
-                     f"and *.md docs: the same code as the current commit {head}")
-    if git.get("dirty"):
+    if git.get("dirty") and same_ast:
+        lines.append(f"{folder}: the results were made from uncommitted changes (to the files "
+                     "listed below) whose code has the current commit's AST")
+    elif git.get("dirty"):
         rc = 1
         lines.append(f"{folder}: the results were made from uncommitted changes (to the "
                      "files listed below), not from a commit")

@@ -4,6 +4,7 @@ git repository of the test's own)."""
 from __future__ import annotations
 
 import json
+import platform
 import re
 import subprocess
 from pathlib import Path
@@ -38,8 +39,9 @@ def commit(repo: Path, message: str, files: dict[str, str]) -> str:
     return git(repo, "rev-parse", "HEAD")
 
 
-def record(repo: Path, folder: Path) -> dict:
-    """A provenance record of the code as ``repo`` has it now, written into ``folder``."""
+def record(repo: Path, folder: Path, code_hash: bool = False) -> dict:
+    """A provenance record of the code as ``repo`` has it now, written into ``folder``; without
+    ``code_hash`` one that predates the recorded hash."""
     sha, changed = provenance.code_state(repo)
     prov = {"written": "2026-01-01T00:00:00Z",
             "git": {"commit": sha, "dirty": bool(changed), "dirty_files": changed},
@@ -49,6 +51,9 @@ def record(repo: Path, folder: Path) -> dict:
                             "weights_hash": "feed0123456789ab"}],
             "machine": {"cpu": "Some CPU", "logical_cpus": 2, "torch_threads": 2,
                         "device": "cpu", "gpu": None, "os": "Linux"}}  # fmt: skip
+    if code_hash:
+        prov["versions"]["python"] = platform.python_version()  # the AST's
+        prov["code_hash"] = provenance.code_hash(provenance.package_sources(repo))
     (folder / provenance.FILE).write_text(json.dumps(prov))
     return prov
 
@@ -109,6 +114,74 @@ def test_results_of_uncommitted_changes(repo, capsys):
     assert "commit: " + prov["git"]["commit"] + " (uncommitted changes to code.py)" in out
 
 
+def test_the_code_hash_ignores_comments_docstrings_and_formatting():
+    code = b'"""A module."""\n\ndef f(x):\n    """Twice x."""\n    return 2 * x  # doubled\n'
+    same = b'def f(x):\n    # the double\n\n    return 2*x\n'
+    base = {"__init__.py": b"", "m.py": code, "configs/a.yaml": b"lr: 0.1  # the default\n"}
+    h = provenance.code_hash(base)
+    assert provenance.code_hash({**base, "m.py": same}) == h
+    assert provenance.code_hash({**base, "configs/a.yaml": b"{lr: 0.1}\n"}) == h
+    assert provenance.code_hash({**base, "tests/test_m.py": b"x = 1\n", "notes.md": b"#"}) == h
+    assert provenance.code_hash({**base, "m.py": code.replace(b"2 *", b"3 *")}) != h
+    assert provenance.code_hash({**base, "configs/a.yaml": b"lr: 0.2\n"}) != h
+    assert provenance.code_hash({**base, "sub/__init__.py": b"", "sub/n.py": b"y = 1\n"}) != h
+    # a folder that is not a sub-package (no __init__.py) is not the package's code
+    assert provenance.code_hash({**base, "scripts/n.py": b"y = 1\n"}) == h
+
+
+def comment_only(repo: Path) -> None:
+    (repo / "code.py").write_text("# the answer\nx = (\n    1\n)\n")
+
+
+def test_a_commit_that_only_changes_comments_keeps_the_results_current(repo, capsys):
+    """Against the recorded code hash, and for a record older than the hash, against that of
+    its commit's files."""
+    folder = repo / "results" / "r"
+    for recorded in (False, True):
+        record(repo, folder, code_hash=recorded)
+        comment_only(repo)
+        sha = commit(repo, "comments", {})
+        rc, out, _ = check(capsys, folder)
+        assert rc == 0, out
+        assert "1 commit(s) since touch the code, none changes its AST" in out
+        assert out.split("\n")[0].endswith(f"the same code as the current commit {sha}")
+        commit(repo, "code", {"code.py": "x = 2\n"})
+        rc, out, _ = check(capsys, folder)
+        assert rc == 1 and "2 commit(s) since change the code" in out
+        commit(repo, "back", {"code.py": "x = 1\n"})
+
+
+def test_uncommitted_comments_keep_the_results_current(repo, capsys):
+    folder = repo / "results" / "r"
+    comment_only(repo)
+    prov = record(repo, folder, code_hash=True)
+    assert prov["git"]["dirty"]
+    rc, out, _ = check(capsys, folder)
+    assert rc == 0 and "uncommitted changes (to the files listed below) whose code has the " \
+        "current commit's AST" in out
+    (repo / "code.py").write_text("x = 3\n")
+    record(repo, folder, code_hash=True)
+    rc, out, _ = check(capsys, folder)
+    assert rc == 1 and "not from a commit" in out
+
+
+def test_a_sweep_is_checked_setting_by_setting(repo, capsys):
+    sweep = repo / "results" / "sweep"
+    for setting in ("shift-a", "shift-b"):
+        (sweep / setting).mkdir(parents=True)
+        record(repo, sweep / setting)
+    (sweep / "sweep.csv").write_text("setting\n")
+    rc, out, _ = check(capsys, sweep)
+    assert rc == 0
+    assert f"{sweep / 'shift-a'}: made by the current commit" in out
+    assert f"{sweep / 'shift-b'}: made by the current commit" in out
+    assert out.endswith(f"{sweep}: 2 settings, all made by the current code\n")
+    commit(repo, "code", {"code.py": "x = 2\n"})
+    record(repo, sweep / "shift-b")
+    rc, out, _ = check(capsys, sweep)
+    assert rc == 1 and out.endswith(f"{sweep}: 2 settings, 1 may be stale (shift-a)\n")
+
+
 def one_line(err: str) -> str:
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and "Traceback" not in err, err
@@ -141,8 +214,10 @@ def test_what_cannot_be_checked_is_one_line(repo, tmp_path, capsys):
 def test_collect_and_render(tmp_path):
     cfg = load_config("smoke", [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu"])
     prov = provenance.collect(cfg, jobs=(2, 5))
-    assert set(prov) == {"written", "git", "jobs", "versions", "config_hash", "pretrained",
-                         "machine", "executor", "seconds"}
+    assert set(prov) == {"written", "git", "code_hash", "jobs", "versions", "config_hash",
+                         "pretrained", "machine", "executor", "seconds"}
+    assert prov["code_hash"] == provenance.code_hash(
+        provenance.commit_sources(provenance.PACKAGE_ROOT, "HEAD")) or prov["git"]["dirty"]
     sha, dirty = provenance.git_commit()  # the same state as the MLflow runs' tags
     assert prov["git"]["commit"] == sha and re.fullmatch(r"[0-9a-f]{40}", sha)
     assert prov["git"]["dirty"] is dirty and len(prov["git"]["dirty_files"]) <= provenance.LISTED

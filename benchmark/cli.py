@@ -36,6 +36,8 @@ def _common(default) -> argparse.ArgumentParser:
     subcommands need their own instances: a parent's actions, defaults included, are shared."""
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("-v", "--verbose", action="store_true", default=default, help="debug logging")
+    p.add_argument("-q", "--quiet", action="store_true", default=default,
+                   help="warnings and errors only on stderr: no progress, no INFO log")
     return p
 
 
@@ -143,10 +145,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     keep_freed_memory()  # before the first large allocation: the training steps reuse it
     args = parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if args.quiet:  # MLflow logs through a handler of its own
+        logging.getLogger("mlflow").setLevel(logging.WARNING)
     module, func = COMMANDS[args.command].split(":")
     # a cluster scheduler stops a job with SIGTERM: the same clean stop as Ctrl-C
     previous = signal.signal(signal.SIGTERM, _interrupt)

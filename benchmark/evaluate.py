@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from tqdm import tqdm
 
 from scenecl.benchmark.data.cache import resize_image
 from scenecl.benchmark.data.scannet import ScanNetScene
 from scenecl.benchmark.errors import BadFrameError, UserError
 from scenecl.benchmark.metrics import ConfusionMatrix
+from scenecl.benchmark.progress import Progress
 from scenecl.mapping.camera import resize_labels
 from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
 
@@ -57,7 +57,7 @@ def predict(model, images: np.ndarray, batch_size: int = 16, device=None,
     out = np.empty((n, h, w), np.uint8)
     starts = range(0, n, batch_size)
     with torch.inference_mode():
-        for s in tqdm(starts, desc=progress, disable=progress is None, leave=False):
+        for s in Progress(starts, desc=progress, disable=progress is None, leave=False):
             batch = as_tensor(np.ascontiguousarray(images[s : s + batch_size]))
             x = to_image_tensor(batch.to(device, non_blocking=True))
             if pad_h or pad_w:
@@ -74,7 +74,7 @@ def score_model(model, images: np.ndarray, labels: np.ndarray, batch_size: int =
 
     net = as_inference(model)
     cm = ConfusionMatrix()
-    for s in tqdm(range(0, len(images), CHUNK), desc=progress, disable=progress is None,
+    for s in Progress(range(0, len(images), CHUNK), desc=progress, disable=progress is None,
                   leave=False):
         pred = predict(net, images[s : s + CHUNK], batch_size, device)
         cm.update(pred, np.asarray(labels[s : s + CHUNK]))
@@ -138,7 +138,8 @@ def score_prediction_dir(pred_dir: str | Path, scene_dir: str | Path | ScanNetSc
 
     cm = ConfusionMatrix()
     with ThreadPoolExecutor(2) as pool:
-        for pred, gt in tqdm(pool.map(pair, names), total=len(names), desc="scoring", leave=False):
+        for pred, gt in Progress(pool.map(pair, names), total=len(names), desc="scoring",
+                                 leave=False):
             cm.update(pred, gt)
     return cm, len(names)
 
@@ -162,7 +163,7 @@ def score_checkpoint(ckpt_path: str | Path, scene_dir: str | Path | ScanNetScene
 
     cm = ConfusionMatrix()
     names = scene.frames
-    bar = tqdm(total=len(names), desc="predicting", leave=False)
+    bar = Progress(total=len(names), desc="predicting", leave=False)
     with ThreadPoolExecutor(2) as pool, bar:
         for s in range(0, len(names), batch_size):
             loaded = list(pool.map(load, names[s : s + batch_size]))

@@ -19,7 +19,6 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from scenecl.benchmark import tracking
 from scenecl.benchmark.augment import augment
@@ -40,6 +39,7 @@ from scenecl.benchmark.evaluate import score_model
 from scenecl.benchmark.files import file_lock
 from scenecl.benchmark.models import build_model
 from scenecl.benchmark.models.inference import inference_copy
+from scenecl.benchmark.progress import Progress
 from scenecl.benchmark.stage_clock import NO_CLOCK
 
 log = logging.getLogger(__name__)
@@ -188,7 +188,7 @@ def train_epoch(model, loader, optimizer, cfg: Config, gen, device, first_step: 
     pc = cfg.pretrain
     model.train()
     loss_sum, steps = torch.zeros((), dtype=torch.float64, device=device), 0
-    bar = tqdm(loader, desc=desc, leave=False)
+    bar = Progress(loader, desc=desc, leave=False)
     clock.start()
     for i, (images, targets) in enumerate(bar):
         lr = poly_lr(first_step + i, total_steps, pc.lr, pc.lr_end, pc.poly_power)

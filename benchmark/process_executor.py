@@ -126,15 +126,14 @@ class ProcessExecutor:
                                    initializer=_start_worker, initargs=(self.threads,))
 
     def run(self, todo: list[Job]) -> None:
-        from tqdm import tqdm
-
         from scenecl.benchmark.device import resolve_device
+        from scenecl.benchmark.progress import Progress
         from scenecl.benchmark.provenance import machine
 
         r = self.runner
         r.nodes = [{**machine(resolve_device(self.cfg.device)), "torch_threads": self.threads,
                     "workers": self.workers}]
-        with tqdm(total=len(todo), desc=f"run {r.run_name} ({self.workers} workers)",
+        with Progress(total=len(todo), desc=f"run {r.run_name} ({self.workers} workers)",
                   unit="job") as bar, _worker_environment():
             self._run(list(todo), bar)
 

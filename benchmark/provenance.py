@@ -27,6 +27,7 @@ import yaml
 
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import write_json_atomic
+from scenecl.benchmark.progress import duration
 
 log = logging.getLogger(__name__)
 
@@ -321,10 +322,8 @@ def _executor(ex: dict | None) -> list[str]:
 
 def stage_times(seconds: dict[str, float]) -> str:
     """``data 2 min 41 s, pre-training 7 min 55 s, …; in all 23 min 6 s``."""
-    def human(s: float) -> str:
-        return "{} min {} s".format(*divmod(round(s), 60)) if s >= 59.5 else f"{s:.1f} s"
-    parts = [f"{k} {human(v)}" for k, v in seconds.items()]
-    return ", ".join(parts) + f"; in all {human(sum(seconds.values()))}"
+    parts = [f"{k} {duration(v)}" for k, v in seconds.items()]
+    return ", ".join(parts) + f"; in all {duration(sum(seconds.values()))}"
 
 
 def _times(seconds: dict | None) -> list[str]:

@@ -39,7 +39,6 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 from pydantic import ValidationError
-from tqdm import tqdm
 
 from scenecl.benchmark.config import MappingConfig, load_config
 from scenecl.benchmark.data.scannet import ScanNetScene
@@ -47,6 +46,7 @@ from scenecl.benchmark.errors import BadFrameError, ConfigError, UserError
 from scenecl.benchmark.evaluate import read_prediction
 from scenecl.benchmark.files import write_json_atomic
 from scenecl.benchmark.pipeline.labelling import Observation, fuse
+from scenecl.benchmark.progress import Progress
 from scenecl.benchmark.report.figures import label_grid
 from scenecl.mapping import PseudoLabelRenderer, apply_fallback, scale_intrinsics
 
@@ -228,7 +228,7 @@ def _render(scene: ScanNetScene, source: LabelSource, out: Path, labels_dir: Pat
     names = list(poses)
     shown = {names[i] for i in np.linspace(0, len(names) - 1, min(3, len(names))).astype(int)}
     preview: list[tuple] = []  # (image, ground truth or None, pseudo-label) of the shown frames
-    for name, pose in tqdm(poses.items(), desc=f"rendering {scene.name}", disable=not progress):
+    for name, pose in Progress(poses.items(), desc=f"rendering {scene.name}", disable=not progress):
         t0 = time.perf_counter()
         labels, _ = renderer.render(pose, K_color, color_size)
         render_ms.append((time.perf_counter() - t0) * 1e3)

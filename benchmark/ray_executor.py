@@ -266,14 +266,14 @@ class RayExecutor:
 
     def _collect(self, pretrained, refs: dict) -> None:
         """Record each job as it finishes; on a failure stop, or go on (``on_error``)."""
-        from tqdm import tqdm
+        from scenecl.benchmark.progress import Progress
 
         r, ray = self.runner, self.ray
         pending = {ref: job for job, ref in refs.items()}
         failed: dict[Job, str] = {}
         try:
             r.link_pretraining([Path(p) for p in self._get(pretrained, "prepare")])
-            with tqdm(total=len(refs), desc=f"run {r.run_name} (ray)", unit="job") as bar:
+            with Progress(total=len(refs), desc=f"run {r.run_name} (ray)", unit="job") as bar:
                 while pending:
                     ready, _ = ray.wait(list(pending), num_returns=1)
                     job = pending.pop(ready[0])

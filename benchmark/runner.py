@@ -325,17 +325,16 @@ class Runner:
     def _run_here(self, todo: list[Job]) -> None:
         """Run the jobs one after another in this process (in plan order: each after the job
         it starts from)."""
-        from tqdm import tqdm
-
         from scenecl.benchmark.data.frames import FrameStore
         from scenecl.benchmark.device import configure_threads, resolve_device
         from scenecl.benchmark.pipeline.job import JobEnv, run_job
+        from scenecl.benchmark.progress import Progress
         from scenecl.benchmark.tracking import make_avalanche_logger
 
         configure_threads(self.cfg.executor.cpus_per_job)
         env = JobEnv(device=resolve_device(self.cfg.device), frames=FrameStore(self.cfg))
         failed: dict[Job, str] = {}
-        for job in tqdm(todo, desc=f"run {self.run_name}", unit="job"):
+        for job in Progress(todo, desc=f"run {self.run_name}", unit="job"):
             if self.after_failure(job, failed):
                 continue
             run_id, tags = self.start_job(job)

@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
-from tqdm import tqdm
 
 from scenecl.benchmark.config import load_config
 from scenecl.benchmark.data.scannet import ScanNetScene
 from scenecl.benchmark.data.synthetic.writer import read_stats
+from scenecl.benchmark.progress import Progress
 from scenecl.mapping import PseudoLabelRenderer, SemanticVolume
 from scenecl.mapping.camera import world_to_camera
 from scenecl.mapping.volume import BLOCK_RESOLUTION
@@ -60,7 +60,7 @@ def _interleaved(items, ours, base, desc: str) -> tuple[list[float], list[float]
     """Milliseconds of ``ours(item)`` and ``base(item)`` per item, alternating which runs
     first so that neither profits from the other's cache or allocator state."""
     times: tuple[list[float], list[float]] = ([], [])
-    for i, item in enumerate(tqdm(items, desc=desc, leave=False)):
+    for i, item in enumerate(Progress(items, desc=desc, leave=False)):
         for k in ((0, 1) if i % 2 == 0 else (1, 0)):
             t0 = time.perf_counter()
             (ours, base)[k](item)

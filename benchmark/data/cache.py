@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from tqdm import tqdm
 
 from scenecl.benchmark.data.scannet import ScanNetScene, add_issues, describe_issues
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import BadFrameError
 from scenecl.benchmark.files import file_lock, reported_full, temp_path
+from scenecl.benchmark.progress import Progress
 from scenecl.mapping.camera import resize_labels
 
 log = logging.getLogger(__name__)
@@ -171,7 +171,8 @@ def _decode_all(refs: list[FrameRef], size: tuple[int, int], folder: Path, on_ba
             ok[i] = False
 
     with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
-        for _ in tqdm(pool.map(work, range(len(refs))), total=len(refs), desc=desc, leave=False):
+        for _ in Progress(pool.map(work, range(len(refs))), total=len(refs), desc=desc,
+                          leave=False):
             pass
     kept = [r for r, k in zip(refs, ok, strict=True) if k]
     issues, warnings = _issues(refs, ok, desc)

@@ -55,6 +55,18 @@ WARN_KEYS = ("label_frames_unmapped", "files_unexpected_extension", "depth_8bit_
              "frames_skipped")
 
 
+_said: set[tuple] = set()  # the data notes this process logged
+_said_lock = threading.Lock()
+
+
+def _first_time(note: tuple) -> bool:
+    """Whether ``note`` (a sequence's folder and what is said of it) is new to this process."""
+    with _said_lock:
+        new = note not in _said
+        _said.add(note)
+    return new
+
+
 def add_issues(total: dict[str, int], more: dict[str, int]) -> dict[str, int]:
     for k, v in more.items():
         if v:
@@ -262,7 +274,6 @@ class ScanNetScene:
         self._file_issues: dict[tuple[str, str], dict[str, int]] = {}
         self.unmapped_ids: set[int] = set()  # raw ids seen in label images, absent from the tsv
         self.odd_files: list[str] = []  # examples of files with an unexpected extension case
-        self._warned = False
 
     # -- files ----------------------------------------------------------------------------
     def _listing(self, kind: str) -> dict[str, str]:
@@ -336,8 +347,7 @@ class ScanNetScene:
         """Log the data problems found so far, once per scene; returns their counts."""
         counts = self.issues
         msg = self.describe_issues(counts)
-        if msg and not self._warned:
-            self._warned = True
+        if msg and _first_time((self.dir, msg)):
             log.warning("%s", msg)
         return counts
 
@@ -416,10 +426,11 @@ class ScanNetScene:
         return {n: self.pose(n) for n in self.frames}
 
     def valid_frames(self) -> list[str]:
-        """Frames with a finite pose; invalid ones are counted and logged."""
+        """Frames with a finite pose; invalid ones are counted and logged (once per sequence
+        and process: a run splits each sequence in several places)."""
         valid = [n for n, p in self.poses.items() if p is not None]
         skipped = len(self.frames) - len(valid)
-        if skipped:
+        if skipped and _first_time((self.dir, "invalid pose", skipped)):
             log.info("%s: skipping %d frame(s) with invalid pose", self.name, skipped)
         return valid
 

@@ -14,13 +14,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from scenecl.benchmark.config import MappingConfig
 from scenecl.benchmark.data.cache import fingerprint, open_scene
 from scenecl.benchmark.data.frames import SceneFrames
 from scenecl.benchmark.files import file_lock, save_npz_atomic
 from scenecl.benchmark.metrics import ConfusionMatrix
+from scenecl.benchmark.progress import Progress
 from scenecl.mapping import PseudoLabelRenderer, SemanticVolume, apply_fallback, scale_intrinsics
 from scenecl.mapping.evidence import confidence as evidence_confidence
 from scenecl.mapping.evidence import majority_share
@@ -54,12 +54,23 @@ def fuse(observations: Iterable[Observation], mapping: MappingConfig, desc: str 
          progress: bool = True, total: int | None = None) -> Fusion:
     """Integrate every observation into a new :class:`SemanticVolume`."""
     out = Fusion(SemanticVolume.from_config(mapping))
-    quiet = {} if progress else {"disable": True}  # else TQDM_DISABLE decides (Ray workers)
-    for ob in tqdm(observations, desc=desc, total=total, leave=False, **quiet):
+
+    def add(ob: Observation) -> None:
         t0 = time.perf_counter()
         ok = out.volume.integrate(ob.depth, ob.K_depth, ob.pose, ob.labels, ob.K_labels)
         out.integrate_ms.append((time.perf_counter() - t0) * 1e3)
         (out.fused if ok else out.empty).append(ob.name)
+
+    frames = iter(observations)
+    first = next(frames, None)
+    if first is None:
+        return out
+    # before the bar: the first frame compiles the fusion's loops (numba) in a fresh process,
+    # seconds that made the bar's first ETA minutes
+    add(first)
+    for ob in Progress(frames, desc=desc, total=total, initial=1, leave=False,
+                       disable=not progress):
+        add(ob)
     return out
 
 

@@ -40,7 +40,6 @@ from pathlib import Path
 
 import numpy as np
 from threadpoolctl import threadpool_limits
-from tqdm import tqdm
 
 from scenecl.benchmark.config import SyntheticConfig, load_config
 from scenecl.benchmark.data.scannet import LABELS_TSV
@@ -50,6 +49,7 @@ from scenecl.benchmark.data.synthetic.pose_error import PoseError
 from scenecl.benchmark.data.synthetic.shift import CLUTTER_ITEMS, Shift
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import reported_full
+from scenecl.benchmark.progress import Progress
 from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
 
 log = logging.getLogger(__name__)
@@ -292,7 +292,7 @@ def generate_scene(out_root, name: str, cfg: SyntheticConfig, kind: str | None =
     job = _job_for(name, cfg, kind, depth_size, frames, noise)
     stats = _existing_stats(job, root)
     if stats is None:
-        with tqdm(total=job.frames, desc=name, unit="frame", disable=not progress) as bar:
+        with Progress(total=job.frames, desc=name, unit="frame", disable=not progress) as bar:
             stats = _render_sequence(job, root, nthreads, on_frame=lambda: bar.update())
     if not (root / LABELS_TSV).exists():
         write_label_tsv(root / LABELS_TSV, {int(k): v for k, v in stats["raw_instances"].items()})
@@ -335,7 +335,7 @@ def generate_dataset(cfg: SyntheticConfig, out, workers: int | None = None,
     if (root / ".partial").exists():
         shutil.rmtree(root / ".partial")
     workers = max(1, min(workers or cfg.workers or _auto_workers(todo), len(todo)))
-    with tqdm(total=sum(j.frames for j in todo), desc="generate", unit="frame",
+    with Progress(total=sum(j.frames for j in todo), desc="generate", unit="frame",
               disable=not progress or not todo) as bar:
         if workers == 1:
             for j in todo:

@@ -1,0 +1,71 @@
+"""What a run says on stderr: progress bars only on a terminal, one line per stage elsewhere,
+nothing with --quiet, each data note once per sequence."""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from scenecl.benchmark.data import scannet
+from scenecl.benchmark.data.splits import adaptation_split
+from scenecl.benchmark.progress import Progress
+
+TINY = ["synthetic.pretrain_rooms=2", "synthetic.pretrain_frames_per_room=2",
+        "synthetic.adaptation_scenes=1", "synthetic.sequences_per_scene=1",
+        "synthetic.frames_per_sequence=5", "synthetic.workers=1"]
+
+
+def scenecl(*args: str, cwd: Path) -> tuple[int, str]:
+    """The command in a process of its own, its stderr a pipe (not a terminal): (exit code,
+    stderr). Read as bytes: text mode would turn a bar's \\r into a newline."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    env.pop("TQDM_DISABLE", None)
+    p = subprocess.run([sys.executable, "-m", "scenecl.benchmark.cli", *args], cwd=cwd, env=env,
+                       capture_output=True, timeout=300)
+    assert b"\r" not in p.stderr, p.stderr[-300:]
+    return p.returncode, p.stderr.decode()
+
+
+def test_a_stage_off_a_terminal_says_one_line_and_no_bar(tmp_path):
+    out = tmp_path / "data"
+    rc, err = scenecl("generate", "--config", "smoke", "--out", str(out), *TINY, cwd=tmp_path)
+    assert rc == 0, err
+    (line,) = [x for x in err.splitlines() if "generate:" in x]
+    assert line.startswith("INFO scenecl.benchmark.progress: generate: 9/9 frame(s) in ")
+    again = tmp_path / "again"
+    rc, err = scenecl("generate", "--quiet", "--config", "smoke", "--out", str(again), *TINY,
+                      cwd=tmp_path)
+    assert rc == 0 and err == "", err
+
+
+def test_progress_rules(capsys, caplog):
+    """Off a terminal (pytest's capture): a stage's loop logs one line, a loop inside a stage
+    nothing; above INFO (--quiet) neither; the workers' TQDM_DISABLE silences it."""
+    caplog.set_level(logging.INFO, "scenecl.benchmark.progress")
+    assert list(Progress(range(3), desc="jobs", unit="job")) == [0, 1, 2]
+    assert list(Progress(range(4), desc="epoch 1", leave=False)) == [0, 1, 2, 3]
+    with Progress(total=5, desc="frames", unit="frame") as bar:
+        bar.update(2)
+    assert [r.getMessage().rsplit(" in ", 1)[0] for r in caplog.records] == \
+        ["jobs: 3/3 job(s)", "frames: 2/5 frame(s)"]
+    assert capsys.readouterr().err == ""
+    caplog.clear()
+    caplog.set_level(logging.WARNING, "scenecl.benchmark.progress")
+    list(Progress(range(3), desc="jobs"))
+    assert not caplog.records and capsys.readouterr().err == ""
+
+
+def test_each_data_note_is_logged_once_per_sequence(smoke_cfg, caplog, monkeypatch):
+    """A run splits each scene in three places (the data stage, pre-training's evaluation, the
+    job's frames): the sequence's invalid poses are said once."""
+    monkeypatch.setattr(scannet, "_said", set())  # what earlier tests made this process say
+    caplog.set_level(logging.INFO, "scenecl.benchmark.data.scannet")
+    for _ in range(3):
+        for scene in smoke_cfg.data.scenes:
+            adaptation_split(smoke_cfg, scene)
+    notes = [r.getMessage() for r in caplog.records if "invalid pose" in r.getMessage()]
+    sequences = {n.split(":")[0] for n in notes}
+    assert notes and len(notes) == len(sequences), notes

@@ -144,6 +144,7 @@ class Runner:
         self.tracker: Tracker | None = None
         self.nodes: list[dict] | None = None  # the machines an executor ran the jobs on
         self.seconds: dict[str, float] = {}  # wall time of each stage this process ran
+        self.headline: str | None = None  # the run's last line (:mod:`~.report.headline`)
 
     # -- bookkeeping ----------------------------------------------------------------------
     def _check_same_config(self) -> None:
@@ -248,6 +249,8 @@ class Runner:
                     self._log_results(self.write_report())
                 if todo:
                     print(f"run {self.run_name}: {stage_times(self.seconds)}")
+                if self.headline:
+                    print(f"run {self.run_name}: {self.headline}")
             except BaseException as e:
                 status = "KILLED" if isinstance(e, KeyboardInterrupt) else "FAILED"
                 with contextlib.suppress(TrackingError):
@@ -269,11 +272,13 @@ class Runner:
     def write_report(self) -> list[Path]:
         """Tables, statistics and figures of the run into results/<run> (``scenecl report``)."""
         from scenecl.benchmark.report import write_report
+        from scenecl.benchmark.report.headline import headline
         from scenecl.benchmark.report.sources import from_results
 
         report = write_report(from_results(self.results_dir.parent, self.run_name),
                               self.results_dir)
         print(f"report: {len(report.files)} files in {report.out}")
+        self.headline = headline(report.table)
         return report.files
 
     def _prepare(self) -> None:

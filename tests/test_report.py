@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import scipy.stats
 import yaml
 
 from scenecl.benchmark.cli import main
@@ -15,6 +16,7 @@ from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.report import (
     cost,
     findings,
+    headline,
     paper,
     plots,
     sequential,
@@ -558,6 +560,24 @@ def test_figures_are_written(table, tmp_path):
     assert _is_png(plots.consistency_figure({"1-Pred": c1}, tmp_path / "one.png"))
     with pytest.raises(ValueError, match="in \\[0, 1\\]"):
         plots.consistency_figure({"1-Pred": c1 * 2, "2-Pred": c2}, tmp_path / "bad.png")
+
+
+def test_the_headline_is_the_best_competing_network_with_a_scene_interval():
+    """URMA's best epoch was chosen on the test frames and 1-Pred is Generalization's
+    reference: neither heads the line; seeds are averaged within a scene first."""
+    df = metrics_frame()
+    urma, lwf = df["method"] == "URMA", df["method"] == "2-LwF"
+    df.loc[urma & (df["stream"] == "test"), "accuracy"] = 0.9
+    df.loc[lwf & (df["stream"] == "pretrain_test"), "accuracy"] -= 0.1
+    table = tables.build_table(df, scenes=list(S), title="hand")
+    assert headline.best(table, tables.ADAPTATION)[0] == "2-Pred"
+    _, lo, hi = headline.scene_interval(np.array([61.0, 48.0]))  # 2-Pred's two scenes
+    half = scipy.stats.t.ppf(0.975, 1) * np.std([61.0, 48.0], ddof=1) / np.sqrt(2)
+    assert (lo, hi) == pytest.approx((54.5 - half, 54.5 + half))
+    assert headline.headline(table) == (
+        f"best non-oracle network on Adaptation accuracy 2-Pred 54.5% (95% CI {lo:.1f}–{hi:.1f} "
+        "over 2 scenes); on Generalization accuracy 2-Pred 67.0% (95% CI 67.0–67.0 over 2 "
+        "scenes)")
 
 
 def write_run(root: Path, name: str, source: str = "synthetic") -> Path:

@@ -1,0 +1,61 @@
+"""The line a run ends with: per block, the best network that competes (no oracle, no
+pseudo-labels, not the block's reference) by mean accuracy over the scenes, with a 95%
+t-interval of that mean over scenes (seeds averaged within a scene first: the scene is the
+unit)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats as scipy_stats
+
+from scenecl.benchmark.report.tables import ADAPTATION, AVG, GENERALIZATION, Block, ResultTable
+
+METRIC = "accuracy"
+LEVEL = 0.95
+
+
+def scene_interval(values: np.ndarray) -> tuple[float, float, float]:
+    """(mean, lo, hi) of per-scene values: the t-interval at :data:`LEVEL`; lo, hi NaN for
+    one scene."""
+    v = np.asarray(values, float)
+    mean = float(v.mean())
+    if v.size < 2:
+        return mean, np.nan, np.nan
+    half = scipy_stats.t.ppf(0.5 + LEVEL / 2, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
+    return mean, mean - half, mean + half
+
+
+def _competitors(table: ResultTable, block: Block) -> list[str]:
+    oracle_selection = {m for m, shown in table.display.items() if shown.endswith("(oracle)")}
+    return [m for m in table.methods(block)
+            if not table.is_pse(m) and m not in table.oracles and m not in oracle_selection
+            and m not in block.bold_excludes]
+
+
+def best(table: ResultTable, block: Block) -> tuple[str, float, float, float, int] | None:
+    """(method, mean, lo, hi, scenes) of the best competing network of ``block``, or None."""
+    v = table.values
+    found = None
+    for m in _competitors(table, block):
+        per_scene = v[(v["block"] == block.name) & (v["metric"] == METRIC) & (v["method"] == m)
+                      & (v["row"] != AVG)].groupby("row")["value"].mean()
+        if per_scene.empty:
+            continue
+        mean, lo, hi = scene_interval(per_scene.to_numpy())
+        if found is None or mean > found[1]:
+            found = (m, mean, lo, hi, per_scene.size)
+    return found
+
+
+def headline(table: ResultTable) -> str | None:
+    """``best non-oracle network on Adaptation accuracy 2-Pred 58.2% (95% CI 49.1–67.3 over 5
+    scenes); on Generalization accuracy …``; None when no block has a competing network."""
+    parts = []
+    for block in (ADAPTATION, GENERALIZATION):
+        if (b := best(table, block)) is None:
+            continue
+        m, mean, lo, hi, n = b
+        ci = f"{LEVEL:.0%} CI {lo:.1f}–{hi:.1f} over " if np.isfinite(lo) else ""
+        parts.append(f"{block.name} {METRIC} {table.header(m)} {mean:.1f}% "
+                     f"({ci}{n} scene{'s' if n != 1 else ''})")
+    return "best non-oracle network on " + "; on ".join(parts) if parts else None

@@ -478,7 +478,24 @@ def test_cost_table_per_strategy_and_round():
     assert c.loc[("urma", 1), "methods"] == "URMA"
     assert np.isnan(c.loc[("pretrained", 0), "grad_steps_mean"])
     md = cost.to_markdown(c.reset_index())
-    assert "| replay | 1 | 2-Pred | 4 | 120.0 | 8.0 | 50 | 200 | 500 | 2,000 | 950 | 1.0 |" in md
+    assert "| replay | 1 | 2-Pred | 4 | 120.0 | 8 min 0 s | 50.0 | 200 | 500.0 | 2,000 | 950 | " \
+        "1.0 |" in md
+
+
+def test_cost_is_rounded_alike_in_markdown_and_csv(tmp_path):
+    """Half steps per job are not rounded away, a small run's wall time is not 0.0 min, and
+    cost.csv has no float noise of its sums."""
+    df = metrics_frame()
+    replay = df["strategy"] == "replay"
+    df.loc[replay, "grad_steps"] = np.where(df.loc[replay, "scene"] == df["scene"].iloc[0], 3, 4)
+    df.loc[replay, "wall_s"] = 0.1 + 0.2  # 0.30000000000000004
+    table = cost.cost_table(df)
+    md = cost.to_markdown(table)
+    assert "| replay | 1 | 2-Pred | 4 | 0.3 | 1.2 s | 3.5 | 14 |" in md
+    cost.to_csv(table, tmp_path / "cost.csv")
+    row = next(r for r in (tmp_path / "cost.csv").read_text().splitlines()
+               if r.startswith("replay,1,"))
+    assert row.startswith("replay,1,2-Pred,4,0.3,1.2,3.5,14,500.0,2000,")
 
 
 # -- sequential --------------------------------------------------------------------------------

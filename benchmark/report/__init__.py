@@ -97,7 +97,7 @@ def _write_report(run: RunData, out: Path) -> Report:
     costs = cost.cost_table(run.metrics)
     write("cost.md", f"## Cost, run {run.name}\n\n" + cost.to_markdown(costs))
     if not costs.empty:
-        costs.to_csv(out / "cost.csv", index=False)
+        cost.to_csv(costs, out / "cost.csv")
         files.append(out / "cost.csv")
 
     diag = diagnostics.diagnostics_table(run.metrics, scenes=run.scenes)

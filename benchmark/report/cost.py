@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 
 from scenecl.benchmark.pipeline.measurement import LABELLED, PSE
+from scenecl.benchmark.progress import duration
 from scenecl.benchmark.report.tables import (
     check_metrics,
     markdown_table,
@@ -62,23 +63,42 @@ def cost_table(df: pd.DataFrame) -> pd.DataFrame:
     return out.reset_index()
 
 
+COUNT_SUMS = ("jobs", "grad_steps_total", "samples_seen_total")
+
+
+def to_csv(table: pd.DataFrame, path) -> None:
+    """cost.csv: sums of counts as integers, everything else to two decimals (the sums of
+    float seconds are float noise beyond)."""
+    out = table.copy()
+    for c in out.columns:
+        if c in COUNT_SUMS:
+            out[c] = out[c].round().astype("Int64")
+        elif pd.api.types.is_float_dtype(out[c]):
+            out[c] = out[c].round(2)
+    out.to_csv(path, index=False)
+
+
 def _num(v, fmt: str) -> str:
     return "–" if v is None or not np.isfinite(v) else format(v, fmt)
+
+
+def _time(seconds) -> str:
+    return "–" if seconds is None or not np.isfinite(seconds) else duration(seconds)
 
 
 def to_markdown(table: pd.DataFrame) -> str:
     if table.empty:
         return "No cost columns in metrics.csv.\n"
     header = [
-        "Strategy", "Round", "Methods", "Jobs", "Wall/job (s)", "Wall total (min)",
+        "Strategy", "Round", "Methods", "Jobs", "Wall/job (s)", "Wall total",
         "Steps/job", "Steps total", "Samples/job", "Samples total", "Peak RSS (MB)",
         "Buffer (MiB)",
     ]  # fmt: skip
     rows = [
         [
             str(r.strategy), str(r.round), r.methods, str(r.jobs), _num(r.wall_s_mean, ".1f"),
-            _num(r.wall_s_total / 60, ".1f"), _num(r.grad_steps_mean, ",.0f"),
-            _num(r.grad_steps_total, ",.0f"), _num(r.samples_seen_mean, ",.0f"),
+            _time(r.wall_s_total), _num(r.grad_steps_mean, ",.1f"),
+            _num(r.grad_steps_total, ",.0f"), _num(r.samples_seen_mean, ",.1f"),
             _num(r.samples_seen_total, ",.0f"), _num(r.peak_rss_mb_max, ",.0f"),
             _num(r.memory_bytes_mean / 2**20, ",.1f"),
         ]  # fmt: skip
@@ -86,13 +106,14 @@ def to_markdown(table: pd.DataFrame) -> str:
     ]
     total = table[["wall_s_total", "grad_steps_total", "samples_seen_total"]].sum(min_count=1)
     rows.append([
-        "**all**", "", "", str(int(table["jobs"].sum())), "", _num(total.wall_s_total / 60, ".1f"),
+        "**all**", "", "", str(int(table["jobs"].sum())), "", _time(total.wall_s_total),
         "", _num(total.grad_steps_total, ",.0f"), "", _num(total.samples_seen_total, ",.0f"),
         _num(table["peak_rss_mb_max"].max(), ",.0f"), "",
     ])  # fmt: skip
     intro = (
         "Per strategy and round; per-job values are means over scenes × seeds. Round 0 of "
         "`pretrained` is the reference job (evaluation and 1-Pse/GT-Pse mapping, no training). "
-        "Peak RSS: the largest over the jobs. Buffer: the replay memory's bytes.\n\n"
+        "Means to one decimal (a mean of whole steps may be a half). Peak RSS: the largest "
+        "over the jobs. Buffer: the replay memory's bytes.\n\n"
     )
     return intro + markdown_table(header, rows, "lrlrrrrrrrrr")

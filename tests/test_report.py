@@ -25,6 +25,7 @@ from scenecl.benchmark.report import (
     write_report,
 )
 from scenecl.benchmark.report.sources import RunData, from_results
+from scenecl.mapping.nyu40 import PALETTE
 
 # the paper's LaTeX source, next to the repository: <repo root>/../shared/paper/
 ROOT = Path(__file__).resolve().parents[1]
@@ -577,6 +578,48 @@ def test_figures_are_written(table, tmp_path):
     assert _is_png(plots.consistency_figure({"1-Pred": c1}, tmp_path / "one.png"))
     with pytest.raises(ValueError, match="in \\[0, 1\\]"):
         plots.consistency_figure({"1-Pred": c1 * 2, "2-Pred": c2}, tmp_path / "bad.png")
+
+
+def saved_figures(monkeypatch) -> list:
+    """The matplotlib figures saved from now on (as they were when saved)."""
+    from matplotlib.figure import Figure
+
+    saved, savefig = [], Figure.savefig
+
+    def keep(fig, *args, **kwargs):
+        saved.append(fig)
+        return savefig(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    return saved
+
+
+def test_the_qualitative_grid_has_a_legend_of_the_classes_shown(tmp_path, monkeypatch):
+    saved = saved_figures(monkeypatch)
+    images = np.zeros((2, 24, 32, 3), np.uint8)
+    pred = np.full((2, 24, 32), 5, np.uint8)  # chair
+    pred[:, :4] = 0  # undefined
+    gt = np.full((2, 24, 32), 1, np.uint8)  # wall
+    plots.qualitative_figure(images, {"1-Pred": pred, "GT": gt}, tmp_path / "q.png")
+    (legend,) = saved[0].legends
+    assert [t.get_text() for t in legend.get_texts()] == ["undefined", "wall", "chair"]
+    colours = [tuple(h.get_facecolor()[:3]) for h in legend.legend_handles]
+    assert colours[1] == pytest.approx(tuple(PALETTE[1] / 255))
+
+
+def test_consistency_histograms_are_outlines(tmp_path, monkeypatch):
+    from matplotlib.patches import Rectangle
+
+    saved = saved_figures(monkeypatch)
+    rng = np.random.default_rng(0)
+    maps = {"1-Pred": rng.beta(3, 2, 500), "2-FT": rng.beta(4, 2, 500),
+            "2-Pred": rng.beta(8, 1.5, 500)}
+    plots.consistency_figure(maps, tmp_path / "c.png")
+    (ax,) = saved[0].axes
+    outlines = [p for p in ax.patches if not isinstance(p, Rectangle)]
+    assert len(outlines) == 3 and not any(p.get_fill() for p in outlines)
+    assert len({p.get_edgecolor() for p in outlines}) == 3  # one colour each
+    assert not [p for p in ax.patches if isinstance(p, Rectangle)]  # no translucent bars
 
 
 def test_the_headline_is_the_best_competing_network_with_a_scene_interval():

@@ -184,12 +184,14 @@ def consistency_figure(maps: dict[str, np.ndarray], path: str | Path,
     colors = plt.get_cmap("tab10")
     for k, (name, c) in enumerate(confs.items()):
         color = "tab:orange" if k == 0 else colors((k + 1) % 10)
-        ax.hist(c, bins=bins, weights=np.full(c.size, 100.0 / c.size), alpha=0.55, color=color,
+        # outlines, not filled bars: three translucent fills blend into one colour
+        ax.hist(c, bins=bins, weights=np.full(c.size, 100.0 / c.size), histtype="step",
+                linewidth=1.4, color=color,
                 label=f"{name}: mean {c.mean():.3f}, {c.size:,} voxels")  # fmt: skip
         ax.axvline(c.mean(), color=color, linestyle="--", linewidth=1)
     ax.set_xlabel("voxel confidence (max class posterior)")
     ax.set_ylabel("voxels (%)")
-    ax.legend(fontsize=8, frameon=False, loc="upper left")
+    ax.legend(fontsize=8, loc="upper center", framealpha=0.9, edgecolor="none")
     head = f"{title}: " if title else ""
     means = " → ".join(f"{c.mean():.3f} ({n})" for n, c in confs.items())
     highs = " → ".join(f"{100 * (c >= HIGH_CONFIDENCE).mean():.1f}%" for c in confs.values())

@@ -181,3 +181,16 @@ def test_unknown_config_name_lists_the_presets(capsys):
     err = capsys.readouterr().err
     assert "'smok'" in err and "smoke" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_local_results_are_ignored_and_the_reference_folders_are_not():
+    if not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    committed = sorted({Path(f).parts[1] for f in subprocess.run(
+        ["git", "-C", str(REPO), "ls-files", "results/*/*"], capture_output=True, text=True,
+        check=True).stdout.splitlines()})
+    paths = ["results/smoke/metrics.csv", "results/my-run/table.md", "results/README.md",
+             *(f"results/{c}/metrics.csv" for c in committed)]
+    ignored = subprocess.run(["git", "-C", str(REPO), "check-ignore", "--no-index", *paths],
+                             capture_output=True, text=True).stdout.split()
+    assert committed and ignored == ["results/smoke/metrics.csv", "results/my-run/table.md"]

@@ -9,6 +9,7 @@ import importlib
 import logging
 import signal
 import sys
+import textwrap
 import traceback
 
 from scenecl import __version__
@@ -31,6 +32,44 @@ COMMANDS = {
 }
 
 
+# subcommand → (what it does, examples): each --help's description and epilog
+ABOUT = {
+    "generate": ("Render the synthetic benchmark (adaptation scenes and the pre-training pool) "
+                 "in ScanNet's layout under data.root; sequences already there are kept.",
+                 ["scenecl generate --config smoke", "scenecl generate --config synthetic "
+                  "--out data/synthetic"]),
+    "pretrain": ("Pre-train the network on the pre-training pool; the result is cached by the "
+                 "config's hash and an interrupted training resumes.",
+                 ["scenecl pretrain --config smoke", "scenecl pretrain --config synthetic "
+                  "pretrain.epochs=20"]),
+    "pseudo-label": ("Fuse one scene's labels (ground truth or a network's PNG predictions) in "
+                     "a 3D semantic map and render it back into every camera: OUT/labels/, "
+                     "mesh.ply, confidence.ply, preview.png, summary.json.",
+                     ["scenecl pseudo-label --scene data/synthetic/scans/scene0000_00 "
+                      "--labels gt --out out/scene0000_00"]),
+    "evaluate": ("Score predictions (a folder of NYU40 PNGs, or a checkpoint run on the frames) "
+                 "against a scene's ground truth.",
+                 ["scenecl evaluate --pred out/scene0000_00/labels --scene "
+                  "data/synthetic/scans/scene0000_00", "scenecl evaluate --checkpoint "
+                  "model.pt --scene data/synthetic/scans/scene0000_00 --json"]),
+    "run": ("Run the benchmark grid (strategies x scenes x rounds x seeds): data, "
+            "pre-training, jobs, then results/<run>/ (metrics.csv, report). A rerun resumes; "
+            "it ends with the best non-oracle network on adaptation and generalization.",
+            ["scenecl run --config smoke", "scenecl run --config synthetic seeds=[0,1,2] "
+             "--run-name synthetic-3seeds", "scenecl run --config smoke --executor ray"]),
+    "sweep": ("Run the benchmark under several domain shifts (one run per setting) and write "
+              "the sweep's report in results/<base>-shift-sweep/.",
+              ["scenecl sweep --config smoke --settings materials default --seeds 0"]),
+    "report": ("Write tables, statistics and figures of a run from its metrics.csv or from "
+               "MLflow; or, with --check, say whether a results folder may be stale.",
+               ["scenecl report --run synthetic", "scenecl report --check results/synthetic",
+                "scenecl report --tracking-uri http://127.0.0.1:5000 --experiment scenecl"]),
+    "bench": ("Reproducible speed benchmarks: each measured side by side with its baseline, "
+              "as ratios.", ["scenecl bench mapping --config smoke", "scenecl bench train "
+                             "--config smoke --json bench.json"]),
+}
+
+
 def _common(default) -> argparse.ArgumentParser:
     """Options accepted before and after the subcommand (a parent parser). The top level and the
     subcommands need their own instances: a parent's actions, defaults included, are shared."""
@@ -39,6 +78,14 @@ def _common(default) -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", default=default,
                    help="warnings and errors only on stderr: no progress, no INFO log")
     return p
+
+
+def _subcommand(sub, parent: argparse.ArgumentParser, name: str, help: str):
+    description, examples = ABOUT[name]
+    return sub.add_parser(name, help=help, description=textwrap.fill(description, 79),
+                          parents=[parent],
+                          epilog="examples:\n" + "".join(f"  {e}\n" for e in examples),
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
 def _config_args(p: argparse.ArgumentParser, required: bool = False) -> None:
@@ -56,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"scenecl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     # SUPPRESS: a subcommand without -v must not reset a -v given before it to False
-    add = functools.partial(sub.add_parser, parents=[_common(default=argparse.SUPPRESS)])
+    add = functools.partial(_subcommand, sub, _common(default=argparse.SUPPRESS))
 
     p = add("generate", help="write the synthetic benchmark in ScanNet's layout")
     _config_args(p)
@@ -88,7 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p, required=True)
     p.add_argument("--run-name", help="results go to results/<run name> (default: config name)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default: sqlite in the run dir)")
-    p.add_argument("--force", action="store_true", help="redo finished jobs")
+    p.add_argument("--force", action="store_true", help="start again: the earlier run "
+                   "(runs/<run>, results/<run> and its MLflow runs) is moved aside as "
+                   "<run>.replaced-<time>, not deleted")
     p.add_argument("--executor", choices=["local", "ray"],
                    help="where the jobs run (default: executor.kind, local)")
     p.add_argument("--ray-address", help="Ray cluster to join: auto or HOST:PORT (default: "
@@ -122,7 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "setting by setting")
 
     p = add("bench", help="reproducible speed benchmarks, ratios against a baseline")
-    p.add_argument("target", choices=["mapping", "train", "executor"])
+    p.add_argument("target", choices=["mapping", "train", "executor"],
+                   help="what to time: mapping (fusion and pseudo-label rendering, against "
+                   "Open3D's TSDF integration and a bare ray cast), train (training and "
+                   "inference throughput, against a plain PyTorch loop and a bare step), "
+                   "executor (the job grid one job at a time, in local workers and on Ray)")
     p.add_argument("--repeats", type=int, help="executor: interleaved runs of each side (2)")
     p.add_argument("--json", help="also write the figures to this JSON file")
     _config_args(p)

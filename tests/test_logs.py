@@ -1,14 +1,18 @@
 """What a run says on stderr: progress bars only on a terminal, one line per stage elsewhere,
-nothing with --quiet, each data note once per sequence."""
+nothing with --quiet, each data note once per sequence; and every subcommand's --help."""
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from scenecl.benchmark.cli import COMMANDS, build_parser
 from scenecl.benchmark.data import scannet
 from scenecl.benchmark.data.splits import adaptation_split
 from scenecl.benchmark.progress import Progress
@@ -69,3 +73,18 @@ def test_each_data_note_is_logged_once_per_sequence(smoke_cfg, caplog, monkeypat
     notes = [r.getMessage() for r in caplog.records if "invalid pose" in r.getMessage()]
     sequences = {n.split(":")[0] for n in notes}
     assert notes and len(notes) == len(sequences), notes
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_subcommand_has_a_description_and_an_example(command, capsys):
+    parser = build_parser()
+    with pytest.raises(SystemExit):
+        parser.parse_args([command, "--help"])
+    text = capsys.readouterr().out
+    usage, description = text.split("\n\n")[:2]
+    assert usage.startswith(f"usage: scenecl {command}")
+    assert not description.startswith(("positional", "options")), text
+    assert f"examples:\n  scenecl {command} " in text
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    undocumented = [a.dest for a in sub.choices[command]._actions if not a.help]
+    assert not undocumented, undocumented

@@ -60,6 +60,11 @@ ABOUT = {
     "sweep": ("Run the benchmark under several domain shifts (one run per setting) and write "
               "the sweep's report in results/<base>-shift-sweep/.",
               ["scenecl sweep --config smoke --settings materials default --seeds 0"]),
+    "calibrate": ("Choose the synthetic benchmark's shift strength on the dev scenes from "
+                  "properties of the data and the pre-trained network only (no adaptation "
+                  "runs): one run per candidate strength, then results/calibration/.",
+                  ["scenecl calibrate --config synthetic", "scenecl calibrate --config smoke "
+                   "--strengths 0.3 0.65"]),
     "report": ("Write tables, statistics and figures of a run from its metrics.csv or from "
                "MLflow; or, with --check, say whether a results folder may be stale.",
                ["scenecl report --run synthetic", "scenecl report --check results/synthetic",

@@ -631,7 +631,8 @@ def test_the_headline_is_the_best_competing_network_with_a_scene_interval():
     df.loc[lwf & (df["stream"] == "pretrain_test"), "accuracy"] -= 0.1
     table = tables.build_table(df, scenes=list(S), title="hand")
     assert headline.best(table, tables.ADAPTATION)[0] == "2-Pred"
-    _, lo, hi = headline.scene_interval(np.array([61.0, 48.0]))  # 2-Pred's two scenes
+    name, mean, lo, hi, n = headline.best(table, tables.ADAPTATION)  # 2-Pred's scenes 61, 48
+    assert (mean, n) == (pytest.approx(54.5), 2)
     half = scipy.stats.t.ppf(0.975, 1) * np.std([61.0, 48.0], ddof=1) / np.sqrt(2)
     assert (lo, hi) == pytest.approx((54.5 - half, 54.5 + half))
     assert headline.headline(table) == (
@@ -665,7 +666,8 @@ def test_cli_writes_every_output(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| **61.0 ± 1.4** |" in printed
     for name in ["table.md", "table.tex", "table.csv", "stats.md", "stats.csv", "cost.md",
-                 "findings.md", "findings.csv", "sequential.md", "paper.md", "bars_accuracy.png", "bars_miou.png",
+                 "findings.md", "findings.csv", "sequential.md", "paper.md",
+                 "bars_accuracy.png", "bars_miou.png",
                  "sequential_accuracy.png", "qualitative_scene_a.png",
                  "consistency_scene_a.png"]:  # fmt: skip
         assert (folder / name).is_file(), name

@@ -119,10 +119,8 @@ def verdict(claim: Claim, paper_value: float, lo: float, hi: float) -> str:
 def _measure(table: ResultTable, claim: Claim) -> tuple[float, float, float, int]:
     """Ours: the mean over scenes, its 95% t-interval and n (scenes)."""
     if claim.b is None:
-        v = table.values
-        v = v[(v["block"] == claim.block.name) & (v["metric"] == claim.metric)
-              & (v["method"] == claim.a) & (v["row"] != AVG)]
-        per_scene = v.groupby("row")["value"].mean().to_numpy(float)
+        per_scene = stats.scene_means(table.values, claim.a, claim.block,
+                                      claim.metric).to_numpy(float)
         if per_scene.size == 0:
             return np.nan, np.nan, np.nan, 0
         lo, hi = stats.t_interval(per_scene)

@@ -6,23 +6,11 @@ unit)."""
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats as scipy_stats
 
-from scenecl.benchmark.report.tables import ADAPTATION, AVG, GENERALIZATION, Block, ResultTable
+from scenecl.benchmark.report.stats import LEVEL, scene_means, t_interval
+from scenecl.benchmark.report.tables import ADAPTATION, GENERALIZATION, Block, ResultTable
 
 METRIC = "accuracy"
-LEVEL = 0.95
-
-
-def scene_interval(values: np.ndarray) -> tuple[float, float, float]:
-    """(mean, lo, hi) of per-scene values: the t-interval at :data:`LEVEL`; lo, hi NaN for
-    one scene."""
-    v = np.asarray(values, float)
-    mean = float(v.mean())
-    if v.size < 2:
-        return mean, np.nan, np.nan
-    half = scipy_stats.t.ppf(0.5 + LEVEL / 2, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
-    return mean, mean - half, mean + half
 
 
 def _competitors(table: ResultTable, block: Block) -> list[str]:
@@ -34,14 +22,13 @@ def _competitors(table: ResultTable, block: Block) -> list[str]:
 
 def best(table: ResultTable, block: Block) -> tuple[str, float, float, float, int] | None:
     """(method, mean, lo, hi, scenes) of the best competing network of ``block``, or None."""
-    v = table.values
     found = None
     for m in _competitors(table, block):
-        per_scene = v[(v["block"] == block.name) & (v["metric"] == METRIC) & (v["method"] == m)
-                      & (v["row"] != AVG)].groupby("row")["value"].mean()
+        per_scene = scene_means(table.values, m, block, METRIC)
         if per_scene.empty:
             continue
-        mean, lo, hi = scene_interval(per_scene.to_numpy())
+        mean = float(per_scene.mean())
+        lo, hi = t_interval(per_scene.to_numpy())
         if found is None or mean > found[1]:
             found = (m, mean, lo, hi, per_scene.size)
     return found

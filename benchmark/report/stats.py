@@ -121,6 +121,15 @@ def holm(p) -> np.ndarray:
     return out
 
 
+def scene_means(values: pd.DataFrame, method: str, block: Block | str,
+                metric: str) -> pd.Series:
+    """Per scene, the mean over its seeds of one method's value."""
+    name = block.name if isinstance(block, Block) else block
+    v = values[(values["block"] == name) & (values["metric"] == metric)
+               & (values["method"] == method) & (values["row"] != AVG)]
+    return v.groupby("row", sort=False)["value"].mean()
+
+
 def scene_pairs(values: pd.DataFrame, a: str, b: str, block: Block | str,
                 metric: str) -> pd.DataFrame:
     """Per scene, the means over its seeds of A and B (seeds where both exist) and their seed

@@ -77,9 +77,12 @@ def properties(df: pd.DataFrame) -> dict[str, float]:
     source = _scene_means(df, "1-Pred", "pretrain_test", "accuracy")
     target = _scene_means(df, "1-Pred", "test", "accuracy")
     gap = (source - target).dropna()
+    from scenecl.benchmark.report.stats import t_interval
+
+    lo, hi = t_interval(gap.to_numpy())
     out = {
         "source accuracy": source.mean(), "1-Pred test": target.mean(),
-        "domain gap": gap.mean(), "domain gap sd": gap.std(ddof=1),
+        "domain gap": gap.mean(), "gap lo": lo, "gap hi": hi,
         "GT-Pse": _scene_means(df, "GT-Pse", "test", "accuracy").mean(),
         "GT-Pse coverage": _scene_means(df, "GT-Pse", "test", "mapped_share").mean(),
         "GT-Pse on mapped": _scene_means(df, "GT-Pse", "test", "mapped_accuracy").mean(),
@@ -139,24 +142,31 @@ def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
     def pct(v) -> str:
         return "–" if not np.isfinite(v) else f"{v:.1f}"
 
+    def interval(r) -> str:
+        return "–" if not np.isfinite(r["gap lo"]) else f"[{r['gap lo']:.1f}, {r['gap hi']:.1f}]"
+
     rows = [[f"**{r['strength']:.2f}**" if r["strength"] == chosen else f"{r['strength']:.2f}",
-             *(pct(r[c]) for c in cols), f"{int(r['scenes'])}"]
+             *(pct(r[c]) for c in cols[:3]), interval(r), *(pct(r[c]) for c in cols[3:]),
+             f"{int(r['scenes'])}"]
             for _, r in summary.iterrows()]
     scannet = ["ScanNet (paper)", pct(SCANNET["source accuracy"]), pct(51.5),
-               pct(SCANNET["domain gap"]), pct(SCANNET["GT-Pse"]), "–", "–", pct(54.9), "–", "5"]
+               pct(SCANNET["domain gap"]), "–", pct(SCANNET["GT-Pse"]), "–", "–", pct(54.9), "–",
+               "5"]
+    header = ["Strength", *cols[:3], "gap 95% CI", *cols[3:], "n"]
     lo, hi = SOURCE_RANGE
     return (
         "# Calibration of the shift strength on the dev scenes\n\n"
         "Each candidate scales every shift factor by one strength (materials × 0.3). Properties "
         "of the data and of the pre-trained network only, in %, means over the dev scenes (n in "
         "the last column; unit: scene): no adaptation ran. Domain gap = source accuracy − "
-        "1-Pred on the test frames. GT-Pse: ground truth fused and rendered back, on all "
+        "1-Pred on the test frames, with its paired 95% t-interval over the dev scenes. "
+        "GT-Pse: ground truth fused and rendered back, on all "
         "labelled test pixels; coverage: labelled test pixels that hit a labelled surface; on "
         "mapped: its accuracy there; unlabelled: label pixels left 0 (label-filt holes).\n\n"
         f"Rule (fixed before the runs): the domain gap nearest ScanNet's "
         f"{SCANNET['domain gap']:.1f} points among candidates with a source accuracy in "
         f"[{lo:g}, {hi:g}]; ties to the weaker shift. **Chosen: {chosen:.2f}.**\n\n"
-        + markdown_table(["Strength", *cols, "n"], [*rows, scannet], "l" + "r" * (len(cols) + 1))
+        + markdown_table(header, [*rows, scannet], "l" + "r" * (len(header) - 1))
     )
 
 

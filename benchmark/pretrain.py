@@ -158,6 +158,15 @@ class PretrainRun:
             log.warning("%s", e)
 
 
+def mlflow_metrics(epoch: dict) -> dict[str, float]:
+    """An epoch of the pre-training's history under the jobs' MLflow keys,
+    ``<stream>/<metric>``: its test split's scores are the jobs' generalization column
+    (``pretrain_test/accuracy``)."""
+    return {"pretrain_train/loss": epoch["train_loss"], "pretrain_train/lr": epoch["lr"],
+            "cost/epoch_seconds": epoch["epoch_seconds"],
+            **{f"pretrain_test/{k}": epoch[f"test_{k}"] for k in SCORES}}
+
+
 def load_pool(cfg: Config) -> tuple[FrameArrays, FrameArrays]:
     """(train, test) frames of the pre-training pool at the training resolution."""
     train_refs, test_refs = pretrain_split(cfg)
@@ -282,7 +291,7 @@ def train(cfg: Config, out: Path) -> Path:
             log.info("epoch %d/%d: loss %.4f, test accuracy %.4f, mIoU %.4f (%.0f s)",
                      epoch + 1, pc.epochs, loss, scores["accuracy"], scores["miou"], seconds)
             if tracker:
-                tracker.log(metrics, step=epoch + 1)
+                tracker.log(mlflow_metrics(metrics), step=epoch + 1)
             save_checkpoint(
                 last, model, cfg.model, size, config=cfg.to_dict(), metrics=metrics,
                 epoch=epoch + 1, optimizer=optimizer,

@@ -62,8 +62,14 @@ def test_pretrain_learns_logs_and_is_cached(smoke_cfg):
     assert run.info.status == "FINISHED" and run.data.tags["scenecl.kind"] == "pretrain"
     assert ckpt["extra"]["mlflow_run_id"] == run.info.run_id  # what runs link to
     assert run.data.params["pretrain.batch_size"] == str(smoke_cfg.pretrain.batch_size)
-    losses = client.get_metric_history(run.info.run_id, "train_loss")
+    # the jobs' keys, <stream>/<metric>: its test scores in the jobs' generalization column
+    assert set(run.data.metrics) == {"pretrain_train/loss", "pretrain_train/lr",
+                                     "cost/epoch_seconds", "pretrain_test/accuracy",
+                                     "pretrain_test/miou", "pretrain_test/mean_class_accuracy"}
+    losses = client.get_metric_history(run.info.run_id, "pretrain_train/loss")
     assert [m.value for m in losses] == pytest.approx([h["train_loss"] for h in hist])
+    accuracy = client.get_metric_history(run.info.run_id, "pretrain_test/accuracy")
+    assert [m.value for m in accuracy] == pytest.approx([h["test_accuracy"] for h in hist])
 
     mtime = path.stat().st_mtime_ns
     assert ensure_pretrained(smoke_cfg) == path and path.stat().st_mtime_ns == mtime  # reused

@@ -90,16 +90,17 @@ def prepare_task(cfg: Config, project: str) -> list[str]:
 
 
 def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, inputs: JobInputs,
-             outputs: JobOutputs, tags: dict, pretrained: str, *after: str
+             outputs: JobOutputs, tags: dict, params: dict, pretrained: str, *after: str
              ) -> tuple[str, tuple[str, str, JobResult]]:
-    """Run one job in its own MLflow run; ``pretrained`` and ``after`` (the job it starts from)
-    are ObjectRefs, resolved by Ray first. Returns two objects: the job's id, which its
+    """Run one job in its own MLflow run (``tags`` and ``params`` from the runner's
+    ``job_tags`` and ``run_params``); ``pretrained`` and ``after`` (the job it starts from) are
+    ObjectRefs, resolved by Ray first. Returns two objects: the job's id, which its
     dependents wait for, and (MLflow run id, node, result), which the driver records."""
     from scenecl.benchmark.pipeline.job import run_job
 
     node = _enter(project, cfg)
     _, tracker = worker_state(cfg, run_name, uri)
-    run_id = tracker.start_run(job.id, tags, params=cfg.to_dict())
+    run_id = tracker.start_run(job.id, tags, params=params)
     tracker.client.set_tag(run_id, "scenecl.node", node)
     env = job_env(cfg, run_name, uri, run_id)
     try:
@@ -261,7 +262,8 @@ class RayExecutor:
             after = [done[prev]] if prev in done else []
             done[job], results[job] = task.options(name=job.id, **opts).remote(
                 self.cfg, project, r.run_name, r.tracking_uri, job, r.inputs(job),
-                r.outputs(job), r.job_tags(job), pretrained, *after)
+                r.outputs(job), r.job_tags(job), r.run_params(r.job_tags(job)), pretrained,
+                *after)
         self._collect(pretrained, results)
 
     def _collect(self, pretrained, refs: dict) -> None:

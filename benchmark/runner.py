@@ -63,6 +63,8 @@ from scenecl.benchmark.worker import JobError
 from scenecl.strategies.spec import StrategySpec, resolve_all
 
 log = logging.getLogger(__name__)
+# what tells the MLflow runs of a run's jobs apart (their params, with the strategy's own settings)
+RUN_PARAMS = ("strategy", "round", "seed", "scene", "selection")
 
 
 def cli(args) -> int:
@@ -227,7 +229,7 @@ class Runner:
                     sweep_temp_files(folder)
                 todo = [j for j in self.jobs if not self.done(j)]
                 log.info("run %s: %d jobs, %d to do", self.run_name, len(self.jobs), len(todo))
-                self.tracker.log_config(self.cfg.to_dict())
+                self.tracker.log_config(self.results_dir / "config.yaml")
                 if todo and self.cfg.executor.kind == "ray":
                     from scenecl.benchmark.ray_executor import RayExecutor
 
@@ -261,7 +263,7 @@ class Runner:
 
     def _log_results(self, report_files: list[Path]) -> None:
         parent = self.tracker.parent_id
-        for name in ("metrics.csv", TIMINGS_FILE, "sequential.csv", "config.yaml"):
+        for name in ("metrics.csv", TIMINGS_FILE, "sequential.csv"):  # config.yaml: at start
             if (self.results_dir / name).is_file():
                 self.tracker.log_artifact(parent, self.results_dir / name)
         if (self.run_dir / "figures_data").is_dir():  # lets `scenecl report --tracking-uri` draw
@@ -401,7 +403,15 @@ class Runner:
     def start_job(self, job: Job) -> tuple[str, dict]:
         """The job's MLflow run (id, tags), before it runs."""
         tags = self.job_tags(job)
-        return self.tracker.start_run(job.id, tags, params=self.cfg.to_dict()), tags
+        return self.tracker.start_run(job.id, tags, params=self.run_params(tags)), tags
+
+    def run_params(self, tags: dict[str, str]) -> dict:
+        """The params of a job's MLflow run (``tags``: :meth:`job_tags`, or a child run's):
+        only what differs between the runs of this run, so that MLflow's compare view and
+        parallel coordinates show it; the whole config is the parent run's config.yaml."""
+        spec = self.specs.get(tags["strategy"])
+        own = spec.own_settings(self.cfg) if spec else {}
+        return {k: tags[k] for k in RUN_PARAMS} | own
 
     def fail_job(self, run_id: str, status: str = "FAILED", **tags: str) -> None:
         with contextlib.suppress(TrackingError):
@@ -441,23 +451,33 @@ class Runner:
             log.info("logged job %s to MLflow from its record", job.id)
 
     def _log(self, job: Job, run_id: str, result: JobResult, tags: dict) -> None:
-        """Measurements into the job's run; a network of another checkpoint selection into a
-        child run of its own, so every adapted network has ``test/accuracy``."""
-        by_run: dict[str, list[Measurement]] = {}
+        """Measurements into MLflow runs that each show one scored thing under the same keys
+        (``test/accuracy``): the job's network in the job's run, and in runs of their own a
+        network of another checkpoint selection and each labelling's pseudo-labels (tag
+        ``kind`` pse), so that tags alone tell 1-Pse and GT-Pse from the networks. All are
+        children of the run's parent: a search for some of them lists them all, none folded
+        under another."""
+        by_run: dict[tuple, list[Measurement]] = {}
         for m in result.measurements:
-            if m.kind == PRED and m.selection != tags["selection"]:
-                by_run.setdefault(m.selection, []).append(m)
-            else:
-                by_run.setdefault("", []).append(m)
+            own = m.kind == PRED and m.selection == tags["selection"]  # and labelling networks
+            by_run.setdefault(() if own else (m.strategy, m.round, m.kind, m.selection),
+                              []).append(m)
         cost = next((m.cost for m in result.measurements if m.kind == PRED), {})
-        for selection, ms in by_run.items():
-            rid = run_id if not selection else self.tracker.start_run(
-                f"{job.id}/{selection}", {**tags, "selection": selection}, parent=run_id)
+        for key, ms in by_run.items():
+            rid = run_id
+            if key:
+                strategy, rnd, kind, selection = key
+                child = {**tags, "strategy": strategy, "round": str(rnd), "kind": kind,
+                         "selection": selection}
+                name = f"{job.id}/{selection}" if kind == PRED else \
+                    f"{job.id}/{kind}:{strategy}:{rnd}"
+                rid = self.tracker.start_run(name, child, params=self.run_params(child))
             for metrics, step in measurement_metrics(ms, job.scene):
                 self.tracker.log_metrics(rid, metrics, step=step)
-            numeric = {f"cost/{k}": v for k, v in cost.items() if isinstance(v, int | float)}
-            self.tracker.log_metrics(rid, numeric)
-            if selection:
+            if ms[0].kind == PRED:  # the job's cost is its networks'
+                numeric = {f"cost/{k}": v for k, v in cost.items() if isinstance(v, int | float)}
+                self.tracker.log_metrics(rid, numeric)
+            if key:
                 self.tracker.end_run(rid)
         if result.summaries:
             import tempfile

@@ -1,11 +1,14 @@
 """MLflow tracking: one store per project, a parent run per ``scenecl run``, a nested run per
-adapted network, and an Avalanche logger that writes the evaluator's metrics into it.
+adapted network and per labelling, and an Avalanche logger that writes the evaluator's metrics
+into it.
 
 Metric keys are ``<stream>/<metric>`` (``test/accuracy``, ``pretrain_test/miou``,
-``adapt/pseudo_label_accuracy``): one column per quantity, sortable across strategies in the UI.
-What was measured is in tags: ``strategy``, ``round``, ``kind``, ``selection``, ``scene``,
-``seed``. Runs are addressed by id through ``MlflowClient`` (no global active-run state), so a
-resumed ``scenecl run`` reattaches to its parent run.
+``adapt/corrected``): one column per quantity, sortable across strategies in the UI. What was
+measured is in tags: ``strategy``, ``round``, ``kind`` (``pred`` a network, ``pse``
+pseudo-labels), ``selection``, ``scene``, ``seed``; a job's params are the few that differ
+between jobs, the whole config is the parent run's config.yaml. Runs are addressed by id through
+``MlflowClient`` (no global active-run state), so a resumed ``scenecl run`` reattaches to its
+parent run.
 
 The default store is ``sqlite:///<runs_dir>/mlflow.db``; open it with
 ``mlflow ui --backend-store-uri sqlite:///runs/mlflow.db``.
@@ -219,11 +222,11 @@ def source_tags(entry_point: str) -> dict[str, str]:
     return tags
 
 
-def log_params(client, run_id: str, params: dict, skip: set | frozenset = frozenset()) -> None:
+def log_params(client, run_id: str, params: dict) -> None:
     """Log a nested config as params, in batches of 100 (MLflow's cap)."""
     from mlflow.entities import Param
 
-    items = [Param(k, v) for k, v in flatten_params(params).items() if k not in skip]
+    items = [Param(k, v) for k, v in flatten_params(params).items()]
     for i in range(0, len(items), 100):
         client.log_batch(run_id, params=items[i : i + 100])
 
@@ -340,12 +343,10 @@ class Tracker:
         )  # fmt: skip
         return run.info.run_id
 
-    def log_config(self, config: dict) -> None:
-        def log():
-            existing = set(self.client.get_run(self.parent_id).data.params)  # resumed: logged
-            log_params(self.client, self.parent_id, config, skip=existing)
-
-        self._retry("log the config", log)
+    def log_config(self, path: str | Path) -> None:
+        """The run's whole config, a file on the parent run (the jobs' params are only what
+        tells them apart: :meth:`Runner.run_params`); a resumed run logs the same file."""
+        self.log_artifact(self.parent_id, path)
 
     def link_pretraining(self, pretrain_run_ids: list[str]) -> None:
         """Tag the parent run with its networks' pre-training runs (comma-separated, by seed)."""

@@ -90,6 +90,18 @@ class StrategySpec:
             factory = _import(factory, f"strategy {self.name}")
         return factory(model, ctx)
 
+    def own_settings(self, cfg) -> dict:
+        """Its part of ``cfg.adapt``, nested as there (``{"adapt": {"replay": {...}}}``): its
+        ``settings`` section, and its ``plugin_args`` entry (by its name or short name)."""
+        own = {}
+        if self.settings:
+            own[self.settings] = getattr(cfg.adapt, self.settings).model_dump(mode="json")
+        names = (self.name, self.name.removeprefix(AVALANCHE_PREFIX))
+        args = {k: v for k, v in cfg.adapt.plugin_args.items() if k in names}
+        if args:
+            own["plugin_args"] = args
+        return {"adapt": own} if own else {}
+
     def check(self, cfg) -> None:
         if self.validate is not None:
             self.validate(cfg)

@@ -86,18 +86,18 @@ def test_measurements_carry_the_diagnostics_and_the_labelling_network():
     assert set(DIAGNOSTICS) <= set(COLUMNS) and set(DIAGNOSTICS) <= set(row)
     assert (row["corrected"], row["majority_share"], row["mapped_share"]) == (0.4, 0.9, 0.95)
     assert Measurement.from_row(row).scores["broken"] == 0.05
-    # MLflow: the diagnostics under the pseudo-labels' prefix, every labelling at its round
+    # MLflow: <stream>/<score> (what was scored is in the run's tags), every labelling at its
+    # round
     batches = measurement_metrics(ms, "s0")
     keys = {k: step for metrics, step in batches for k in metrics}
-    assert {"adapt/pseudo_label_corrected", "test/pseudo_label_broken",
-            "adapt/pseudo_label_multi_view_share", "test/pseudo_label_mapped_share",
-            "adapt/accuracy"} <= set(keys)
+    assert {"adapt/corrected", "test/broken", "adapt/multi_view_share", "test/mapped_share",
+            "adapt/accuracy", "test/accuracy"} <= set(keys)
     assert set(keys.values()) == {1}
     gt = pseudo_label_measurements(labelling(False), strategy="ground_truth", round=0,
                                    scene="s0")
     assert [(m.kind, m.stream) for m in gt] == [("pse", "test"), ("pse", "adapt")]
     keys = {k for metrics, _ in measurement_metrics(gt, "s0") for k in metrics}
-    assert "adapt/gt_pseudo_label_majority_share" in keys
+    assert "adapt/majority_share" in keys
     assert not any("corrected" in k or "broken" in k for k in keys)  # None: not logged
 
 

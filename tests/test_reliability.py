@@ -203,8 +203,9 @@ def test_losing_the_tracking_server_is_one_line_and_the_rerun_resumes(cfg_file, 
         client = MlflowClient(uri)
         exp = client.get_experiment_by_name("scenecl")
         runs = client.search_runs([exp.experiment_id])
-        finished = {r.data.tags["scenecl.job"] for r in runs
-                    if r.data.tags.get("scenecl.kind") == "job" and r.info.status == "FINISHED"}
+        finished = {r.data.tags["scenecl.job"] for r in runs  # a job's, not its labellings'
+                    if r.data.tags.get("scenecl.kind") == "job" and r.info.status == "FINISHED"
+                    and "/" not in r.data.tags["scenecl.job"]}
         assert finished == {r["job"]["strategy"].replace(":", "-") + "__" + r["job"]["scene"]
                             + f"__r{r['job']['round']}__s{r['job']['seed']}"
                             for r in records(run_dir)}

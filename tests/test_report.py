@@ -721,7 +721,7 @@ def test_report_from_mlflow(tmp_path, capsys, monkeypatch):
     folder = write_run(tmp_path, "tracked")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     tracker = Tracker(uri, "tracked", "exp")
-    tracker.log_config({"data": {"source": "synthetic", "scenes": list(S)}})
+    tracker.log_config(folder / "config.yaml")
     tracker.log_artifact(tracker.parent_id, folder / "metrics.csv")
     tracker.end()
     out = tmp_path / "from-mlflow"

@@ -4,6 +4,7 @@ import csv
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import psutil
 import pytest
@@ -101,18 +102,19 @@ def test_every_strategy_changes_the_network(full_run):
 
 
 def test_mlflow_runs_compare_under_the_same_keys(full_run):
-    cfg, _ = full_run
+    cfg, path = full_run
     client, exp, runs = mlflow_runs(cfg)
     assert exp.tags.get("mlflow.experimentKind") == "custom_model_development"
     parents = [r for r in runs if r.data.tags.get("scenecl.kind") == "parent"]
     jobs = [r for r in runs if r.data.tags.get("scenecl.kind") == "job"]
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     parent = parents[0]
+    networks = [r for r in jobs if r.data.tags["kind"] == "pred"]
     # one run per job, plus one per extra checkpoint selection (URMA's last epoch)
     specs = resolve_all(cfg)
     extra = sum(len(specs[j.strategy].selections) - 1 for j in plan(cfg, specs)
                 if j.strategy in specs)
-    assert len(jobs) == len(plan(cfg, specs)) + extra
+    assert len(networks) == len(plan(cfg, specs)) + extra
     assert all(r.info.status == "FINISHED" for r in jobs)
     # the run links to the MLflow run of its pre-training (the project's store; here the
     # session's tests share one cached pre-training, logged where it was first made)
@@ -121,30 +123,66 @@ def test_mlflow_runs_compare_under_the_same_keys(full_run):
 
     logged = load_checkpoint(ensure_pretrained(cfg))["extra"]["mlflow_run_id"]
     assert parent.data.tags["scenecl.pretrain_run_id"] == logged
-    assert parent.data.params["adapt.epochs"] == str(cfg.adapt.epochs)
     assert parent.data.tags["mlflow.source.git.commit"]
-    for r in jobs:
-        assert r.data.tags["mlflow.parentRunId"] in {parent.info.run_id} | {
-            j.info.run_id for j in jobs}
+    for r in jobs:  # all children of the run's parent: a search lists them flat
+        assert r.data.tags["mlflow.parentRunId"] == parent.info.run_id
         for tag in ("strategy", "scene", "round", "seed", "kind", "selection", "protocol"):
             assert tag in r.data.tags, (tag, r.info.run_name)
-        # every network, whatever its strategy, under the same keys
-        assert {"test/accuracy", "test/miou", "pretrain_test/accuracy"} <= set(r.data.metrics)
-    replay = next(r for r in jobs if r.data.tags["strategy"] == "replay"
+        # every network and every labelling, whatever its strategy, under the same keys
+        assert {"test/accuracy", "test/miou"} <= set(r.data.metrics), r.info.run_name
+    assert all("pretrain_test/accuracy" in r.data.metrics for r in networks)
+    replay = next(r for r in networks if r.data.tags["strategy"] == "replay"
                   and r.data.tags["round"] == "2")
     keys = set(replay.data.metrics)
     assert any(k.startswith("Loss_Epoch") for k in keys), keys
-    assert {"adapt/pseudo_label_accuracy", "test/pseudo_label_accuracy", "cost/grad_steps"} <= keys
-    # 2-Pse and 3-Pse of that job: the same key at the labelling round as step
-    steps = {m.step for m in client.get_metric_history(replay.info.run_id,
-                                                       "adapt/pseudo_label_accuracy")}
-    assert steps == {1, 2}
+    assert {"adapt/accuracy", "cost/grad_steps"} <= keys
     all_keys = set().union(*(r.data.metrics for r in jobs))
-    assert not any("Pred" in k or "FT" in k or "URMA" in k for k in all_keys), all_keys
+    assert not any("Pred" in k or "FT" in k or "URMA" in k or "pseudo_label" in k
+                   for k in all_keys), all_keys
     artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
     assert {"metrics.csv", "config.yaml", "figures_data", "report"} <= artifacts
     report = {a.path for a in client.list_artifacts(parent.info.run_id, "report")}
     assert "report/table.md" in report and "report/bars_accuracy.png" in report
+
+
+def test_mlflow_pseudo_labels_are_runs_of_kind_pse(full_run):
+    """Each labelling (1-Pse, GT-Pse, k-Pse) is a run of its own, tagged kind=pse with the
+    strategy and round of metrics.csv, its scores under the networks' keys: one filter shows
+    1-Pse and GT-Pse."""
+    cfg, path = full_run
+    client, exp, runs = mlflow_runs(cfg)
+    labellings = [r for r in runs if r.data.tags.get("kind") == "pse"]
+    rows = {(r["scene"], r["seed"], r["strategy"], r["round"]): float(r["accuracy"])
+            for r in read_rows(path) if r["kind"] == "pse" and r["stream"] == "test"}
+    logged = {(t["scene"], t["seed"], t["strategy"], t["round"]): r.data.metrics["test/accuracy"]
+              for r, t in ((r, r.data.tags) for r in labellings)}
+    assert logged == pytest.approx(rows)
+    assert not any("cost/wall_s" in r.data.metrics for r in labellings)  # the networks' cost
+    found = client.search_runs([exp.experiment_id], "tags.`scenecl.run_name` = 'smoke' and "
+                               "tags.kind = 'pse' and tags.round = '0'")
+    assert {r.data.tags["strategy"] for r in found} == {"pretrained", "ground_truth"}  # 1-, GT-
+    assert len(found) == len(cfg.data.scenes) * len(cfg.seeds) * 2
+
+
+def test_mlflow_job_params_are_what_tells_jobs_apart(full_run):
+    """A job's params are its strategy, round, seed, scene, selection and its strategy's own
+    settings; the whole config is the parent's config.yaml (no params)."""
+    cfg, _ = full_run
+    client, _, runs = mlflow_runs(cfg)
+    jobs = [r for r in runs if r.data.tags.get("scenecl.kind") == "job"]
+    ids = {"strategy", "round", "seed", "scene", "selection"}
+    for r in jobs:
+        params, tags = r.data.params, r.data.tags
+        assert {k: params[k] for k in ids} == {k: tags[k] for k in ids}, r.info.run_name
+        own = {"replay": "adapt.replay.", "urma": "adapt.urma."}.get(tags["strategy"])
+        assert {k for k in params if k not in ids} == (
+            {k for k in params if own and k.startswith(own)}), r.info.run_name
+    replay = next(r for r in jobs if r.data.tags["strategy"] == "replay")
+    assert replay.data.params["adapt.replay.memory_size"] == str(cfg.adapt.replay.memory_size)
+    (parent,) = [r for r in runs if r.data.tags.get("scenecl.kind") == "parent"]
+    assert parent.data.params == {}
+    config = client.download_artifacts(parent.info.run_id, "config.yaml", str(cfg.runs_dir))
+    assert Path(config).read_text() == (Path(cfg.results_dir) / "smoke" / "config.yaml").read_text()
 
 
 def test_rerun_skips_finished_jobs_and_refuses_another_config(full_run, capsys):

@@ -116,7 +116,7 @@ def _task_overhead(ray, runner) -> float:
     task = ray.remote(_noop).options(num_cpus=1)
     args = (runner.cfg, os.getcwd(), runner.run_name, runner.tracking_uri, job,
             runner.inputs(job), runner.outputs(job), runner.job_tags(job),
-            [str(runner.pretrained(job.seed))])
+            runner.run_params(runner.job_tags(job)), [str(runner.pretrained(job.seed))])
     ray.get([task.remote() for _ in range(4)])  # start the workers
     times = []
     for _ in range(OVERHEAD_CALLS):

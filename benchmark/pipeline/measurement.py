@@ -83,20 +83,11 @@ class Measurement:
         return cls(**{k: row[k] for k in fields}, scores=scores, cost=cost)
 
     @property
-    def metric_prefix(self) -> str:
-        """MLflow metric names are ``<stream>/<prefix><metric>``: ``test/accuracy`` for a
-        network, ``test/pseudo_label_accuracy`` for pseudo-labels (``gt_pseudo_label_`` when
-        fused from ground truth)."""
-        if self.kind == PRED:
-            return ""
-        return "gt_pseudo_label_" if self.strategy == GROUND_TRUTH else "pseudo_label_"
-
-    @property
     def metrics(self) -> dict[str, float]:
-        """MLflow metrics ``<prefix><score>`` of the :data:`TRACKED` scores it has (a diagnostic
-        that does not apply is None: not logged)."""
-        return {f"{self.metric_prefix}{k}": self.scores[k] for k in TRACKED
-                if self.scores.get(k) is not None}
+        """MLflow metrics of the :data:`TRACKED` scores it has (a diagnostic that does not apply
+        is None: not logged), under the score's name: what was scored (a network, pseudo-labels,
+        GT-Pse) is in the tags of the run it is logged to, so ``test/accuracy`` is one column."""
+        return {k: self.scores[k] for k in TRACKED if self.scores.get(k) is not None}
 
     @property
     def is_labelling(self) -> bool:

@@ -225,6 +225,7 @@ class Runner:
                 if self.force:
                     self._move_aside()
                 self._check_same_config()
+                self._save_view()
                 for folder in (self.run_dir, self.results_dir):
                     sweep_temp_files(folder)
                 todo = [j for j in self.jobs if not self.done(j)]
@@ -260,6 +261,18 @@ class Runner:
                 raise
             self.tracker.end()
         return path
+
+    def _save_view(self) -> None:
+        """Save the run's view in MLflow (its networks and pseudo-labels compared) and say
+        where it opens."""
+        from scenecl.benchmark.mlflow_view import save_compare_view, view_url
+
+        vid = save_compare_view(self.tracker)
+        if self.tracking_uri.startswith(("http://", "https://")):
+            print(f"MLflow view: {view_url(self.tracking_uri, self.tracker.experiment_id, vid)}")
+        else:
+            url = view_url("http://127.0.0.1:5000", self.tracker.experiment_id, vid)
+            print(f"MLflow view: `mlflow ui --backend-store-uri {self.tracking_uri}`, then {url}")
 
     def _log_results(self, report_files: list[Path]) -> None:
         parent = self.tracker.parent_id

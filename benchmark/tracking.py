@@ -34,7 +34,8 @@ JOB_TAG = "scenecl.job"
 KIND_TAG = "scenecl.kind"  # parent | job | pretrain
 PRETRAIN_RUN_TAG = "scenecl.pretrain_run_id"
 EXPERIMENT = "scenecl"
-# MLflow 3 opens an experiment of this kind in the classic runs view, not the GenAI onboarding
+# The experiment's kind, as MLflow's kind selector sets it. MLflow 3.18's UI opens the view of
+# the page's workflowType instead (the link of :mod:`scenecl.benchmark.mlflow_view` sets it)
 EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
 
 

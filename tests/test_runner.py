@@ -185,6 +185,26 @@ def test_mlflow_job_params_are_what_tells_jobs_apart(full_run):
     assert Path(config).read_text() == (Path(cfg.results_dir) / "smoke" / "config.yaml").read_text()
 
 
+def test_mlflow_view_of_the_run_lists_its_networks_and_labellings(full_run):
+    """The saved view (an experiment tag the UI reads) searches the run's networks and
+    pseudo-labels, and the documented filter (docs/results.md) is the one it saves."""
+    import json
+
+    from scenecl.benchmark.mlflow_view import VIEW_TAG, compare_filter
+
+    cfg, _ = full_run
+    client, exp, runs = mlflow_runs(cfg)
+    view = json.loads(exp.tags[VIEW_TAG + "scenecl-smoke"])
+    state = json.loads(view["state"])
+    assert state["searchFilter"] == compare_filter("smoke")
+    assert "metrics.`test/accuracy`" in state["selectedColumns"]
+    found = client.search_runs([exp.experiment_id], state["searchFilter"], max_results=1000)
+    jobs = {r.info.run_id for r in runs if r.data.tags.get("scenecl.kind") == "job"}
+    assert {r.info.run_id for r in found} == jobs
+    page = (Path(__file__).parents[1] / "docs" / "results.md").read_text()
+    assert compare_filter("synthetic") in page
+
+
 def test_rerun_skips_finished_jobs_and_refuses_another_config(full_run, capsys):
     cfg, path = full_run
     before = path.read_text()

@@ -16,7 +16,7 @@ CONFIG ?= configs/synthetic.yaml
 # Debian packages the stack needs at run time (open3d loads libusb-1.0).
 SYSTEM_LIBS := libusb-1.0-0
 
-.PHONY: setup system-libs demo run sweep calibration test lint docs docs-build docs-src clean
+.PHONY: setup system-libs demo run full sweep calibration test lint docs docs-build docs-src clean
 
 setup: system-libs $(STAMP)
 
@@ -48,6 +48,10 @@ demo: setup
 
 run: setup
 	$(BIN)/scenecl run --config $(CONFIG)
+
+# the held-out reference benchmark: 24 scenes x 3 seeds, hours on 2 cores, resumable
+full: setup
+	$(BIN)/scenecl run --config configs/synthetic-full.yaml
 
 sweep: setup
 	$(BIN)/scenecl sweep --config $(CONFIG)

@@ -59,22 +59,23 @@ SceneNumber = Annotated[int, Field(ge=0)]
 
 class ShiftConfig(Section):
     """The domain shift of the adaptation scenes from the pre-training rooms: named factors,
-    each a strength in [0, 1] (0 = as in pre-training). The default is 0.65 of every factor's
-    full strength (materials: 0.65 × 0.3); what each does, and how the default was chosen, is in
+    each a strength in [0, 1] (0 = as in pre-training). The default is 0.5 of every factor's
+    full strength (materials: 0.5 × 0.3), frozen by ``scenecl calibrate`` on the dev scenes
+    (``results/calibration/``); what each does is in
     :mod:`scenecl.benchmark.data.synthetic.shift`."""
 
-    materials: float = Field(0.195, ge=0.0, le=1.0,
+    materials: float = Field(0.15, ge=0.0, le=1.0,
                              description="share of materials drawn from the target-style variants")
-    illumination: float = Field(0.65, ge=0.0, le=1.0,
+    illumination: float = Field(0.5, ge=0.0, le=1.0,
                                 description="lighting moved towards warm, dim evening light")
-    view_dependent: float = Field(0.65, ge=0.0, le=1.0,
+    view_dependent: float = Field(0.5, ge=0.0, le=1.0,
                                   description="glossy floors, furniture and screens: highlights")
-    sensor: float = Field(0.65, ge=0.0, le=1.0,
+    sensor: float = Field(0.5, ge=0.0, le=1.0,
                           description="more motion blur and noise, drifting exposure and white "
                                       "balance")
-    viewpoint: float = Field(0.65, ge=0.0, le=1.0,
+    viewpoint: float = Field(0.5, ge=0.0, le=1.0,
                              description="close-ups, partial views, low and high cameras")
-    clutter: float = Field(0.65, ge=0.0, le=1.0,
+    clutter: float = Field(0.5, ge=0.0, le=1.0,
                            description="extra objects on the floor that occlude the furniture")
 
 

@@ -19,7 +19,18 @@ synthetic:
   frames_per_sequence: 60
   depth_size: [240, 320]
   color_scale: 2
-  # shift: the defaults of synthetic.shift (see benchmark/data/synthetic/shift.py)
+  # shift: the defaults of synthetic.shift, 0.5 of every factor's full strength, frozen by
+  # `scenecl calibrate` on these scenes (results/calibration/)
+  # realism factors at ScanNet-like magnitudes (README "Realism factors": values and sources)
+  pose_error:            # poses as a reconstruction leaves them (BundleFusion: 1-2 cm ATE)
+    drift_cm: 2.0
+    drift_deg: 0.5
+    jitter_mm: 2.0
+    jitter_deg: 0.1
+  label_filt:            # 2D labels like ScanNet's label-filt: holes at boundaries, unannotated
+    boundary_px: 6.0
+    unannotated: 0.1
+  revisit: 0.25          # the last quarter of a sequence walks back along its path; 0: control
 
 mapping:
   voxel_size: 0.03

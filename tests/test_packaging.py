@@ -26,7 +26,7 @@ from scenecl.benchmark.config import load_config, preset_names
 from scenecl.benchmark.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
-PRESETS = ["scannet", "smoke", "synthetic"]
+PRESETS = ["scannet", "smoke", "synthetic", "synthetic-full"]
 # outputs and caches at the top of a working tree (results/ stays: it must not be shipped)
 TOP_LEVEL_OUTPUTS = shutil.ignore_patterns(
     ".git", ".venv", "build", "dist", "*.egg-info", ".cache", ".pytest_cache", ".ruff_cache",

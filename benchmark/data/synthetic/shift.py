@@ -29,28 +29,17 @@ between views and a majority over views can correct them:
 The strengths do not change which random numbers are drawn, so two settings render the same
 rooms along the same paths and differ only by the factors (paired comparisons in the sweep).
 
-**The default** (``synthetic.shift``'s defaults) is 0.65 of every factor's full strength
-(materials 0.65 × 0.3; "full" is materials 0.3, every other factor 1). It was chosen against
-what the paper reports on real ScanNet, never against an adaptation result: a domain gap of at
-least 8 points (source test split vs the adaptation scenes' test frames, pre-trained network;
-paper 60.7 → 51.5), GT-Pse of at least 90 % on the test frames (paper 93 %), pseudo-labels
-better than the predictions on the test frames with a 95 % CI above 0 (paper +3.4), and a source
-test split of 55–70 %. Measured with the default pre-trained network (source test 66.6 %),
-1-Pred test accuracy / gap / GT-Pse test / 1-Pse − 1-Pred on the test frames (mean over the five
-scenes, bootstrap CI), ``adapt.strategies=[]`` runs of the reference jobs:
-
-=========================================  ======  =====  ======  ======================
-setting                                    1-Pred   gap   GT-Pse  1-Pse − 1-Pred
-=========================================  ======  =====  ======  ======================
-every factor at 0.35 of full               56.4    10.2   88.7    +3.9 [+2.0, +5.8]
-every factor at 0.5 of full                56.7     9.9   87.5    +3.9
-**every factor at 0.65 of full (default)** 53.1    13.4   92.0    +5.9 [+1.6, +9.9]
-every factor at full strength *            32.4    34.2
-=========================================  ======  =====  ======  ======================
-
-\* measured before a fix of the return walk, whose test frames then looked elsewhere. Only the
-default reaches GT-Pse ≥ 90 % (its close-ups and low cameras see more of what the
-adaptation frames mapped); weaker settings leave the gap near the paper's but GT-Pse below 90.
+**The default** (``synthetic.shift``'s defaults) is 0.5 of every factor's full strength
+(materials 0.5 × 0.3; "full" is materials 0.3, every other factor 1), frozen by ``scenecl
+calibrate`` on the dev scenes (``synthetic.seed: 0``) from properties of the data and of the
+pre-trained network only, never from a method's outcome: the candidate strengths 0.35, 0.5, 0.65
+and 0.8, with the benchmark preset's realism factors (pose error, label-filt holes), each run
+without adaptation, and the rule fixed before the runs, the domain gap nearest real ScanNet's
+9.2 points (the paper: 60.7 on the source test split, 51.5 on the adaptation scenes). 0.5 gave
+8.3 (0.35: 10.2; 0.65: 13.5; 0.8: 14.1), within the dev scenes' wide interval of each other.
+What was tried and why is in ``results/calibration/``. An earlier default (0.65) had been chosen
+because it alone reached GT-Pse ≥ 90, with the pseudo-labels' gain among its targets: an outcome
+under study, which a calibration must not use.
 """
 
 from __future__ import annotations

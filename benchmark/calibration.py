@@ -73,7 +73,8 @@ def _scene_means(df: pd.DataFrame, method: str, stream: str, column: str) -> pd.
 def properties(df: pd.DataFrame) -> dict[str, float]:
     """The data's and the pre-trained network's properties from a run's checked metrics, as means
     over scenes (%): source accuracy, 1-Pred on the test frames, the gap, GT-Pse and its
-    coverage and accuracy on mapped pixels."""
+    coverage and accuracy on mapped pixels. No method's outcome (not 1-Pse, not a gain) is
+    among them, so none can steer the choice."""
     source = _scene_means(df, "1-Pred", "pretrain_test", "accuracy")
     target = _scene_means(df, "1-Pred", "test", "accuracy")
     gap = (source - target).dropna()
@@ -86,7 +87,6 @@ def properties(df: pd.DataFrame) -> dict[str, float]:
         "GT-Pse": _scene_means(df, "GT-Pse", "test", "accuracy").mean(),
         "GT-Pse coverage": _scene_means(df, "GT-Pse", "test", "mapped_share").mean(),
         "GT-Pse on mapped": _scene_means(df, "GT-Pse", "test", "mapped_accuracy").mean(),
-        "1-Pse test": _scene_means(df, "1-Pse", "test", "accuracy").mean(),
         "scenes": float(len(gap)),
     }  # fmt: skip
     return {k: float(v) for k, v in out.items()}
@@ -137,7 +137,7 @@ def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
     from scenecl.benchmark.report.tables import markdown_table
 
     cols = ["source accuracy", "1-Pred test", "domain gap", "GT-Pse", "GT-Pse coverage",
-            "GT-Pse on mapped", "1-Pse test", "unlabelled"]
+            "GT-Pse on mapped", "unlabelled"]
 
     def pct(v) -> str:
         return "–" if not np.isfinite(v) else f"{v:.1f}"
@@ -150,8 +150,7 @@ def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
              f"{int(r['scenes'])}"]
             for _, r in summary.iterrows()]
     scannet = ["ScanNet (paper)", pct(SCANNET["source accuracy"]), pct(51.5),
-               pct(SCANNET["domain gap"]), "–", pct(SCANNET["GT-Pse"]), "–", "–", pct(54.9), "–",
-               "5"]
+               pct(SCANNET["domain gap"]), "–", pct(SCANNET["GT-Pse"]), "–", "–", "–", "5"]
     header = ["Strength", *cols[:3], "gap 95% CI", *cols[3:], "n"]
     lo, hi = SOURCE_RANGE
     return (

@@ -121,12 +121,18 @@ def check_sqlite_store(path: Path) -> None:
     if not path.is_file() or path.stat().st_size == 0:
         return
     try:
-        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+        # read-write, so that SQLite can roll back the journal a killed writer left; a store
+        # another run is writing is waited for as MLflow would
+        with contextlib.closing(sqlite3.connect(path, timeout=WAIT_S)) as db:
             tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = "
                                                "'table'")}
             check = db.execute("PRAGMA quick_check").fetchone()[0]
             version = (db.execute("SELECT version_num FROM alembic_version").fetchone()
                        if "alembic_version" in tables else None)
+    except sqlite3.OperationalError as e:
+        if not any(w in str(e) for w in ("malformed", "not a database")):
+            return  # busy, locked or read-only: not damage; MLflow says what it is
+        raise _unusable_store(path, f"is damaged or not a database ({e})") from None
     except sqlite3.DatabaseError as e:  # not a database, or torn where its header is
         raise _unusable_store(path, f"is damaged or not a database ({e})") from None
     if check != "ok":
@@ -134,6 +140,8 @@ def check_sqlite_store(path: Path) -> None:
     if tables and ("experiments" not in tables or version is None):
         raise _unusable_store(path, "is another program's database, not an MLflow store "
                               f"(its tables: {', '.join(sorted(tables)[:5])})")
+    if version is None:  # a database without tables yet: MLflow makes them
+        return
     import mlflow
     import mlflow.store
     from alembic.script import ScriptDirectory

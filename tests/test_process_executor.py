@@ -95,7 +95,8 @@ def test_two_workers_give_the_lines_of_one_job_at_a_time(smoke_cfg, tmp_path, sm
     assert {r.data.tags["scenecl.job"] for r in runs} >= {p.stem for p in records}
     assert {r.info.status for r in runs} == {"FINISHED"}
     # the workers logged each job's training curve into the run the driver started
-    finetune = next(r for r in runs if r.data.tags["scenecl.job"].startswith("finetune__"))
+    finetune = next(r for r in runs if r.data.tags["scenecl.job"].startswith("finetune__")
+                    and "/" not in r.data.tags["scenecl.job"])  # not its labelling's run
     assert "Loss_Epoch/train_phase/train_stream" in finetune.data.metrics
 
 

@@ -346,7 +346,8 @@ def test_a_full_disk_stops_the_run_in_one_line_and_the_rerun_resumes(cfg_file, t
 
 def finished_jobs(db: Path) -> set[tuple[str, str]]:
     """(run name, job) of the finished job runs in the SQLite store ``db`` (read afresh: this
-    process's MLflow keeps its connections to a store's file)."""
+    process's MLflow keeps its connections to a store's file); not their labellings' runs
+    (``<job>/pse:...``)."""
     import sqlite3
 
     with contextlib.closing(sqlite3.connect(db)) as con:
@@ -355,7 +356,8 @@ def finished_jobs(db: Path) -> set[tuple[str, str]]:
             " JOIN tags k ON k.run_uuid = runs.run_uuid AND k.key = 'scenecl.kind'"
             " JOIN tags j ON j.run_uuid = runs.run_uuid AND j.key = 'scenecl.job'"
             " JOIN tags n ON n.run_uuid = runs.run_uuid AND n.key = 'scenecl.run_name'"
-            " WHERE k.value = 'job' AND runs.status = 'FINISHED'"))
+            " WHERE k.value = 'job' AND runs.status = 'FINISHED'"
+            " AND j.value NOT LIKE '%/%'"))
 
 
 def test_a_damaged_store_is_one_line_and_a_fresh_one_gets_the_finished_jobs(cfg_file, capsys):

@@ -143,3 +143,4 @@ executor:
   gpus_per_job: 0.0
   max_retries: 2
   on_error: stop
+  wait_timeout_s: 30.0

@@ -273,6 +273,7 @@ class RayExecutor:
         r, ray = self.runner, self.ray
         pending = {ref: job for job, ref in refs.items()}
         failed: dict[Job, str] = {}
+        deferred: list[Job] = []  # failed through the job they start from: said after that one
         try:
             r.link_pretraining([Path(p) for p in self._get(pretrained, "prepare")])
             with Progress(total=len(refs), desc=f"run {r.run_name} (ray)", unit="job") as bar:
@@ -285,10 +286,15 @@ class RayExecutor:
                     try:
                         run_id, node, result = self._get(ready[0], job.id)
                     except JobError as e:
-                        r.job_failed(job, e, failed)
+                        if e.job != job.id:  # its input's error, which may come back first
+                            deferred.append(job)
+                        else:
+                            r.job_failed(job, e, failed)
                         continue
                     r.record_job(job, run_id, r.job_tags(job), result)
                     bar.write(f"{job.id}: done on {node}")
+            for job in deferred:
+                r.after_failure(job, failed)
         except BaseException:
             for ref in pending:
                 ray.cancel(ref, force=True)

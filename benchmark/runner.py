@@ -20,14 +20,19 @@ import logging
 import os
 import socket
 import time
+from collections import Counter
 from pathlib import Path
 
 import yaml
 
 from scenecl.benchmark.config import EXECUTION_SECTIONS, Config, load_config, save_config
 from scenecl.benchmark.errors import DiskFullError, JobFailedError, UserError
+from scenecl.benchmark.executors import Executor, JobTask, WorkerLost
+from scenecl.benchmark.executors.inline import InlineExecutor
+from scenecl.benchmark.executors.local import LocalExecutor, local_workers
+from scenecl.benchmark.executors.ray import RayExecutor, check_address, import_ray
+from scenecl.benchmark.executors.worker import JobError
 from scenecl.benchmark.files import (
-    HOST,
     atomic_open,
     save_npz_atomic,
     sweep_temp_files,
@@ -35,14 +40,7 @@ from scenecl.benchmark.files import (
     write_text_atomic,
 )
 from scenecl.benchmark.path_names import check_name
-from scenecl.benchmark.pipeline.job import (
-    Job,
-    JobInputs,
-    JobOutputs,
-    JobResult,
-    dependency,
-    plan,
-)
+from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, plan
 from scenecl.benchmark.pipeline.measurement import (
     COLUMNS,
     PRED,
@@ -50,6 +48,8 @@ from scenecl.benchmark.pipeline.measurement import (
     TIMINGS_FILE,
     Measurement,
 )
+from scenecl.benchmark.pipeline.prepare import timed
+from scenecl.benchmark.progress import Progress
 from scenecl.benchmark.provenance import stage_times, write_provenance
 from scenecl.benchmark.tracking import (
     Tracker,
@@ -59,7 +59,6 @@ from scenecl.benchmark.tracking import (
     measurement_metrics,
     tracking_uri,
 )
-from scenecl.benchmark.worker import JobError
 from scenecl.strategies.spec import StrategySpec, resolve_all
 
 log = logging.getLogger(__name__)
@@ -70,8 +69,6 @@ RUN_PARAMS = ("strategy", "round", "seed", "scene", "selection")
 def cli(args) -> int:
     cfg, run_name, specs = check_run(args)
     if cfg.executor.kind == "ray":
-        from scenecl.benchmark.ray_executor import check_address, import_ray
-
         import_ray()  # installed?
         check_address(cfg.executor.address, cfg.executor.wait_timeout_s)
     uri = tracking_uri(cfg, args.tracking_uri)
@@ -231,15 +228,12 @@ class Runner:
                 todo = [j for j in self.jobs if not self.done(j)]
                 log.info("run %s: %d jobs, %d to do", self.run_name, len(self.jobs), len(todo))
                 self.tracker.log_config(self.results_dir / "config.yaml")
-                if todo and self.cfg.executor.kind == "ray":
-                    from scenecl.benchmark.ray_executor import RayExecutor
-
-                    with timed(self.seconds, "jobs"):  # on Ray: the data and pre-training task too
-                        RayExecutor(self).run(todo)
-                elif todo:
-                    self._prepare()
-                    with timed(self.seconds, "jobs"):
-                        self._run_locally(todo)
+                if todo:
+                    with timed(self.seconds, "jobs"), self._executor() as executor:
+                        # on Ray the data and pre-training are a task: their time is the jobs'
+                        self.link_pretraining(executor.prepare(self.seconds))
+                        self.nodes = executor.nodes()
+                        self.run_jobs(executor, todo)
                 else:
                     print(f"run {self.run_name}: all {len(self.jobs)} jobs finished earlier "
                           "(--force redoes)")
@@ -296,11 +290,15 @@ class Runner:
         self.headline = headline(report.table)
         return report.files
 
-    def _prepare(self) -> None:
-        from scenecl.benchmark.device import configure_threads
-
-        configure_threads()
-        self.link_pretraining(prepare_run(self.cfg, self.seconds))
+    def _executor(self) -> Executor:
+        """Where the jobs run (``executor.kind``, ``executor.workers``): on Ray, in worker
+        processes side by side, or one after another in this process."""
+        if self.cfg.executor.kind == "ray":
+            return RayExecutor(self.cfg, self.run_name, self.tracking_uri)
+        workers = local_workers(self.cfg)
+        if workers > 1:
+            return LocalExecutor(self.cfg, workers)
+        return InlineExecutor(self.cfg, self.tracker)
 
     def link_pretraining(self, pretrained: list[Path]) -> None:
         """Tag the run with the MLflow runs that trained its networks."""
@@ -312,7 +310,7 @@ class Runner:
     def inputs(self, job: Job) -> JobInputs:
         """The job's input checkpoints: the one it starts from, and the scene memories that
         earlier jobs of its chain kept (sequential replay)."""
-        prev = dependency(self.cfg, self.specs, job)
+        prev = self.jobs.after[job]
         memory = []
         spec = self.specs.get(job.strategy)
         if spec is not None and spec.needs_memory and self.cfg.protocol == "sequential":
@@ -331,49 +329,79 @@ class Runner:
         return {**job.tags, "protocol": self.cfg.protocol, "run": self.run_name, "kind": PRED,
                 "selection": selections[0]}
 
-    def _run_locally(self, todo: list[Job]) -> None:
-        """The jobs on this machine: side by side in worker processes, or one after another in
-        this one (``executor.workers``); each with ``cpus_per_job`` threads either way."""
-        from scenecl.benchmark.process_executor import ProcessExecutor, local_workers
-
-        workers = local_workers(self.cfg)
-        if workers > 1:
-            ProcessExecutor(self, workers).run(todo)
-        else:
-            self._run_here(todo)
-
-    def _run_here(self, todo: list[Job]) -> None:
-        """Run the jobs one after another in this process (in plan order: each after the job
-        it starts from)."""
-        from scenecl.benchmark.data.frames import FrameStore
-        from scenecl.benchmark.device import configure_threads, resolve_device
-        from scenecl.benchmark.pipeline.job import JobEnv, run_job
-        from scenecl.benchmark.progress import Progress
-        from scenecl.benchmark.tracking import make_avalanche_logger
-
-        configure_threads(self.cfg.executor.cpus_per_job)
-        env = JobEnv(device=resolve_device(self.cfg.device), frames=FrameStore(self.cfg))
+    def run_jobs(self, executor: Executor, todo: list[Job]) -> None:
+        """The job lifecycle, the same on every executor. A job is started (its MLflow run
+        opened here) once the job it starts from has finished and the executor has a slot; it
+        ends recorded, or failed (its run FAILED; then the run stops, or goes on without the
+        jobs that start from it: ``on_error``), or, when its worker died, is started again up
+        to ``max_retries`` times. Ctrl-C, SIGTERM or a full disk stop every job at once, their
+        runs KILLED; a rerun redoes them."""
+        waiting, running = list(todo), {}  # running: job → (MLflow run id, tags)
         failed: dict[Job, str] = {}
-        for job in Progress(todo, desc=f"run {self.run_name}", unit="job"):
+        tries: Counter[Job] = Counter()
+        with Progress(total=len(todo), desc=f"run {self.run_name}{executor.label}",
+                      unit="job") as bar:
+            try:
+                while waiting or running:
+                    self._start_ready(executor, waiting, running, failed, bar)
+                    for job, outcome in executor.collect():
+                        run_id, tags = running.pop(job)
+                        if isinstance(outcome, WorkerLost):
+                            self._worker_lost(job, run_id, outcome, tries, waiting, failed)
+                            if job in waiting:
+                                continue
+                        elif isinstance(outcome, DiskFullError):
+                            self.fail_job(run_id, "FAILED", error="disk full")
+                            raise outcome
+                        elif isinstance(outcome, JobError):
+                            self.fail_job(run_id, "FAILED", error=outcome.error,
+                                          node=outcome.node)
+                            self.job_failed(job, outcome, failed)
+                        else:
+                            self.record_job(job, run_id, tags, outcome.result, outcome.node)
+                            if executor.names_nodes:
+                                bar.write(f"{job.id}: done on {outcome.node}")
+                        bar.update()
+            except BaseException:
+                executor.cancel()
+                for run_id, _ in running.values():
+                    self.fail_job(run_id, "KILLED", error="interrupted")
+                raise
+        self.raise_failures(failed)
+
+    def _start_ready(self, executor: Executor, waiting: list[Job], running: dict,
+                     failed: dict[Job, str], bar) -> None:
+        """Submit the waiting jobs whose input has finished, in plan order, while the executor
+        has a free slot (so a job's MLflow run is RUNNING only while the job runs)."""
+        for job in list(waiting):
+            if len(running) >= executor.slots:
+                return
+            prev = self.jobs.after[job]
+            if prev in running or prev in waiting:
+                continue
+            waiting.remove(job)
             if self.after_failure(job, failed):
+                bar.update()
                 continue
             run_id, tags = self.start_job(job)
-            env.loggers = [make_avalanche_logger(self.tracker, run_id)]
-            try:
-                result = run_job(self.cfg, job, self.inputs(job), self.outputs(job), env)
-            except KeyboardInterrupt:
-                self.fail_job(run_id, "KILLED", error="interrupted")
-                raise
-            except DiskFullError:  # the machine's fault, not the job's: one line, then resume
-                self.fail_job(run_id, "FAILED", error="disk full", node=HOST)
-                raise
-            except Exception as e:
-                failure = JobError.caught(job.id, HOST, e)
-                self.fail_job(run_id, "FAILED", error=failure.error, node=HOST)
-                self.job_failed(job, failure, failed)
-                continue
-            self.record_job(job, run_id, tags, result)
-        self.raise_failures(failed)
+            executor.submit(JobTask(self.cfg, self.run_name, self.tracking_uri, job,
+                                    self.inputs(job), self.outputs(job), run_id))
+            running[job] = run_id, tags
+
+    def _worker_lost(self, job: Job, run_id: str, lost: WorkerLost, tries: Counter[Job],
+                     waiting: list[Job], failed: dict[Job, str]) -> None:
+        """A job whose worker died: its run FAILED, and the job waits first in line for
+        another try, or, after ``max_retries`` of them, has failed."""
+        tries[job] += 1
+        most = self.cfg.executor.max_retries + 1
+        error = f"{lost.error} (try {tries[job]} of {most})"
+        self.fail_job(run_id, "FAILED", error=error, node=lost.node)
+        if tries[job] < most:
+            log.warning("job %s is run again: %s", job.id, error)
+            waiting.insert(0, job)
+        else:
+            self.job_failed(job, JobError(job.id, lost.node, f"{error}: out of memory, or "
+                                          "killed?"), failed)
 
     def job_failed(self, job: Job, e: JobError, failed: dict[Job, str]) -> None:
         """A job that raised, the same on every executor: its traceback into
@@ -396,7 +424,7 @@ class Runner:
     def after_failure(self, job: Job, failed: dict[Job, str]) -> bool:
         """A job that starts from a failed job's checkpoint is not run (``on_error: continue``);
         True when ``job`` is one."""
-        prev = dependency(self.cfg, self.specs, job)
+        prev = self.jobs.after[job]
         if prev in failed:
             failed[job] = f"not run: it starts from {prev.id}, which failed"
             log.error("job %s %s", job.id, failed[job])
@@ -430,9 +458,10 @@ class Runner:
         with contextlib.suppress(TrackingError):
             self.tracker.fail_run(run_id, status, **tags)
 
-    def record_job(self, job: Job, run_id: str, tags: dict, result: JobResult) -> None:
+    def record_job(self, job: Job, run_id: str, tags: dict, result: JobResult,
+                   node: str | None = None) -> None:
         """Keep what a finished job returned: figure data, its record (first, whatever MLflow
-        does next), then its MLflow run."""
+        does next), then its MLflow run (with the ``node`` it ran on)."""
         self._save_figure_data(job, result.figures)
         rows = [m.row(run=self.run_name, protocol=self.cfg.protocol, job=job.id, seed=job.seed,
                       scene=job.scene) for m in result.measurements]
@@ -441,6 +470,8 @@ class Runner:
                   "tracked": False}
         write_json_atomic(self.record_path(job), record)
         self.log_path(job).unlink(missing_ok=True)  # an earlier failure's, now fixed
+        if node is not None:
+            self.tracker.tag_run(run_id, node=node)
         self._track(job, run_id, tags, result, record)
 
     def _track(self, job: Job, run_id: str, tags: dict, result: JobResult, record: dict) -> None:
@@ -532,34 +563,6 @@ class Runner:
             write_sequential(self.cfg, self.specs, rows, self.results_dir / "sequential.csv")
         print(f"results: {path}")
         return path
-
-
-def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> list[Path]:
-    """What every job needs, before the first: the data (generated if synthetic), every scene's
-    split, the pre-trained networks (each trained if not cached; one per seed with
-    ``pretrain.per_seed``). Returns their paths; ``seconds`` gets the wall time of ``data`` and
-    ``pre-training``."""
-    from scenecl.benchmark.data.prepare import ensure_dataset
-    from scenecl.benchmark.data.splits import adaptation_split
-    from scenecl.benchmark.pretrain import ensure_pretrained, network_seeds
-
-    seconds = {} if seconds is None else seconds
-    with timed(seconds, "data"):
-        ensure_dataset(cfg)
-        for scene in cfg.data.scenes:
-            adaptation_split(cfg, scene)
-    with timed(seconds, "pre-training"):
-        return [ensure_pretrained(cfg, seed=s) for s in network_seeds(cfg)]
-
-
-@contextlib.contextmanager
-def timed(seconds: dict[str, float], stage: str):
-    """Put the block's wall time in ``seconds[stage]`` (a stage of the run)."""
-    start = time.perf_counter()
-    try:
-        yield
-    finally:
-        seconds[stage] = time.perf_counter() - start
 
 
 SEQUENTIAL_COLUMNS = [

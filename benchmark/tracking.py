@@ -395,11 +395,16 @@ class Tracker:
     def end_run(self, run_id: str, status: str = "FINISHED") -> None:
         self._retry("close a run", self.client.set_terminated, run_id, status=status)
 
+    def tag_run(self, run_id: str, **tags: str) -> None:
+        """``scenecl.*`` tags on a run: where its job ran (``node``), what went wrong
+        (``error``)."""
+        for k, v in tags.items():
+            self._retry("tag the run", self.client.set_tag, run_id, f"scenecl.{k}", v[:5000])
+
     def fail_run(self, run_id: str, status: str, **tags: str) -> None:
         """End a job's run that did not finish, with what went wrong as ``scenecl.*`` tags
         (``error``, ``node``)."""
-        for k, v in tags.items():
-            self._retry("tag the run", self.client.set_tag, run_id, f"scenecl.{k}", v[:5000])
+        self.tag_run(run_id, **tags)
         self.end_run(run_id, status)
 
     def end(self, status: str = "FINISHED") -> None:

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from scenecl.benchmark import allocator
-from scenecl.benchmark.worker import WORKER_ENV
+from scenecl.benchmark.executors.worker import WORKER_ENV
 
 MiB = 2**20
 

@@ -211,7 +211,7 @@ def test_a_sequence_of_jobs_runs_in_order_and_as_one_job_at_a_time(smoke_cfg, tm
 def test_the_default_workers_fit_the_cores_and_the_memory(smoke_cfg, monkeypatch):
     import psutil
 
-    from scenecl.benchmark.process_executor import local_workers
+    from scenecl.benchmark.executors.local import local_workers
 
     cfg = smoke_cfg.model_copy(update={"device": "cpu", "executor": smoke_cfg.executor.model_copy(
         update={"workers": None, "memory_per_job_gb": 3.0})})

@@ -35,10 +35,11 @@ def _noop(*args) -> None:
 
 
 def run(args) -> int:
-    from scenecl.benchmark.ray_executor import import_ray
-    from scenecl.benchmark.runner import Runner, prepare_run
+    from scenecl.benchmark.executors.ray import import_ray
+    from scenecl.benchmark.executors.worker import WORKER_ENV
+    from scenecl.benchmark.pipeline.prepare import prepare_run
+    from scenecl.benchmark.runner import Runner
     from scenecl.benchmark.tracking import default_tracking_uri
-    from scenecl.benchmark.worker import WORKER_ENV
     from scenecl.strategies.spec import resolve_all
 
     ray = import_ray()

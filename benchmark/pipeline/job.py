@@ -58,7 +58,16 @@ class Job:
         return (self.seed * 1_000_003 + zlib.crc32(self.id.encode())) % 2**31
 
 
-def plan(cfg: Config, specs: dict[str, StrategySpec]) -> list[Job]:
+class Plan(list[Job]):
+    """The jobs of a run, each after the job it starts from, and that job: ``after[job]``
+    (None: the pre-trained network), computed once here for the executors and the records."""
+
+    def __init__(self, jobs: list[Job], after: dict[Job, Job | None]):
+        super().__init__(jobs)
+        self.after = after
+
+
+def plan(cfg: Config, specs: dict[str, StrategySpec]) -> Plan:
     """All jobs, each after the job it starts from (:func:`dependency`). Per seed: the reference
     job of every scene, then the adaptation jobs."""
     jobs = []
@@ -71,7 +80,7 @@ def plan(cfg: Config, specs: dict[str, StrategySpec]) -> list[Job]:
             pairs = [(scene, s) for s in specs for scene in scenes]
         for scene, s in pairs:
             jobs += [Job(s, scene, r, seed) for r in range(1, specs[s].rounds(cfg) + 1)]
-    return jobs
+    return Plan(jobs, {job: dependency(cfg, specs, job) for job in jobs})
 
 
 def dependency(cfg: Config, specs: dict[str, StrategySpec], job: Job) -> Job | None:

@@ -1,22 +1,16 @@
-"""The Ray executor (``scenecl run --executor ray``): the plan as a DAG of Ray tasks.
+"""The Ray executor (``scenecl run --executor ray``): jobs as Ray tasks on a cluster.
 
-Pre-training (with the data and splits) is the first task; each job is a task that takes the
-ObjectRef of the task it starts from (:func:`~scenecl.benchmark.pipeline.job.dependency`) as an
-argument, so Ray runs it once that one has finished, on whichever node has the resources
+Pre-training (with the data and splits) is the first task; then each job is a task, submitted
+once the job it starts from has finished, that Ray places on whichever node has the resources
 (``executor.cpus_per_job``, ``gpus_per_job``: Ray sets ``CUDA_VISIBLE_DEVICES`` and
 ``device: auto`` picks the worker's GPU). Only files are shared between jobs, so every node
-must see the run's storage (:func:`check_storage`).
-
-The driver keeps every guarantee of the local executor: it alone writes job records,
-``metrics.csv`` and the report (:class:`~scenecl.benchmark.runner.Runner`); a job whose worker
-process died is run again from its start (``max_retries``); a job that raised is not retried:
-its MLflow run is FAILED with the error and the node, and the run stops or goes on
-(``on_error``). A job reads the config's relative paths from the driver's working directory.
+must see the run's storage (:func:`check_storage`). Ray does not retry a task itself: a worker
+that died comes back :class:`~.base.WorkerLost`, and the runner runs the job again as on every
+executor. A job reads the config's relative paths from the driver's working directory.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import secrets
@@ -27,10 +21,14 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.errors import DiskFullError, UserError
+from scenecl.benchmark.device import configure_threads, resolve_device
+from scenecl.benchmark.errors import DiskFullError, JobFailedError, UserError
+from scenecl.benchmark.executors.base import Finished, JobTask, Outcome, WorkerLost
+from scenecl.benchmark.executors.worker import WORKER_ENV, JobError, execute, worker_state
 from scenecl.benchmark.files import HOST
-from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, dependency
-from scenecl.benchmark.worker import WORKER_ENV, JobError, job_env, worker_state
+from scenecl.benchmark.pipeline.job import Job, JobResult
+from scenecl.benchmark.pipeline.prepare import prepare_run
+from scenecl.benchmark.provenance import machine
 
 log = logging.getLogger(__name__)
 
@@ -70,8 +68,6 @@ def _enter(project: str, cfg: Config) -> str:
     """Run in the driver's working directory, with the job's threads; returns the node name."""
     import ray
 
-    from scenecl.benchmark.device import configure_threads
-
     try:
         os.chdir(project)
     except OSError:
@@ -82,46 +78,20 @@ def _enter(project: str, cfg: Config) -> str:
 
 
 def prepare_task(cfg: Config, project: str) -> list[str]:
-    """The data, splits and pre-trained networks (:func:`~scenecl.benchmark.runner.prepare_run`)."""
-    from scenecl.benchmark.runner import prepare_run
-
+    """The data, splits and pre-trained networks (:func:`~scenecl.benchmark.pipeline.prepare.
+    prepare_run`)."""
     _enter(project, cfg)
     return [str(p) for p in prepare_run(cfg)]
 
 
-def job_task(cfg: Config, project: str, run_name: str, uri: str, job: Job, inputs: JobInputs,
-             outputs: JobOutputs, tags: dict, params: dict, pretrained: str, *after: str
-             ) -> tuple[str, tuple[str, str, JobResult]]:
-    """Run one job in its own MLflow run (``tags`` and ``params`` from the runner's
-    ``job_tags`` and ``run_params``); ``pretrained`` and ``after`` (the job it starts from) are
-    ObjectRefs, resolved by Ray first. Returns two objects: the job's id, which its
-    dependents wait for, and (MLflow run id, node, result), which the driver records."""
-    from scenecl.benchmark.pipeline.job import run_job
-
-    node = _enter(project, cfg)
-    _, tracker = worker_state(cfg, run_name, uri)
-    run_id = tracker.start_run(job.id, tags, params=params)
-    tracker.client.set_tag(run_id, "scenecl.node", node)
-    env = job_env(cfg, run_name, uri, run_id)
-    try:
-        result = run_job(cfg, job, inputs, outputs, env)
-    except DiskFullError:  # the node's fault, not the job's: the driver says it in one line
-        with contextlib.suppress(Exception):
-            tracker.fail_run(run_id, "FAILED", error="disk full")
-        raise
-    except Exception as e:
-        failure = JobError.caught(job.id, node, e)
-        with contextlib.suppress(Exception):  # a tracking failure: the job's error matters more
-            tracker.fail_run(run_id, "FAILED", error=failure.error)
-        raise failure from None
-    return job.id, (run_id, node, result)
+def job_task(task: JobTask, project: str) -> tuple[str, JobResult]:
+    """Run one job into the MLflow run the driver opened; returns the node and the result."""
+    node = _enter(project, task.cfg)
+    return node, execute(task, node, *worker_state(task.cfg, task.run_name, task.tracking_uri))
 
 
 def machine_task(cfg: Config, project: str) -> dict:
     """On one node: its machine as a job's worker sees it (threads, device) for provenance."""
-    from scenecl.benchmark.device import resolve_device
-    from scenecl.benchmark.provenance import machine
-
     _enter(project, cfg)
     return machine(resolve_device(cfg.device))
 
@@ -193,13 +163,20 @@ def check_tracking(uri: str, nodes: list[dict]) -> None:
 
 
 class RayExecutor:
-    """Run a :class:`~scenecl.benchmark.runner.Runner`'s jobs as Ray tasks."""
+    """Runs jobs as Ray tasks on the cluster at ``executor.address`` (or a new one here)."""
 
-    def __init__(self, runner):
-        self.runner = runner
-        self.cfg = runner.cfg
+    label, names_nodes = " (ray)", True
+
+    def __init__(self, cfg: Config, run_name: str, tracking_uri: str):
+        self.cfg = cfg
+        self.run_name = run_name
+        self.tracking_uri = tracking_uri
         self.ray = import_ray()
         self.owns_connection = False
+        self.project = os.getcwd()
+        self.slots = 0
+        self._nodes: list[dict] = []
+        self.running: dict = {}  # ObjectRef -> Job
 
     def connect(self) -> list[dict]:
         """Join (or start) the cluster; returns its live nodes."""
@@ -228,81 +205,83 @@ class RayExecutor:
               f"CPUs, {ray.cluster_resources().get('GPU', 0):g} GPUs", flush=True)
         return nodes
 
-    def run(self, todo: list[Job]) -> None:
+    def __enter__(self) -> RayExecutor:
         try:
-            self._run(todo)
-        finally:
-            if self.owns_connection:
-                self.ray.shutdown()
+            self._start()
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
 
-    def _run(self, todo: list[Job]) -> None:
-        r, ray, ex = self.runner, self.ray, self.cfg.executor
+    def __exit__(self, *exc) -> None:
+        if self.owns_connection:
+            self.ray.shutdown()
+            self.owns_connection = False
+
+    def _start(self) -> None:
+        """Connect, check that the cluster can run the jobs, and find its slots."""
+        ray, ex = self.ray, self.cfg.executor
         nodes = self.connect()
-        check_tracking(r.tracking_uri, nodes)
-        check_storage(ray, nodes, storage_roots(self.cfg, r.run_name))
+        check_tracking(self.tracking_uri, nodes)
+        check_storage(ray, nodes, storage_roots(self.cfg, self.run_name))
         need = {"CPU": ex.cpus_per_job, "GPU": ex.gpus_per_job}
         biggest = {k: max(n["Resources"].get(k, 0) for n in nodes) for k in need}
         if any(need[k] > biggest[k] for k in need):
             raise UserError(f"no Ray node has {need} for a job (the largest has {biggest}): "
                             "lower executor.cpus_per_job / gpus_per_job")
-        opts = {"num_cpus": ex.cpus_per_job, "num_gpus": ex.gpus_per_job}
-        project = os.getcwd()
         fit = [n for n in nodes if all(n["Resources"].get(k, 0) >= need[k] for k in need)]
-        machine = ray.remote(machine_task)
-        r.nodes = ray.get([machine.options(scheduling_strategy=s, **opts).remote(
-            self.cfg, project) for s in pinned(fit).values()], timeout=120)
-        pretrained = ray.remote(prepare_task).options(
-            name="prepare", max_retries=ex.max_retries, **opts).remote(self.cfg, project)
-        task = ray.remote(job_task)
-        opts |= {"max_retries": ex.max_retries, "retry_exceptions": False, "num_returns": 2}
-        done: dict[Job, object] = {}  # job → the ref its dependents wait for
-        results: dict[Job, object] = {}
-        for job in todo:  # plan order: a job's dependency is submitted before it
-            prev = dependency(self.cfg, r.specs, job)
-            after = [done[prev]] if prev in done else []
-            done[job], results[job] = task.options(name=job.id, **opts).remote(
-                self.cfg, project, r.run_name, r.tracking_uri, job, r.inputs(job),
-                r.outputs(job), r.job_tags(job), r.run_params(r.job_tags(job)), pretrained,
-                *after)
-        self._collect(pretrained, results)
+        # jobs submitted beyond these would wait in Ray's queue with their MLflow runs open
+        self.slots = sum(int(min(n["Resources"].get(k, 0) // v for k, v in need.items() if v))
+                         for n in fit)
+        task = ray.remote(machine_task)
+        self._nodes = ray.get([task.options(scheduling_strategy=s, **self._resources()).remote(
+            self.cfg, self.project) for s in pinned(fit).values()], timeout=120)
 
-    def _collect(self, pretrained, refs: dict) -> None:
-        """Record each job as it finishes; on a failure stop, or go on (``on_error``)."""
-        from scenecl.benchmark.progress import Progress
+    def _resources(self) -> dict:
+        ex = self.cfg.executor
+        return {"num_cpus": ex.cpus_per_job, "num_gpus": ex.gpus_per_job}
 
-        r, ray = self.runner, self.ray
-        pending = {ref: job for job, ref in refs.items()}
-        failed: dict[Job, str] = {}
-        deferred: list[Job] = []  # failed through the job they start from: said after that one
+    def prepare(self, seconds: dict[str, float]) -> list[Path]:
+        ref = self.ray.remote(prepare_task).options(
+            name="prepare", max_retries=self.cfg.executor.max_retries,
+            **self._resources()).remote(self.cfg, self.project)
+        self.running[ref] = None
         try:
-            r.link_pretraining([Path(p) for p in self._get(pretrained, "prepare")])
-            with Progress(total=len(refs), desc=f"run {r.run_name} (ray)", unit="job") as bar:
-                while pending:
-                    ready, _ = ray.wait(list(pending), num_returns=1)
-                    job = pending.pop(ready[0])
-                    bar.update()
-                    if r.after_failure(job, failed):
-                        continue
-                    try:
-                        run_id, node, result = self._get(ready[0], job.id)
-                    except JobError as e:
-                        if e.job != job.id:  # its input's error, which may come back first
-                            deferred.append(job)
-                        else:
-                            r.job_failed(job, e, failed)
-                        continue
-                    r.record_job(job, run_id, r.job_tags(job), result)
-                    bar.write(f"{job.id}: done on {node}")
-            for job in deferred:
-                r.after_failure(job, failed)
-        except BaseException:
-            for ref in pending:
-                ray.cancel(ref, force=True)
-            raise
-        r.raise_failures(failed)
+            return [Path(p) for p in self._get(ref, "prepare")]
+        except WorkerLostError as e:
+            raise JobFailedError(f"the data and pre-training task: {e.lost.error}; rerun the "
+                                 "same command") from None
+        except JobError as e:
+            raise JobFailedError(f"{e}; fix the cause and rerun the same command",
+                                 e.trace) from None
+        finally:
+            self.running.pop(ref, None)
+
+    def nodes(self) -> list[dict]:
+        return self._nodes
+
+    def submit(self, task: JobTask) -> None:
+        ref = self.ray.remote(job_task).options(
+            name=task.job.id, max_retries=0, **self._resources()).remote(task, self.project)
+        self.running[ref] = task.job
+
+    def collect(self) -> list[tuple[Job, Outcome]]:
+        ready, _ = self.ray.wait(list(self.running), num_returns=1)
+        job = self.running.pop(ready[0])
+        try:
+            node, result = self._get(ready[0], job.id)
+        except (JobError, DiskFullError, WorkerLostError) as e:
+            return [(job, e.lost if isinstance(e, WorkerLostError) else e)]
+        return [(job, Finished(result, node))]
+
+    def cancel(self) -> None:
+        for ref in self.running:
+            self.ray.cancel(ref, force=True)
+        self.running.clear()
 
     def _get(self, ref, what: str):
-        """A task's value; its JobError, or a task that died every try, as a JobError."""
+        """A task's value; its JobError or UserError as itself; a task that died as a
+        :class:`WorkerLostError`."""
         from ray.exceptions import RayError, RayTaskError
 
         try:
@@ -313,5 +292,14 @@ class RayExecutor:
                 raise cause from None
             raise JobError(what, "?", f"{type(cause).__name__ if cause else 'RayTaskError'}: "
                            f"{cause or e}", str(e)) from None
-        except RayError as e:  # the worker died more often than max_retries allows
-            raise JobError(what, "?", f"{type(e).__name__}: {str(e).splitlines()[0]}") from None
+        except RayError as e:  # the worker or its node died
+            raise WorkerLostError(WorkerLost("?", f"its Ray worker died ({type(e).__name__}: "
+                                             f"{str(e).splitlines()[0]})")) from None
+
+
+class WorkerLostError(Exception):
+    """:meth:`RayExecutor._get`'s way to say that a task's worker died."""
+
+    def __init__(self, lost: WorkerLost):
+        super().__init__(lost.error)
+        self.lost = lost

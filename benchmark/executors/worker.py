@@ -1,13 +1,21 @@
-"""What a worker process (the local executor's or a Ray worker) keeps between its jobs, and how
-it reports a job that raised."""
+"""A job as a worker runs it, the same on every executor (this process, a worker process, a Ray
+worker): what a worker keeps between its jobs, and how it reports a job that raised."""
 
 from __future__ import annotations
 
 import traceback
+from typing import TYPE_CHECKING
 
 from scenecl.benchmark.allocator import MALLOC_ENV
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.data.frames import FrameStore
+from scenecl.benchmark.device import resolve_device
+from scenecl.benchmark.errors import DiskFullError, UserError
+from scenecl.benchmark.pipeline.job import JobEnv, JobResult, run_job
+from scenecl.benchmark.tracking import Tracker, local_artifacts, make_avalanche_logger
+
+if TYPE_CHECKING:
+    from scenecl.benchmark.executors.base import JobTask
 
 # the jobs' own progress bars stay quiet on the workers: the driver shows one bar over jobs;
 # their malloc keeps freed memory for the next training step
@@ -16,12 +24,9 @@ WORKER_ENV = {"TQDM_DISABLE": "1", **MALLOC_ENV}
 _STATE: dict = {}  # per process: the frame store and MLflow tracker of its run
 
 
-def worker_state(cfg: Config, run_name: str, uri: str):
+def worker_state(cfg: Config, run_name: str, uri: str) -> tuple[FrameStore, Tracker]:
     """The process's frame store (memoised frames) and MLflow tracker for jobs of this run and
     config, made by its first such job and reused by the next."""
-    from scenecl.benchmark.data.frames import FrameStore
-    from scenecl.benchmark.tracking import Tracker, local_artifacts
-
     key = (cfg.hash(), run_name, uri)
     if _STATE.get("key") != key:
         _STATE.update(key=key, frames=FrameStore(cfg), tracker=Tracker(
@@ -30,16 +35,19 @@ def worker_state(cfg: Config, run_name: str, uri: str):
     return _STATE["frames"], _STATE["tracker"]
 
 
-def job_env(cfg: Config, run_name: str, uri: str, run_id: str):
-    """The :class:`~scenecl.benchmark.pipeline.job.JobEnv` of a job whose MLflow run is
-    ``run_id``: the config's device, this process's frames, a logger into that run."""
-    from scenecl.benchmark.device import resolve_device
-    from scenecl.benchmark.pipeline.job import JobEnv
-    from scenecl.benchmark.tracking import make_avalanche_logger
-
-    frames, tracker = worker_state(cfg, run_name, uri)
-    return JobEnv(device=resolve_device(cfg.device), frames=frames,
-                  loggers=[make_avalanche_logger(tracker, run_id)])
+def execute(task: JobTask, node: str, frames: FrameStore, tracker: Tracker) -> JobResult:
+    """Run one job, its Avalanche metrics into its MLflow run. Any error of the job comes back
+    as a :class:`JobError` (it travels from a worker process or node to the driver); a full
+    disk is the machine's fault, not the job's, and stays a :class:`DiskFullError`."""
+    cfg = task.cfg
+    env = JobEnv(device=resolve_device(cfg.device), frames=frames,
+                 loggers=[make_avalanche_logger(tracker, task.run_id)])
+    try:
+        return run_job(cfg, task.job, task.inputs, task.outputs, env)
+    except DiskFullError:
+        raise
+    except Exception as e:
+        raise JobError.caught(task.job.id, node, e) from None
 
 
 def describe(e: Exception) -> str:

@@ -1,0 +1,148 @@
+"""The local executor: jobs side by side in worker processes on this machine.
+
+With ``executor.workers`` above 1 (by default one per ``cpus_per_job`` cores when the jobs run
+on the CPU) each job runs in one of that many spawned processes with ``cpus_per_job`` torch
+threads, as a Ray worker runs it, so the numbers are the same as Ray's and as one job at a time
+with those threads. A worker that dies (killed, out of memory) breaks its pool: each of the
+pool's jobs comes back :class:`~.base.WorkerLost`, and the next job starts a new pool.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import os
+import signal
+import threading
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+
+import psutil
+from tqdm import tqdm
+
+from scenecl.benchmark.config import Config
+from scenecl.benchmark.device import configure_threads, resolve_device
+from scenecl.benchmark.errors import DiskFullError
+from scenecl.benchmark.executors.base import Finished, JobTask, Outcome, WorkerLost
+from scenecl.benchmark.executors.inline import prepare_here
+from scenecl.benchmark.executors.worker import WORKER_ENV, JobError, execute, worker_state
+from scenecl.benchmark.files import HOST
+from scenecl.benchmark.pipeline.job import Job, JobResult
+from scenecl.benchmark.provenance import machine
+
+log = logging.getLogger(__name__)
+
+
+def local_workers(cfg: Config) -> int:
+    """How many jobs the local executor runs side by side (``executor.workers``): by default
+    one per ``cpus_per_job`` cores, but no more than the available memory holds (each worker
+    keeps its own frames: on a many-core machine one per core would exhaust it)."""
+    ex = cfg.executor
+    if ex.workers is not None:
+        return ex.workers
+    if resolve_device(cfg.device).type != "cpu":
+        return 1  # one GPU: the jobs take turns on it
+    by_cores = len(os.sched_getaffinity(0)) // ex.cpus_per_job
+    available = psutil.virtual_memory().available
+    by_memory = int(available // (ex.memory_per_job_gb * 2**30))
+    if by_memory < by_cores:
+        log.info("%d workers, not %d: %.0f GiB of memory available, executor.memory_per_job_gb "
+                 "is %g", max(1, by_memory), by_cores, available / 2**30, ex.memory_per_job_gb)
+    return max(1, min(by_cores, by_memory))
+
+
+# -- in a worker -------------------------------------------------------------------------------
+def _start_worker(threads: int) -> None:
+    """Each worker: ``threads`` torch threads; Ctrl-C is the driver's to handle (it stops us)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    configure_threads(threads)
+    # tqdm's default lock is a multiprocessing semaphore: a worker the driver terminates would
+    # leave it behind, and Python warns of it after scenecl's one-line error
+    tqdm.set_lock(threading.RLock())
+
+
+def job_in_worker(task: JobTask) -> JobResult:
+    return execute(task, HOST, *worker_state(task.cfg, task.run_name, task.tracking_uri))
+
+
+# -- in the driver -----------------------------------------------------------------------------
+@contextlib.contextmanager
+def _worker_environment():
+    """The workers are spawned (when a job is submitted) with :data:`WORKER_ENV`; this process's
+    own progress bar is made already."""
+    before = {k: os.environ.get(k) for k in WORKER_ENV}
+    os.environ.update(WORKER_ENV)
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+class LocalExecutor:
+    """Runs jobs in ``workers`` spawned processes here."""
+
+    names_nodes = False
+
+    def __init__(self, cfg: Config, workers: int):
+        self.cfg = cfg
+        self.slots = workers
+        self.label = f" ({workers} workers)"
+        self.threads = cfg.executor.cpus_per_job
+        self.pool: ProcessPoolExecutor | None = None
+        self.running: dict[Future, tuple[Job, ProcessPoolExecutor]] = {}
+        self._env = contextlib.ExitStack()
+        self._env_set = False
+
+    def __enter__(self) -> LocalExecutor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+        self._env.close()
+
+    def prepare(self, seconds: dict[str, float]) -> list[Path]:
+        return prepare_here(self.cfg, seconds)  # in this process, before any worker
+
+    def nodes(self) -> list[dict]:
+        return [{**machine(resolve_device(self.cfg.device)), "torch_threads": self.threads,
+                 "workers": self.slots}]
+
+    def submit(self, task: JobTask) -> None:
+        if self.pool is None:
+            if not self._env_set:  # after the driver's progress bar is made
+                self._env.enter_context(_worker_environment())
+                self._env_set = True
+            self.pool = ProcessPoolExecutor(self.slots, multiprocessing.get_context("spawn"),
+                                            initializer=_start_worker, initargs=(self.threads,))
+        self.running[self.pool.submit(job_in_worker, task)] = (task.job, self.pool)
+
+    def collect(self) -> list[tuple[Job, Outcome]]:
+        finished, _ = wait(self.running, return_when=FIRST_COMPLETED)
+        out: list[tuple[Job, Outcome]] = []
+        for future in finished:
+            job, pool = self.running.pop(future)
+            try:
+                out.append((job, Finished(future.result(), HOST)))
+            except BrokenProcessPool:
+                out.append((job, WorkerLost(HOST)))
+                if pool is self.pool:  # a new pool, once per broken one
+                    pool.shutdown(wait=False)
+                    self.pool = None
+            except (JobError, DiskFullError) as e:
+                out.append((job, e))
+        return out
+
+    def cancel(self) -> None:
+        for child in multiprocessing.active_children():  # the pools' workers
+            child.terminate()
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+        self.running.clear()

@@ -1,0 +1,36 @@
+"""What every job of a run needs before the first: the data, each scene's split and the
+pre-trained networks; and the wall time of a run's stages."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from pathlib import Path
+
+from scenecl.benchmark.config import Config
+from scenecl.benchmark.data.prepare import ensure_dataset
+from scenecl.benchmark.data.splits import adaptation_split
+from scenecl.benchmark.pretrain import ensure_pretrained, network_seeds
+
+
+def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> list[Path]:
+    """The data (generated if synthetic), every scene's split, the pre-trained networks (each
+    trained if not cached; one per seed with ``pretrain.per_seed``). Returns their paths;
+    ``seconds`` gets the wall time of ``data`` and ``pre-training``."""
+    seconds = {} if seconds is None else seconds
+    with timed(seconds, "data"):
+        ensure_dataset(cfg)
+        for scene in cfg.data.scenes:
+            adaptation_split(cfg, scene)
+    with timed(seconds, "pre-training"):
+        return [ensure_pretrained(cfg, seed=s) for s in network_seeds(cfg)]
+
+
+@contextlib.contextmanager
+def timed(seconds: dict[str, float], stage: str):
+    """Put the block's wall time in ``seconds[stage]`` (a stage of the run)."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        seconds[stage] = time.perf_counter() - start

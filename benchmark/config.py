@@ -16,6 +16,7 @@ import yaml
 from pydantic import (
     AfterValidator,
     BaseModel,
+    ConfigDict,
     Field,
     ValidationError,
     field_validator,
@@ -26,9 +27,14 @@ from pydantic import (
 from scenecl.benchmark.errors import ConfigError
 from scenecl.benchmark.files import write_text_atomic
 from scenecl.benchmark.path_names import Name, StrategyName
-from scenecl.benchmark.section import Section
 from scenecl.mapping.nyu40 import NUM_CLASSES
-from scenecl.strategies.settings import ReplayConfig, UrmaConfig
+
+
+class Section(BaseModel):
+    """The base of every config section: unknown keys, wrong types and non-finite numbers (nan,
+    inf) are errors, also on assignment."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 def _no_duplicates(items: list) -> list:
@@ -243,7 +249,7 @@ class ModelConfig(Section):
 
 
 class AugmentConfig(Section):
-    """Joint image/label augmentation (benchmark/augment.py); all off = identity."""
+    """Joint image/label augmentation (benchmark/data/augment.py); all off = identity."""
 
     color_jitter: float = Field(0.3, ge=0.0, le=1.0, description="brightness/contrast/saturation ±")
     hflip: bool = True
@@ -275,6 +281,49 @@ class PretrainConfig(Section):
     log_mlflow: bool = Field(True, description="log params/metrics (tracking.uri or the cache)")
 
     _lr_range = _ordered("lr_end", "lr")
+
+
+# the built-in strategies' own sections (adapt.replay, adapt.urma); each belongs to one
+# StrategySpec (its settings)
+class ReplayConfig(Section):
+    memory_size: int | None = Field(None, ge=1, description="N_M; None = memory_fraction of pool")
+    memory_fraction: float = Field(0.1, gt=0.0, le=1.0)
+    ratio: tuple[int, int] = (4, 1)
+    scene_memory_size: int = Field(0, ge=0, description="sequential: pseudo-labelled slots")
+
+    @field_validator("ratio")
+    @classmethod
+    def _positive_ratio(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if min(v) < 1:
+            raise ValueError(f"ratio new:memory {v[0]}:{v[1]} needs two positive numbers "
+                             "(for no replay, use the finetune strategy)")
+        return v
+
+    def memory_batch_size(self, batch_size: int) -> int:
+        """Replayed samples per batch of ``batch_size`` new ones; exact, or a ConfigError."""
+        new, mem = self.ratio
+        if (batch_size * mem) % new:
+            raise ConfigError(
+                f"adapt.replay.ratio {new}:{mem} with adapt.batch_size {batch_size} gives no "
+                f"whole number of replayed samples per batch; choose batch_size a multiple of {new}"
+            )
+        return batch_size * mem // new
+
+
+class UrmaConfig(Section):
+    """The URMA baseline (strategies/urma.py): K auxiliary decoders on Dropout2d features, loss
+    CE(confident self pseudo-labels) + lambda_ent·entropy + lambda_unc·Σ MSE(aux, main); SGD at
+    ``lr`` (auxiliary decoders × ``aux_lr_mult``) with poly decay; best and last of ``epochs``."""
+
+    epochs: int = Field(10, ge=1)
+    aux_decoders: int = Field(4, ge=1)
+    dropout: float = Field(0.5, ge=0.0, lt=1.0)
+    lambda_ent: float = Field(1.0, ge=0.0)
+    lambda_unc: float = Field(0.1, ge=0.0)
+    aux_lr_mult: float = Field(10.0, gt=0.0)
+    confident_top: float = Field(0.2, gt=0.0, le=1.0, description="kept fraction per class")
+    lr: float = Field(1e-3, gt=0.0)
+    poly_power: float = Field(0.9, ge=0.0, description="lr = lr·(1 − step/steps)^power")
 
 
 class AdaptConfig(Section):

@@ -20,9 +20,7 @@ the network it starts from (:mod:`scenecl.benchmark.pipeline.job`).
 from __future__ import annotations
 
 import copy
-import hashlib
 
-import numpy as np
 import torch
 from avalanche.benchmarks.scenarios.dataset_scenario import DatasetExperience
 from avalanche.benchmarks.scenarios.generic_scenario import (
@@ -30,62 +28,12 @@ from avalanche.benchmarks.scenarios.generic_scenario import (
     EagerCLStream,
     SequenceCLStream,
 )
-from avalanche.benchmarks.utils import DataAttribute
-from avalanche.benchmarks.utils.classification_dataset import (
-    TaskAwareSupervisedClassificationDataset,
-)
 
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
+from scenecl.benchmark.data.datasets import IGNORE_INDEX
 from scenecl.benchmark.data.frames import FrameStore
+from scenecl.benchmark.pipeline.experience import scene_experience
 from scenecl.benchmark.pipeline.job import label_with
-
-
-def dominant_class(labels: np.ndarray) -> list[int]:
-    """Most frequent class index per frame (-1 if none): the per-sample class id some Avalanche
-    plugins (LwF) read from ``targets``. The real targets are the dense masks."""
-    n = len(labels)
-    flat = np.asarray(labels).reshape(n, -1).astype(np.int64)
-    keys = flat + 41 * np.arange(n)[:, None]
-    counts = np.bincount(keys.ravel(), minlength=41 * n).reshape(n, 41)
-    counts[:, 0] = 0
-    return [int(c.argmax()) - 1 if c.max() > 0 else -1 for c in counts]
-
-
-def segmentation_dataset(
-    images: np.ndarray, labels: np.ndarray
-) -> TaskAwareSupervisedClassificationDataset:
-    """An AvalancheDataset of ``(x, y, t)`` with data attributes ``targets`` (dominant class,
-    see :func:`dominant_class`) and ``targets_task_labels`` (all 0). Task-aware, because
-    Avalanche's LwF reads ``dataset.task_set`` after every experience."""
-    n = len(images)
-    return TaskAwareSupervisedClassificationDataset(
-        [SegmentationDataset(images, labels)],
-        data_attributes=[
-            DataAttribute(dominant_class(labels), "targets"),
-            DataAttribute([0] * n, "targets_task_labels", use_in_getitem=True),
-        ],
-    )
-
-
-def scene_experience(images, labels, scene: str, stream: str = "train",
-                     **info) -> DatasetExperience:
-    """One scene's frames as an Avalanche experience, in a one-experience stream of its own
-    (Avalanche's templates read ``origin_stream``); a scenario's stream resets it."""
-    exp = DatasetExperience(dataset=segmentation_dataset(images, labels))
-    EagerCLStream(stream, [exp])
-    exp.scene = scene
-    for k, v in info.items():
-        setattr(exp, k, v)
-    return exp
-
-
-def weights_hash(model: torch.nn.Module) -> str:
-    h = hashlib.sha256()
-    for k, v in model.state_dict().items():
-        h.update(k.encode())
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:16]
 
 
 class PseudoLabelStream(SequenceCLStream):
@@ -126,5 +74,4 @@ class AdaptationScenario(CLScenario):
         ])  # fmt: skip
 
 
-__all__ = ["AdaptationScenario", "IGNORE_INDEX", "scene_experience", "segmentation_dataset",
-           "weights_hash"]
+__all__ = ["AdaptationScenario", "IGNORE_INDEX"]

@@ -12,15 +12,8 @@ benchmark needs to know about it is its :class:`StrategySpec` (:mod:`scenecl.str
 Importing this package does not import Avalanche.
 """
 
-from scenecl.strategies.spec import (
-    AVALANCHE_PREFIX,
-    BUILTIN,
-    LAST,
-    ORACLE_BEST_EPOCH,
-    StrategySpec,
-    resolve,
-    resolve_all,
-)
+from scenecl.strategies.registry import BUILTIN, resolve, resolve_all
+from scenecl.strategies.spec import AVALANCHE_PREFIX, LAST, ORACLE_BEST_EPOCH, StrategySpec
 
 __all__ = ["AVALANCHE_PREFIX", "BUILTIN", "LAST", "ORACLE_BEST_EPOCH", "StrategySpec", "resolve",
            "resolve_all"]

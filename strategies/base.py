@@ -17,8 +17,8 @@ import torch
 from avalanche.core import SupervisedPlugin
 from avalanche.training.templates import SupervisedTemplate
 
-from scenecl.benchmark.augment import augment
 from scenecl.benchmark.config import AdaptConfig, AugmentConfig, Config
+from scenecl.benchmark.data.augment import augment
 from scenecl.benchmark.data.datasets import IGNORE_INDEX
 from scenecl.benchmark.metrics.plugin import default_evaluator
 

@@ -16,9 +16,9 @@ import numpy as np
 from avalanche.training.plugins import ReplayPlugin
 from avalanche.training.storage_policy import ExemplarsBuffer
 
+from scenecl.benchmark.config import ReplayConfig
 from scenecl.strategies.base import StrategyContext
 from scenecl.strategies.finetune import make_finetune
-from scenecl.strategies.settings import ReplayConfig
 
 
 def memory_size(cfg: ReplayConfig, pool: int) -> int:

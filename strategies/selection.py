@@ -11,7 +11,7 @@ from __future__ import annotations
 from avalanche.core import SupervisedPlugin
 from torch import nn
 
-from scenecl.benchmark.evaluate import score_model
+from scenecl.benchmark.models.prediction import score_model
 
 
 def cpu_state(model: nn.Module) -> dict:

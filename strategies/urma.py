@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from avalanche.core import SupervisedPlugin
 from torch import nn
 
+from scenecl.benchmark.config import UrmaConfig
 from scenecl.benchmark.data.datasets import IGNORE_INDEX
 from scenecl.benchmark.metrics.plugin import default_evaluator
 from scenecl.benchmark.models.resize import upsample_logits
@@ -46,7 +47,6 @@ from scenecl.strategies.base import (
     recipe_plugins,
     sgd,
 )
-from scenecl.strategies.settings import UrmaConfig
 
 
 # -- the loss -------------------------------------------------------------------------------

@@ -9,10 +9,13 @@ cores as torch threads (``SCENECL_THREADS``, inherited by the runs the tests sta
 import os
 from pathlib import Path
 
-import pytest
+# before torch loads (as `scenecl` sets it): spinning OpenMP threads collapse on shared cores
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from scenecl.benchmark.config import load_config
-from scenecl.benchmark.files import file_lock
+import pytest  # noqa: E402
+
+from scenecl.benchmark.config import load_config  # noqa: E402
+from scenecl.benchmark.files import file_lock  # noqa: E402
 
 WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 if WORKERS > 1:
@@ -79,8 +82,8 @@ def smoke_cfg(smoke_root, smoke_cache, tmp_path):
 def smoke_grid(smoke_root, smoke_cache, tmp_path_factory):
     """The whole smoke grid, run once per session with one thread per job (as the Ray
     executor's workers): its config and ``metrics.csv``. Tests read it and do not change it."""
-    from scenecl.benchmark.runner import Runner
-    from scenecl.benchmark.tracking import default_tracking_uri
+    from scenecl.benchmark.runs.runner import Runner
+    from scenecl.benchmark.tracking.tracker import default_tracking_uri
 
     out = shared_dir(tmp_path_factory, "smoke-grid")
     cfg = smoke_config(smoke_root, smoke_cache, out)

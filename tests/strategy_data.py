@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.models import build_model
+from scenecl.benchmark.models.registry import build_model
 from scenecl.strategies.base import StrategyContext
 
 SIZE = (64, 96)
@@ -35,14 +35,14 @@ def frames(n: int = 8, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def dataset(n: int = 8, seed: int = 0):
-    from scenecl.benchmark.scenario import segmentation_dataset
+    from scenecl.benchmark.pipeline.experience import segmentation_dataset
 
     return segmentation_dataset(*frames(n, seed))
 
 
 def experience(n: int = 8, seed: int = 0):
     """A one-experience stream's experience, as the benchmark's jobs train on."""
-    from scenecl.benchmark.scenario import scene_experience
+    from scenecl.benchmark.pipeline.experience import scene_experience
 
     return scene_experience(*frames(n, seed), scene=f"tiny{seed}")
 

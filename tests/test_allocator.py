@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from scenecl.benchmark import allocator
 from scenecl.benchmark.executors.worker import WORKER_ENV
+from scenecl.benchmark.runtime import allocator
 
 MiB = 2**20
 
@@ -18,7 +18,7 @@ MiB = 2**20
 STEPS = """
 import ctypes, json, resource, sys
 import torch
-from scenecl.benchmark import allocator
+from scenecl.benchmark.runtime import allocator
 
 class Mallinfo2(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
@@ -89,7 +89,7 @@ def test_the_users_own_setting_wins():
     assert mine["kept"] is False
     assert mine["malloc"] == {"MALLOC_TRIM_THRESHOLD_": "131072"}
     out = subprocess.run(
-        [sys.executable, "-c", "from scenecl.benchmark import allocator; "
+        [sys.executable, "-c", "from scenecl.benchmark.runtime import allocator; "
          "print(allocator.MALLOC_ENV)"],
         env={**os.environ, "MALLOC_TRIM_THRESHOLD_": "131072"},
         capture_output=True, text=True, timeout=60, check=True)  # fmt: skip

@@ -7,9 +7,10 @@ import torch
 from avalanche.core import SupervisedPlugin
 
 from scenecl.benchmark.errors import ConfigError, UserError
-from scenecl.strategies import StrategySpec, resolve_all
-from scenecl.strategies import resolve as resolve_spec
+from scenecl.strategies import StrategySpec
 from scenecl.strategies.avalanche_baselines import available, resolve
+from scenecl.strategies.registry import resolve as resolve_spec
+from scenecl.strategies.registry import resolve_all
 
 
 class PenaltyProbe(SupervisedPlugin):
@@ -97,7 +98,7 @@ def test_bad_arguments_of_a_strategy_class_are_a_user_error():
 
 
 def test_a_bad_strategy_fails_before_any_job_of_the_run(tmp_path):
-    from scenecl.benchmark.runner import Runner
+    from scenecl.benchmark.runs.runner import Runner
 
     cfg = _config(["replay", "avalanche:EWC"])  # EWC without its ewc_lambda
     cfg.runs_dir, cfg.results_dir = str(tmp_path / "runs"), str(tmp_path / "results")

@@ -14,21 +14,21 @@ import pytest
 import torch
 from PIL import Image
 
-from scenecl.benchmark import pretrain
-from scenecl.benchmark.checkpoint import (
-    CorruptCheckpointError,
-    NonFiniteWeightsError,
-    load_checkpoint,
-    save_checkpoint,
-)
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import ModelConfig, load_config
 from scenecl.benchmark.data.cache import load_frames, merge_issues
 from scenecl.benchmark.data.scannet import LABELS_TSV, ScanNetScene, read_label_table
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.metrics import ConfusionMatrix, NothingToScoreError
-from scenecl.benchmark.models import build_model
+from scenecl.benchmark.metrics.confusion import ConfusionMatrix, NothingToScoreError
+from scenecl.benchmark.models.checkpoint import (
+    CorruptCheckpointError,
+    NonFiniteWeightsError,
+    load_checkpoint,
+    save_checkpoint,
+)
+from scenecl.benchmark.models.registry import build_model
+from scenecl.benchmark.pipeline import pretraining as pretrain
 
 H, W = 24, 32  # colour, depth and labels share this size
 TSV = "id\tnyu40id\n1\t1\n2\t2\n"

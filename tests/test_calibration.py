@@ -3,9 +3,9 @@
 import pandas as pd
 import pytest
 
-from scenecl.benchmark import calibration
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.report.tables import check_metrics
+from scenecl.benchmark.runs import calibration
 
 SCENES = ("scene0000", "scene0001")
 

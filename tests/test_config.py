@@ -98,7 +98,7 @@ def test_device_choice_and_cudnn_autotuning(name, cuda, monkeypatch):
     convolution algorithms for the fixed image size; the CPU leaves that setting alone."""
     import torch
 
-    from scenecl.benchmark.device import resolve_device
+    from scenecl.benchmark.runtime.device import resolve_device
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
     monkeypatch.setattr(torch.backends.cudnn, "benchmark", False)
@@ -110,7 +110,7 @@ def test_device_choice_and_cudnn_autotuning(name, cuda, monkeypatch):
 def test_cuda_without_a_gpu_is_a_config_error(monkeypatch):
     import torch
 
-    from scenecl.benchmark.device import resolve_device
+    from scenecl.benchmark.runtime.device import resolve_device
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(ConfigError, match="use device=auto"):
@@ -118,7 +118,7 @@ def test_cuda_without_a_gpu_is_a_config_error(monkeypatch):
 
 
 def test_overrides_may_follow_the_options_of_any_command():
-    from scenecl.benchmark.cli import parse_args
+    from scenecl.benchmark.cli.entry import parse_args
 
     args = parse_args(["bench", "executor", "a.b=1", "--config", "smoke", "c=[x]", "--repeats",
                        "1"])
@@ -223,10 +223,10 @@ def test_any_override_is_accepted_or_refused_in_one_line(items, run_name):
     """What ``scenecl run`` checks before it plans (config, ranges, names, strategies), then the
     plan: it returns, or raises a UserError (the command's exit 2) of one line. Never another
     exception (a traceback)."""
-    from scenecl.benchmark.cli import parse_args
+    from scenecl.benchmark.cli.entry import parse_args
+    from scenecl.benchmark.cli.run import check_run
     from scenecl.benchmark.errors import UserError
     from scenecl.benchmark.pipeline.job import plan
-    from scenecl.benchmark.runner import check_run
 
     argv = ["run", "--config", "smoke", *items]
     args = parse_args([*argv, f"--run-name={run_name}"] if run_name is not None else argv)

@@ -11,9 +11,10 @@ import pytest
 from scenecl.benchmark.pipeline.evaluation import pseudo_label_measurements
 from scenecl.benchmark.pipeline.labelling import _diagnostics, correction, mapped_pixels
 from scenecl.benchmark.pipeline.measurement import COLUMNS, DIAGNOSTICS, Measurement
-from scenecl.benchmark.report import cost, diagnostics, tables, write_report
+from scenecl.benchmark.report import cost, diagnostics, tables
 from scenecl.benchmark.report.sources import RunData
-from scenecl.benchmark.tracking import measurement_metrics
+from scenecl.benchmark.report.writer import write_report
+from scenecl.benchmark.tracking.tracker import measurement_metrics
 from scenecl.mapping import evidence
 
 
@@ -197,7 +198,7 @@ def test_label_scene_diagnostics_on_a_smoke_scene(smoke_cfg, tmp_path):
     """A "network" wrong on a different third of each frame: fused over frames that see a
     surface in different thirds, the map corrects most of it; ground truth is mapped too."""
     from scenecl.benchmark.data.frames import FrameStore
-    from scenecl.benchmark.metrics import ConfusionMatrix
+    from scenecl.benchmark.metrics.confusion import ConfusionMatrix
     from scenecl.benchmark.pipeline.labelling import label_scene
 
     frames = FrameStore(smoke_cfg).scene("scene0000")

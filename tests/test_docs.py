@@ -60,9 +60,9 @@ def test_the_avalanche_script_runs_on_the_stream(smoke_root, smoke_cache, tmp_pa
 
 
 def test_a_strategy_of_ones_own_named_in_the_config(smoke_cfg, tmp_path):
-    from scenecl.benchmark.checkpoint import load_checkpoint
     from scenecl.benchmark.config import save_config
-    from scenecl.benchmark.pretrain import ensure_pretrained
+    from scenecl.benchmark.models.checkpoint import load_checkpoint
+    from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
 
     package(tmp_path, "strategies", docs_block("extending/baseline.md", "docs-strategy"))
     cfg_path = tmp_path / "cfg.yaml"
@@ -94,7 +94,7 @@ def test_a_model_of_ones_own_built_by_name(tmp_path):
     code = """
 import torch
 from scenecl.benchmark.config import load_config
-from scenecl.benchmark.models import build_model
+from scenecl.benchmark.models.registry import build_model
 
 cfg = load_config("smoke", ["model.name=mylab.models:fast_scnn_dropout", "model.options={p: 0.2}"])
 net = build_model(cfg.model).eval()

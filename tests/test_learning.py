@@ -6,7 +6,7 @@ import strategy_data as tiny
 import torch
 
 from scenecl.benchmark.pipeline.adaptation import adapt
-from scenecl.strategies import BUILTIN, resolve
+from scenecl.strategies.registry import BUILTIN, resolve
 
 STRATEGIES = [*BUILTIN, "avalanche:LwF", "avalanche:EWC"]
 

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from scenecl.benchmark.cli import COMMANDS, build_parser
+from scenecl.benchmark.cli.entry import COMMANDS, build_parser
 from scenecl.benchmark.data import scannet
 from scenecl.benchmark.data.splits import adaptation_split
-from scenecl.benchmark.progress import Progress
+from scenecl.benchmark.runtime.progress import Progress
 
 TINY = ["synthetic.pretrain_rooms=2", "synthetic.pretrain_frames_per_room=2",
         "synthetic.adaptation_scenes=1", "synthetic.sequences_per_scene=1",
@@ -38,7 +38,7 @@ def test_a_stage_off_a_terminal_says_one_line_and_no_bar(tmp_path):
     rc, err = scenecl("generate", "--config", "smoke", "--out", str(out), *TINY, cwd=tmp_path)
     assert rc == 0, err
     (line,) = [x for x in err.splitlines() if "generate:" in x]
-    assert line.startswith("INFO scenecl.benchmark.progress: generate: 9/9 frame(s) in ")
+    assert line.startswith("INFO scenecl.benchmark.runtime.progress: generate: 9/9 frame(s) in ")
     again = tmp_path / "again"
     rc, err = scenecl("generate", "--quiet", "--config", "smoke", "--out", str(again), *TINY,
                       cwd=tmp_path)
@@ -48,7 +48,7 @@ def test_a_stage_off_a_terminal_says_one_line_and_no_bar(tmp_path):
 def test_progress_rules(capsys, caplog):
     """Off a terminal (pytest's capture): a stage's loop logs one line, a loop inside a stage
     nothing; above INFO (--quiet) neither; the workers' TQDM_DISABLE silences it."""
-    caplog.set_level(logging.INFO, "scenecl.benchmark.progress")
+    caplog.set_level(logging.INFO, "scenecl.benchmark.runtime.progress")
     assert list(Progress(range(3), desc="jobs", unit="job")) == [0, 1, 2]
     assert list(Progress(range(4), desc="epoch 1", leave=False)) == [0, 1, 2, 3]
     with Progress(total=5, desc="frames", unit="frame") as bar:
@@ -57,7 +57,7 @@ def test_progress_rules(capsys, caplog):
         ["jobs: 3/3 job(s)", "frames: 2/5 frame(s)"]
     assert capsys.readouterr().err == ""
     caplog.clear()
-    caplog.set_level(logging.WARNING, "scenecl.benchmark.progress")
+    caplog.set_level(logging.WARNING, "scenecl.benchmark.runtime.progress")
     list(Progress(range(3), desc="jobs"))
     assert not caplog.records and capsys.readouterr().err == ""
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from scenecl.benchmark.data.datasets import IGNORE_INDEX, to_nyu40, to_target
-from scenecl.benchmark.metrics import ConfusionMatrix
+from scenecl.benchmark.metrics.confusion import ConfusionMatrix
 
 # 9 pixels; target 0 = unlabeled (ignored), pred 0 = undefined (wrong unless ignored).
 # Class 5 is predicted but absent from the target; class 4 is absent from both.
@@ -160,7 +160,7 @@ def _evaluate(capsys, **kw):
     import argparse
     import json
 
-    from scenecl.benchmark.evaluate import cli
+    from scenecl.benchmark.cli.evaluate import cli
 
     args = argparse.Namespace(pred=None, checkpoint=None, ignore_undefined=False, json=True,
                               config=None, overrides=[])
@@ -203,7 +203,7 @@ def test_evaluate_prediction_folder(smoke_cfg, tmp_path, capsys):
 
 def test_evaluate_checkpoint(smoke_cfg, capsys):
     from scenecl.benchmark.data.scannet import ScanNetScene
-    from scenecl.benchmark.pretrain import ensure_pretrained
+    from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
 
     scene = ScanNetScene(f"{smoke_cfg.data.root}/scans/scene0001_00")
     s = _evaluate(capsys, checkpoint=str(ensure_pretrained(smoke_cfg)), scene=str(scene.dir))
@@ -216,10 +216,10 @@ def test_scores_are_cached_by_weights_frames_and_threads(smoke_cfg, tmp_path, mo
     reads its scores back (the same Measurement); any of the four changed is scored anew."""
     from dataclasses import replace
 
-    from scenecl.benchmark.checkpoint import model_from_checkpoint
     from scenecl.benchmark.data.frames import FrameStore
+    from scenecl.benchmark.models.checkpoint import model_from_checkpoint
     from scenecl.benchmark.pipeline import evaluation
-    from scenecl.benchmark.pretrain import ensure_pretrained
+    from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
 
     model, _ = model_from_checkpoint(ensure_pretrained(smoke_cfg), "cpu")
     pool = FrameStore(smoke_cfg).pretrain("test")

@@ -7,19 +7,19 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from scenecl.benchmark.augment import augment
-from scenecl.benchmark.checkpoint import (
+from scenecl.benchmark.config import AugmentConfig, ModelConfig
+from scenecl.benchmark.data.augment import augment
+from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
+from scenecl.benchmark.errors import ConfigError, UserError
+from scenecl.benchmark.models.checkpoint import (
     check_compatible,
     load_checkpoint,
     model_from_checkpoint,
     save_checkpoint,
 )
-from scenecl.benchmark.config import AugmentConfig, ModelConfig
-from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
-from scenecl.benchmark.errors import ConfigError, UserError
-from scenecl.benchmark.evaluate import predict
-from scenecl.benchmark.models import build_model, register_model
 from scenecl.benchmark.models.inference import inference_copy
+from scenecl.benchmark.models.prediction import predict
+from scenecl.benchmark.models.registry import build_model, register_model
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +123,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, net):
     with pytest.raises(UserError, match="image_size"):
         model_from_checkpoint(path, model_cfg=cfg, image_size=(128, 160))
     other = build_model(ModelConfig(aux=True))
-    from scenecl.benchmark.checkpoint import load_weights
+    from scenecl.benchmark.models.checkpoint import load_weights
     with pytest.raises(UserError, match=r"m\.pt.*missing"):
         load_weights(other, ckpt, path)
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")

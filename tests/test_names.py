@@ -7,9 +7,9 @@ import pandas as pd
 import pytest
 
 from scenecl.benchmark.pipeline.measurement import GROUND_TRUTH, PRED, PRETRAINED, PSE
-from scenecl.benchmark.report import write_report
 from scenecl.benchmark.report.names import display_name, from_legacy, with_display_names
 from scenecl.benchmark.report.sources import from_results
+from scenecl.benchmark.report.writer import write_report
 from scenecl.strategies import LAST, ORACLE_BEST_EPOCH, StrategySpec
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"

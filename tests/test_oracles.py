@@ -20,7 +20,8 @@ from scenecl.benchmark.pipeline.measurement import GROUND_TRUTH, PRED, PRETRAINE
 from scenecl.benchmark.report import stats
 from scenecl.benchmark.report.names import display_name, from_legacy
 from scenecl.benchmark.report.tables import build_table, to_markdown
-from scenecl.strategies import BUILTIN, LAST, StrategySpec, resolve_all
+from scenecl.strategies import LAST, StrategySpec
+from scenecl.strategies.registry import BUILTIN, resolve_all
 
 ALL = "adapt.strategies=[finetune, replay, urma, supervised, supervised_gt_pse]"
 ORACLES = ("supervised", "supervised_gt_pse")

@@ -21,7 +21,8 @@ from pathlib import Path
 import pytest
 
 from scenecl import __version__
-from scenecl.benchmark.cli import build_parser, main
+from scenecl.benchmark.cli import main
+from scenecl.benchmark.cli.entry import build_parser
 from scenecl.benchmark.config import load_config, preset_names
 from scenecl.benchmark.errors import ConfigError
 
@@ -102,7 +103,7 @@ def test_wheel_ships_one_package_the_presets_and_the_license(wheel, src):
     # every module of the sub-packages: setup.cfg lists packages one by one
     modules = [f.relative_to(src).as_posix() for top in ("benchmark", "strategies", "mapping")
                for f in (src / top).rglob("*.py")]  # fmt: skip
-    assert "benchmark/cli.py" in modules
+    assert "benchmark/cli/entry.py" in modules
     assert [m for m in modules if f"scenecl/{m}" not in names] == []
 
 

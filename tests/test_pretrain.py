@@ -7,19 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from scenecl.benchmark import pretrain
-from scenecl.benchmark.checkpoint import load_checkpoint
 from scenecl.benchmark.config import load_config
 from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.metrics import ConfusionMatrix
-from scenecl.benchmark.pretrain import (
-    ensure_pretrained,
-    load_pool,
-    poly_lr,
-    pretrain_dir,
-    pretrain_key,
-    train,
-)
+from scenecl.benchmark.metrics.confusion import ConfusionMatrix
+from scenecl.benchmark.models.checkpoint import load_checkpoint
+from scenecl.benchmark.models.pretrained import pretrain_dir, pretrain_key
+from scenecl.benchmark.pipeline import pretraining as pretrain
+from scenecl.benchmark.pipeline.pretraining import ensure_pretrained, load_pool, poly_lr, train
 
 
 def test_poly_lr():
@@ -127,7 +121,7 @@ def test_the_pretraining_run_retries_its_store_then_says_which_failed(tmp_path, 
                                                                         caplog):
     from servers import free_port
 
-    from scenecl.benchmark import tracking
+    from scenecl.benchmark.tracking import tracker as tracking
 
     monkeypatch.setattr(tracking, "RETRY_WAIT_S", 0.01)
     cfg = load_config("smoke", [f"runs_dir={tmp_path / 'runs'}"])

@@ -12,15 +12,14 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from scenecl.benchmark import provenance
-from scenecl.benchmark.checkpoint import model_from_checkpoint, save_checkpoint
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import load_config
-from scenecl.benchmark.models import build_model
-from scenecl.benchmark.pretrain import pretrain_dir
-from scenecl.benchmark.report import _provenance
+from scenecl.benchmark.models.checkpoint import model_from_checkpoint, save_checkpoint, weights_hash
+from scenecl.benchmark.models.pretrained import pretrain_dir
+from scenecl.benchmark.models.registry import build_model
 from scenecl.benchmark.report.sources import RunData
-from scenecl.benchmark.scenario import weights_hash
+from scenecl.benchmark.report.writer import _provenance
+from scenecl.benchmark.tracking import provenance
 
 
 def git(repo: Path, *args: str) -> str:
@@ -258,7 +257,7 @@ def test_collect_and_render(tmp_path):
 def test_each_seed_has_its_own_pretrained_network(tmp_path):
     """``pretrain.per_seed``: seed s pre-trains with ``pretrain.seed + s`` (seed 0 keeps the
     single-seed network); without it, or with a given checkpoint, every seed shares one."""
-    from scenecl.benchmark.pretrain import network_seeds, pretrain_key, pretrained_path
+    from scenecl.benchmark.models.pretrained import network_seeds, pretrain_key, pretrained_path
 
     over = [f"data.cache_dir={tmp_path / 'cache'}", "device=cpu", "seeds=[0,1,2]"]
     cfg = load_config("smoke", over)
@@ -272,7 +271,7 @@ def test_each_seed_has_its_own_pretrained_network(tmp_path):
     assert pretrain_key(shared) == pretrain_key(cfg)
     assert network_seeds(shared) == [0]
     assert {pretrained_path(shared, s) for s in cfg.seeds} == {paths[0]}
-    from scenecl.benchmark.runner import Runner
+    from scenecl.benchmark.runs.runner import Runner
 
     runner = Runner(cfg, "seeds", "sqlite:///unused.db")
     for job in runner.jobs:  # every job (references included) starts from its seed's network

@@ -16,7 +16,7 @@ from scenecl.benchmark.data.synthetic.generate import generate_scene, plan
 from scenecl.benchmark.data.synthetic.label_filt import LabelFilt, filtered_labels
 from scenecl.benchmark.data.synthetic.pose_error import PoseError, recorded_poses
 from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.pretrain import pretrain_key
+from scenecl.benchmark.models.pretrained import pretrain_key
 
 POSE_ERROR = ["synthetic.pose_error.drift_cm=2", "synthetic.pose_error.drift_deg=0.5",
               "synthetic.pose_error.jitter_mm=2", "synthetic.pose_error.jitter_deg=0.1"]

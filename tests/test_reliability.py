@@ -20,7 +20,7 @@ from servers import free_port, killed_on_exit, start_mlflow_server, stop
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
 from scenecl.benchmark.files import HOST
-from scenecl.benchmark.runner import run_lock
+from scenecl.benchmark.runs.runner import run_lock
 
 TIMEOUT = 600
 
@@ -156,8 +156,8 @@ def test_a_stop_inside_a_tracking_call_comes_when_the_call_returns(tmp_path, mon
     """SIGTERM while the store's client works (SQLAlchemy's pool catches ``BaseException``
     there, logs a traceback and, from a finalizer, goes on) is held until the call returns,
     then stops the run as always: the run it was creating exists."""
-    from scenecl.benchmark.cli import _interrupt
-    from scenecl.benchmark.tracking import Tracker, default_tracking_uri
+    from scenecl.benchmark.cli.entry import _interrupt
+    from scenecl.benchmark.tracking.tracker import Tracker, default_tracking_uri
 
     tracker = Tracker(default_tracking_uri(tmp_path), "held")
     create_run = tracker.client.create_run
@@ -283,9 +283,9 @@ def grow(folder: Path, size: str) -> None:
 
 
 def checkpoint_writer(path):
-    from scenecl.benchmark.checkpoint import save_checkpoint
     from scenecl.benchmark.config import ModelConfig
-    from scenecl.benchmark.models import build_model
+    from scenecl.benchmark.models.checkpoint import save_checkpoint
+    from scenecl.benchmark.models.registry import build_model
 
     model_cfg = ModelConfig()
     save_checkpoint(path, build_model(model_cfg), model_cfg, (64, 96))
@@ -389,7 +389,7 @@ def foreign_store(db: Path) -> None:
 def newer_store(db: Path) -> None:
     import sqlite3
 
-    from scenecl.benchmark.tracking import Tracker
+    from scenecl.benchmark.tracking.tracker import Tracker
 
     Tracker(f"sqlite:///{db}", "made")
     with contextlib.closing(sqlite3.connect(db)) as con:

@@ -22,9 +22,9 @@ from scenecl.benchmark.report import (
     sequential,
     stats,
     tables,
-    write_report,
 )
 from scenecl.benchmark.report.sources import RunData, from_results
+from scenecl.benchmark.report.writer import write_report
 from scenecl.mapping.nyu40 import PALETTE
 
 # the paper's LaTeX source, next to the repository: <repo root>/../shared/paper/
@@ -714,7 +714,7 @@ def test_write_report_without_config(tmp_path):
 
 
 def test_report_from_mlflow(tmp_path, capsys, monkeypatch):
-    from scenecl.benchmark.tracking import Tracker, client
+    from scenecl.benchmark.tracking.tracker import Tracker, client
 
     monkeypatch.chdir(tmp_path)  # a sqlite store keeps artifacts in ./mlruns
 

@@ -14,9 +14,9 @@ from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
 from scenecl.benchmark.pipeline.job import plan
 from scenecl.benchmark.report.names import display_name
-from scenecl.benchmark.runner import Runner
-from scenecl.benchmark.tracking import default_tracking_uri
-from scenecl.strategies import resolve_all
+from scenecl.benchmark.runs.runner import Runner
+from scenecl.benchmark.tracking.tracker import default_tracking_uri
+from scenecl.strategies.registry import resolve_all
 
 
 def read_rows(path):
@@ -118,8 +118,8 @@ def test_mlflow_runs_compare_under_the_same_keys(full_run):
     assert all(r.info.status == "FINISHED" for r in jobs)
     # the run links to the MLflow run of its pre-training (the project's store; here the
     # session's tests share one cached pre-training, logged where it was first made)
-    from scenecl.benchmark.checkpoint import load_checkpoint
-    from scenecl.benchmark.pretrain import ensure_pretrained
+    from scenecl.benchmark.models.checkpoint import load_checkpoint
+    from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
 
     logged = load_checkpoint(ensure_pretrained(cfg))["extra"]["mlflow_run_id"]
     assert parent.data.tags["scenecl.pretrain_run_id"] == logged
@@ -190,7 +190,7 @@ def test_mlflow_view_of_the_run_lists_its_networks_and_labellings(full_run):
     pseudo-labels, and the documented filter (docs/results.md) is the one it saves."""
     import json
 
-    from scenecl.benchmark.mlflow_view import VIEW_TAG, compare_filter
+    from scenecl.benchmark.tracking.view import VIEW_TAG, compare_filter
 
     cfg, _ = full_run
     client, exp, runs = mlflow_runs(cfg)

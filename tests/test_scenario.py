@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 import torch
 
-from scenecl.benchmark.device import seed_everything
-from scenecl.benchmark.pretrain import ensure_pretrained
+from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
+from scenecl.benchmark.runtime.device import seed_everything
 
 
 @pytest.fixture
 def pretrained(smoke_cfg):
-    from scenecl.benchmark.checkpoint import model_from_checkpoint
+    from scenecl.benchmark.models.checkpoint import model_from_checkpoint
 
     model, _ = model_from_checkpoint(ensure_pretrained(smoke_cfg), "cpu")
     return model
@@ -74,8 +74,8 @@ def test_streams_and_lazy_pseudo_labels_of_a_frozen_copy(scenario, pretrained, s
 def test_pseudo_labels_name_their_network_by_its_weights_hash(scenario, pretrained, smoke_cfg):
     """The source is ``weights_hash`` of the network the scenario was made from, as in a job's
     pseudo-labels (the same cache entries, and a user can tell which network labelled)."""
+    from scenecl.benchmark.models.checkpoint import weights_hash
     from scenecl.benchmark.pipeline.job import label_with
-    from scenecl.benchmark.scenario import weights_hash
 
     sc, _ = scenario
     exp = sc.train_stream[0]
@@ -85,7 +85,7 @@ def test_pseudo_labels_name_their_network_by_its_weights_hash(scenario, pretrain
 
 
 def test_scene_experience_is_in_a_stream_of_its_own(scenario):
-    from scenecl.benchmark.scenario import scene_experience
+    from scenecl.benchmark.pipeline.experience import scene_experience
 
     images, labels = np.zeros((2, 64, 96, 3), np.uint8), np.ones((2, 64, 96), np.uint8)
     exp = scene_experience(images, labels, "somewhere", stream="test", note=7)
@@ -115,7 +115,7 @@ def test_stock_avalanche_strategy_trains_on_the_stream(scenario, pretrained):
     from avalanche.training.plugins import LwFPlugin
 
     from scenecl.benchmark.data.datasets import predicted_nyu40, to_image_tensor
-    from scenecl.benchmark.metrics import ConfusionMatrix
+    from scenecl.benchmark.metrics.confusion import ConfusionMatrix
     from scenecl.benchmark.metrics.plugin import default_evaluator
     from scenecl.benchmark.scenario import IGNORE_INDEX
 
@@ -154,7 +154,7 @@ def test_stock_avalanche_strategy_trains_on_the_stream(scenario, pretrained):
 def test_replay_mixes_an_exact_ratio_in_every_batch(scenario, pretrained, smoke_cfg):
     from avalanche.core import SupervisedPlugin
 
-    from scenecl.benchmark.scenario import segmentation_dataset
+    from scenecl.benchmark.pipeline.experience import segmentation_dataset
     from scenecl.strategies.base import StrategyContext
     from scenecl.strategies.replay import make_replay
 

@@ -8,9 +8,9 @@ import pytest
 
 from scenecl.benchmark.metrics.continual import backward_transfer, forgetting
 from scenecl.benchmark.pipeline.job import Job, dependency, plan
-from scenecl.benchmark.runner import Runner
-from scenecl.benchmark.tracking import default_tracking_uri
-from scenecl.strategies import resolve_all
+from scenecl.benchmark.runs.runner import Runner
+from scenecl.benchmark.tracking.tracker import default_tracking_uri
+from scenecl.strategies.registry import resolve_all
 
 
 def test_bwt_and_forgetting_by_hand():
@@ -45,9 +45,8 @@ def test_sequential_plan_is_a_chain_per_strategy(smoke_cfg):
 
 
 def test_sequential_chain_and_accuracy_matrix(smoke_cfg):
-    from scenecl.benchmark.checkpoint import model_from_checkpoint
+    from scenecl.benchmark.models.checkpoint import model_from_checkpoint, weights_hash
     from scenecl.benchmark.report.names import display_name
-    from scenecl.benchmark.scenario import weights_hash
 
     cfg = smoke_cfg.model_copy(deep=True)
     cfg.protocol = "sequential"

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from scenecl.benchmark.bench.train_pipeline import TrainLoops
-from scenecl.benchmark.stage_clock import STAGES, StageClock
+from scenecl.benchmark.runtime.stage_clock import STAGES, StageClock
 
 TIMED = ("data", "augment", "forward", "backward", "step", "metrics")
 

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from scenecl.benchmark.sweep import (
+from scenecl.benchmark.runs.sweep import (
     FACTORS,
     GAINS,
     SETTINGS,

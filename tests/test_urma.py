@@ -14,10 +14,11 @@ import torch.nn.functional as F
 from avalanche.core import SupervisedPlugin
 
 from scenecl.benchmark.data.datasets import IGNORE_INDEX
-from scenecl.benchmark.evaluate import score_model
+from scenecl.benchmark.models.prediction import score_model
 from scenecl.benchmark.pipeline.adaptation import adapt
+from scenecl.strategies.registry import BUILTIN
 from scenecl.strategies.selection import BestEpochSelection, cpu_state
-from scenecl.strategies.spec import BUILTIN, LAST, ORACLE_BEST_EPOCH, StrategySpec
+from scenecl.strategies.spec import LAST, ORACLE_BEST_EPOCH, StrategySpec
 from scenecl.strategies.urma import confident_pseudo_labels, make_urma, urma_loss_terms
 
 
@@ -180,7 +181,7 @@ def test_urma_trains_its_auxiliary_heads_and_keeps_the_model_plain(trained):
 
 def test_urma_is_source_free():
     """Different targets in the experience, same images: the very same weights."""
-    from scenecl.benchmark.scenario import scene_experience
+    from scenecl.benchmark.pipeline.experience import scene_experience
 
     cfg = tiny.tiny_config()
     cfg.adapt.urma.aux_decoders = 1

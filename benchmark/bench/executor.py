@@ -25,7 +25,13 @@ from pathlib import Path
 import torch
 
 from scenecl.benchmark.config import load_config
-from scenecl.benchmark.provenance import machine
+from scenecl.benchmark.executors.ray import import_ray
+from scenecl.benchmark.executors.worker import WORKER_ENV
+from scenecl.benchmark.pipeline.prepare import prepare_run
+from scenecl.benchmark.runs.runner import Runner
+from scenecl.benchmark.tracking.provenance import machine
+from scenecl.benchmark.tracking.tracker import default_tracking_uri
+from scenecl.strategies.registry import resolve_all
 
 OVERHEAD_CALLS = 20
 
@@ -35,12 +41,6 @@ def _noop(*args) -> None:
 
 
 def run(args) -> int:
-    from scenecl.benchmark.executors.ray import import_ray
-    from scenecl.benchmark.executors.worker import WORKER_ENV
-    from scenecl.benchmark.pipeline.prepare import prepare_run
-    from scenecl.benchmark.runner import Runner
-    from scenecl.benchmark.tracking import default_tracking_uri
-    from scenecl.strategies.spec import resolve_all
 
     ray = import_ray()
     config = getattr(args, "config", None) or "smoke"

@@ -26,8 +26,9 @@ import open3d.core as o3c
 
 from scenecl.benchmark.config import load_config
 from scenecl.benchmark.data.scannet import ScanNetScene
+from scenecl.benchmark.data.synthetic.generate import generate_scene
 from scenecl.benchmark.data.synthetic.writer import read_stats
-from scenecl.benchmark.progress import Progress
+from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping import PseudoLabelRenderer, SemanticVolume
 from scenecl.mapping.camera import world_to_camera
 from scenecl.mapping.volume import BLOCK_RESOLUTION
@@ -40,7 +41,6 @@ SCENE = "scene0000_00"
 
 def bench_scene(cfg) -> ScanNetScene:
     """The benchmark sequence: room 0 of the config's synthetic seed, 320x640 depth."""
-    from scenecl.benchmark.data.synthetic.generate import generate_scene  # heavy: only here
 
     root = Path(cfg.data.cache_dir) / "bench" / f"mapping-{DEPTH_SIZE[0]}x{DEPTH_SIZE[1]}"
     generate_scene(root, SCENE, cfg.synthetic, kind="adaptation", depth_size=DEPTH_SIZE,

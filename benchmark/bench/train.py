@@ -41,7 +41,6 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from scenecl.benchmark import allocator
 from scenecl.benchmark.bench.train_pipeline import ADAPT_STRATEGIES, TrainLoops, seeded_model
 from scenecl.benchmark.config import load_config
 from scenecl.benchmark.data.datasets import (
@@ -50,9 +49,13 @@ from scenecl.benchmark.data.datasets import (
     predicted_nyu40,
     to_image_tensor,
 )
-from scenecl.benchmark.device import configure_threads, resolve_device
-from scenecl.benchmark.evaluate import predict
+from scenecl.benchmark.metrics.plugin import ConfusionMetric, segmentation_metrics
+from scenecl.benchmark.models import fast_scnn
 from scenecl.benchmark.models.inference import inference_copy
+from scenecl.benchmark.models.prediction import predict
+from scenecl.benchmark.pipeline.experience import scene_experience
+from scenecl.benchmark.runtime import allocator
+from scenecl.benchmark.runtime.device import configure_threads, resolve_device
 from scenecl.mapping.nyu40 import NUM_CLASSES
 
 log = logging.getLogger(__name__)
@@ -84,7 +87,6 @@ def _throughput(stamps: list[float], batch: int) -> float:
 
 
 def time_plain(cfg, images, labels, batch, device) -> float:
-    from scenecl.benchmark.metrics.plugin import ConfusionMetric
 
     model = seeded_model(cfg, device)
     opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9)
@@ -110,7 +112,6 @@ def time_plain(cfg, images, labels, batch, device) -> float:
 @contextmanager
 def interpolate_resizes():
     """Fast-SCNN with ``F.interpolate`` for every bilinear resize (the reference kernel)."""
-    from scenecl.benchmark.models import fast_scnn
 
     def interpolate(x, size):
         return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
@@ -133,8 +134,6 @@ def time_avalanche(cfg, images, labels, batch, device) -> float:
     from avalanche.training import Naive
     from avalanche.training.plugins import EvaluationPlugin
 
-    from scenecl.benchmark.metrics.plugin import segmentation_metrics
-    from scenecl.benchmark.scenario import scene_experience
 
     class Stamps(SupervisedPlugin):
         def __init__(self):

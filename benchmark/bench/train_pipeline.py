@@ -5,11 +5,11 @@
   for adaptation, batch + replayed samples for replay; the pre-training optimizer for
   pre-training).
 - ``pipeline``: the real code paths on the config's cached frames: pre-training's
-  :func:`~scenecl.benchmark.pretrain.train_epoch` over the first frames of the pool, and
+  :func:`~scenecl.benchmark.pipeline.pretraining.train_epoch` over the first frames of the pool, and
   adaptation's :func:`~scenecl.benchmark.pipeline.adaptation.adapt` (the Avalanche template with
   the shared recipe, replay memory, oracle selection and evaluator) on a scene's adaptation frames
   with their ground truth as targets (the mapping is timed by ``bench mapping``). Each stage is
-  timed with a :class:`~scenecl.benchmark.stage_clock.StageClock`.
+  timed with a :class:`~scenecl.benchmark.runtime.stage_clock.StageClock`.
 """
 
 from __future__ import annotations
@@ -25,8 +25,22 @@ from torch.utils.data import DataLoader
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.cache import FrameArrays
 from scenecl.benchmark.data.datasets import SegmentationDataset
-from scenecl.benchmark.models import build_model
-from scenecl.benchmark.stage_clock import StageClock
+from scenecl.benchmark.data.frames import FrameStore
+from scenecl.benchmark.metrics.plugin import default_evaluator
+from scenecl.benchmark.models.registry import build_model
+from scenecl.benchmark.pipeline.adaptation import adapt
+from scenecl.benchmark.pipeline.experience import scene_experience
+from scenecl.benchmark.pipeline.job import JobEnv, pretrain_memory
+from scenecl.benchmark.pipeline.pretraining import (
+    pretrain_loader,
+    pretrain_optimizer,
+    segmentation_loss,
+    train_epoch,
+)
+from scenecl.benchmark.runtime.device import seed_everything
+from scenecl.benchmark.runtime.stage_clock import StageClock
+from scenecl.strategies.base import StrategyContext, criterion, sgd
+from scenecl.strategies.registry import resolve
 
 ADAPT_STRATEGIES = ("finetune", "replay", "urma")
 
@@ -117,8 +131,6 @@ class TrainLoops:
     """The bare and pipeline loops of one config, on its cached frames (loaded once)."""
 
     def __init__(self, cfg: Config, device, warmup: int, iterations: int):
-        from scenecl.benchmark.data.frames import FrameStore
-        from scenecl.benchmark.pipeline.job import JobEnv, pretrain_memory
 
         self.cfg, self.device = cfg, device
         self.warmup, self.iterations = warmup, iterations
@@ -134,7 +146,6 @@ class TrainLoops:
 
     # -- the network's limit ----------------------------------------------------------------
     def bare_pretrain(self) -> float:
-        from scenecl.benchmark.pretrain import pretrain_optimizer, segmentation_loss
 
         m = self.cfg.model
         model = self._model()
@@ -146,7 +157,6 @@ class TrainLoops:
 
     def bare_adapt(self, replayed: int = 0) -> float:
         """The adaptation recipe's step on ``batch_size`` (+ ``replayed``) images."""
-        from scenecl.strategies.base import criterion, sgd
 
         model = self._model()
         loss = criterion()
@@ -161,8 +171,6 @@ class TrainLoops:
 
     # -- the real loops ------------------------------------------------------------------------
     def pipeline_pretrain(self) -> dict:
-        from scenecl.benchmark.device import seed_everything
-        from scenecl.benchmark.pretrain import pretrain_loader, pretrain_optimizer, train_epoch
 
         gen = seed_everything(0)
         model = self._model()
@@ -177,11 +185,6 @@ class TrainLoops:
         return clock.summary(self.warmup, self.cfg.pretrain.batch_size)
 
     def pipeline_adapt(self, strategy: str) -> dict:
-        from scenecl.benchmark.metrics.plugin import default_evaluator
-        from scenecl.benchmark.pipeline.adaptation import adapt
-        from scenecl.benchmark.scenario import scene_experience
-        from scenecl.strategies.base import StrategyContext
-        from scenecl.strategies.spec import resolve
 
         spec = resolve(strategy)
         a = self.cfg.adapt

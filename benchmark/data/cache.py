@@ -30,7 +30,7 @@ from scenecl.benchmark.data.scannet import ScanNetScene, add_issues, describe_is
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import BadFrameError
 from scenecl.benchmark.files import file_lock, reported_full, temp_path
-from scenecl.benchmark.progress import Progress
+from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping.camera import resize_labels
 
 log = logging.getLogger(__name__)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from scenecl.benchmark.config import Config
+from scenecl.benchmark.data.synthetic.generate import generate_dataset
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import file_lock, reported_full
 
@@ -14,7 +15,6 @@ def ensure_dataset(cfg: Config) -> Path:
     that the export is there."""
     root = Path(cfg.data.root)
     if cfg.data.source == "synthetic":
-        from scenecl.benchmark.data.synthetic.generate import generate_dataset
 
         # runs started together generate it once; a full disk is one line naming the data
         with file_lock(root), reported_full(root):

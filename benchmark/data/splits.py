@@ -18,6 +18,8 @@ import numpy as np
 
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.scannet import ScanNetScene, list_scenes, scene_sequences
+from scenecl.benchmark.data.synthetic.generate import adaptation_scene_ids
+from scenecl.benchmark.data.synthetic.writer import read_stats
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import write_json_atomic
 
@@ -76,7 +78,6 @@ def pretrain_scene_ids(cfg: Config) -> list[str]:
 def _shifted(root: str, scene: str) -> bool:
     """A generated adaptation scene (it carries the synthetic domain shift): never in the
     pre-training pool, also when a run adapts on a subset of them (``data.scenes=[...]``)."""
-    from scenecl.benchmark.data.synthetic.writer import read_stats
 
     stats = read_stats(Path(root) / "scans" / f"{scene}_00") or {}
     return stats.get("generator", {}).get("kind") == "adaptation"
@@ -95,7 +96,6 @@ def pool_exclusions(cfg: Config) -> list[str]:
     if d.pretrain_scenes != "rest":
         return []
     if d.source == "synthetic":
-        from scenecl.benchmark.data.synthetic.generate import adaptation_scene_ids
 
         generated = set(adaptation_scene_ids(cfg.synthetic))
         return [s for s in d.scenes if s not in generated]

@@ -6,13 +6,13 @@ MLflow run already open (:class:`JobTask`); the executor runs it somewhere and h
 
 from __future__ import annotations
 
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.errors import DiskFullError
-from scenecl.benchmark.executors.worker import JobError
+from scenecl.benchmark.errors import DiskFullError, UserError
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult
 
 
@@ -28,6 +28,28 @@ class JobTask:
     inputs: JobInputs
     outputs: JobOutputs
     run_id: str
+
+
+def describe(e: Exception) -> str:
+    """A job's error in one line: a user error's message as it is, others with their type."""
+    return str(e) if isinstance(e, UserError) else f"{type(e).__name__}: {e}"
+
+
+class JobError(Exception):
+    """A job raised: not retried (the same inputs raise again). Carries where and what, and the
+    traceback (text: it travels from a worker process or node to the driver)."""
+
+    def __init__(self, job: str, node: str, error: str, trace: str = ""):
+        super().__init__(job, node, error, trace)  # the arguments are what a pickle keeps
+        self.job, self.node, self.error, self.trace = job, node, error, trace
+
+    @classmethod
+    def caught(cls, job: str, node: str, e: Exception) -> JobError:
+        """The error of a job that raised ``e``, with its traceback."""
+        return cls(job, node, describe(e), "".join(traceback.format_exception(e)))
+
+    def __str__(self) -> str:
+        return f"job {self.job} failed on {self.node}: {self.error}"
 
 
 @dataclass(frozen=True)

@@ -7,14 +7,14 @@ from pathlib import Path
 
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.frames import FrameStore
-from scenecl.benchmark.device import configure_threads
 from scenecl.benchmark.errors import DiskFullError
-from scenecl.benchmark.executors.base import Finished, JobTask, Outcome
-from scenecl.benchmark.executors.worker import JobError, execute
+from scenecl.benchmark.executors.base import Finished, JobError, JobTask, Outcome
+from scenecl.benchmark.executors.worker import execute
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job
 from scenecl.benchmark.pipeline.prepare import prepare_run
-from scenecl.benchmark.tracking import Tracker
+from scenecl.benchmark.runtime.device import configure_threads
+from scenecl.benchmark.tracking.tracker import Tracker
 
 
 def prepare_here(cfg: Config, seconds: dict[str, float]) -> list[Path]:

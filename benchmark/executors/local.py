@@ -23,14 +23,14 @@ import psutil
 from tqdm import tqdm
 
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.device import configure_threads, resolve_device
 from scenecl.benchmark.errors import DiskFullError
-from scenecl.benchmark.executors.base import Finished, JobTask, Outcome, WorkerLost
+from scenecl.benchmark.executors.base import Finished, JobError, JobTask, Outcome, WorkerLost
 from scenecl.benchmark.executors.inline import prepare_here
-from scenecl.benchmark.executors.worker import WORKER_ENV, JobError, execute, worker_state
+from scenecl.benchmark.executors.worker import WORKER_ENV, execute, worker_state
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job, JobResult
-from scenecl.benchmark.provenance import machine
+from scenecl.benchmark.runtime.device import configure_threads, resolve_device
+from scenecl.benchmark.tracking.provenance import machine
 
 log = logging.getLogger(__name__)
 

@@ -21,14 +21,14 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.device import configure_threads, resolve_device
 from scenecl.benchmark.errors import DiskFullError, JobFailedError, UserError
-from scenecl.benchmark.executors.base import Finished, JobTask, Outcome, WorkerLost
-from scenecl.benchmark.executors.worker import WORKER_ENV, JobError, execute, worker_state
+from scenecl.benchmark.executors.base import Finished, JobError, JobTask, Outcome, WorkerLost
+from scenecl.benchmark.executors.worker import WORKER_ENV, execute, worker_state
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.pipeline.job import Job, JobResult
 from scenecl.benchmark.pipeline.prepare import prepare_run
-from scenecl.benchmark.provenance import machine
+from scenecl.benchmark.runtime.device import configure_threads, resolve_device
+from scenecl.benchmark.tracking.provenance import machine
 
 log = logging.getLogger(__name__)
 

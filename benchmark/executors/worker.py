@@ -3,19 +3,14 @@ worker): what a worker keeps between its jobs, and how it reports a job that rai
 
 from __future__ import annotations
 
-import traceback
-from typing import TYPE_CHECKING
-
-from scenecl.benchmark.allocator import MALLOC_ENV
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.frames import FrameStore
-from scenecl.benchmark.device import resolve_device
-from scenecl.benchmark.errors import DiskFullError, UserError
+from scenecl.benchmark.errors import DiskFullError
+from scenecl.benchmark.executors.base import JobError, JobTask
 from scenecl.benchmark.pipeline.job import JobEnv, JobResult, run_job
-from scenecl.benchmark.tracking import Tracker, local_artifacts, make_avalanche_logger
-
-if TYPE_CHECKING:
-    from scenecl.benchmark.executors.base import JobTask
+from scenecl.benchmark.runtime.allocator import MALLOC_ENV
+from scenecl.benchmark.runtime.device import resolve_device
+from scenecl.benchmark.tracking.tracker import Tracker, local_artifacts, make_avalanche_logger
 
 # the jobs' own progress bars stay quiet on the workers: the driver shows one bar over jobs;
 # their malloc keeps freed memory for the next training step
@@ -48,25 +43,3 @@ def execute(task: JobTask, node: str, frames: FrameStore, tracker: Tracker) -> J
         raise
     except Exception as e:
         raise JobError.caught(task.job.id, node, e) from None
-
-
-def describe(e: Exception) -> str:
-    """A job's error in one line: a user error's message as it is, others with their type."""
-    return str(e) if isinstance(e, UserError) else f"{type(e).__name__}: {e}"
-
-
-class JobError(Exception):
-    """A job raised: not retried (the same inputs raise again). Carries where and what, and the
-    traceback (text: it travels from a worker process or node to the driver)."""
-
-    def __init__(self, job: str, node: str, error: str, trace: str = ""):
-        super().__init__(job, node, error, trace)  # the arguments are what a pickle keeps
-        self.job, self.node, self.error, self.trace = job, node, error, trace
-
-    @classmethod
-    def caught(cls, job: str, node: str, e: Exception) -> JobError:
-        """The error of a job that raised ``e``, with its traceback."""
-        return cls(job, node, describe(e), "".join(traceback.format_exception(e)))
-
-    def __str__(self) -> str:
-        return f"job {self.job} failed on {self.node}: {self.error}"

@@ -1,7 +1,7 @@
 """Dense segmentation metrics for Avalanche's ``EvaluationPlugin``.
 
 Avalanche's accuracy metric assumes one class per sample; these count pixels instead, through
-:class:`scenecl.benchmark.metrics.ConfusionMatrix`. Contract with the strategy:
+:class:`scenecl.benchmark.metrics.confusion.ConfusionMatrix`. Contract with the strategy:
 
 - ``strategy.mb_output``: logits (B, C, H, W), class c = NYU40 id c + 1;
 - ``strategy.mb_y``: long targets (B, H, W) in the training encoding of
@@ -18,7 +18,7 @@ from __future__ import annotations
 from avalanche.evaluation import GenericPluginMetric
 
 from scenecl.benchmark.data.datasets import predicted_nyu40, to_nyu40
-from scenecl.benchmark.metrics import ConfusionMatrix
+from scenecl.benchmark.metrics.confusion import ConfusionMatrix
 from scenecl.mapping.nyu40 import NUM_CLASSES
 
 SCORES = {"accuracy": "Acc", "miou": "mIoU", "mean_class_accuracy": "mAcc"}

@@ -12,7 +12,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from scenecl.benchmark.models import register_model
 from scenecl.benchmark.models.resize import resize_bilinear, upsample_logits
 from scenecl.mapping.nyu40 import NUM_CLASSES
 
@@ -213,6 +212,5 @@ class FastSCNN(nn.Module):
         return self.decode(fused, size), aux
 
 
-@register_model("fast_scnn")
 def fast_scnn(num_classes: int = NUM_CLASSES, aux: bool = False) -> FastSCNN:
     return FastSCNN(num_classes=num_classes, aux=aux)

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from scenecl.benchmark.evaluate import score_model
 from scenecl.benchmark.files import write_json_atomic
+from scenecl.benchmark.models.checkpoint import weights_hash
+from scenecl.benchmark.models.inference import as_inference
+from scenecl.benchmark.models.prediction import score_model
 from scenecl.benchmark.pipeline.measurement import LABELLED, PRED, PSE, Measurement
 
 SCORES_VERSION = "1"  # bump when prediction or scoring changes what the same network scores
@@ -41,7 +43,6 @@ def evaluate(model, streams: list[EvalStream], *, strategy: str, round: int, sel
     """Accuracy, mIoU, mean class accuracy of ``model`` (through one inference copy) on each
     stream; with ``cache_dir``, scores of the same network on the same frames are read from
     there (see the module's docstring)."""
-    from scenecl.benchmark.models.inference import as_inference
 
     net = None  # one copy with batch norms folded, for all the streams that need it
     source = _source(model, device) if cache_dir is not None else None
@@ -67,7 +68,6 @@ def _source(model, device) -> str:
     threads."""
     import torch
 
-    from scenecl.benchmark.scenario import weights_hash
 
     kind = torch.device(device).type if device is not None else next(model.parameters()).device.type
     return f"{weights_hash(model)}-{kind}-{torch.get_num_threads()}"

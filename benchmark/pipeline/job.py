@@ -23,10 +23,22 @@ from pathlib import Path
 import numpy as np
 
 from scenecl.benchmark.config import Config
+from scenecl.benchmark.data.cache import merge_issues
 from scenecl.benchmark.data.frames import FrameStore, SceneFrames
+from scenecl.benchmark.files import save_npz_atomic
+from scenecl.benchmark.metrics.plugin import default_evaluator
+from scenecl.benchmark.models.checkpoint import model_from_checkpoint, save_checkpoint, weights_hash
+from scenecl.benchmark.models.inference import inference_copy
+from scenecl.benchmark.models.prediction import predict
+from scenecl.benchmark.pipeline.adaptation import adapt
 from scenecl.benchmark.pipeline.evaluation import EvalStream, evaluate, pseudo_label_measurements
+from scenecl.benchmark.pipeline.experience import scene_experience, segmentation_dataset
 from scenecl.benchmark.pipeline.labelling import GROUND_TRUTH_SOURCE, PseudoLabels, label_scene
 from scenecl.benchmark.pipeline.measurement import GROUND_TRUTH, PRETRAINED, Measurement
+from scenecl.benchmark.runtime.device import seed_everything
+from scenecl.strategies.base import StrategyContext
+from scenecl.strategies.registry import resolve
+from scenecl.strategies.replay import draw_memory
 from scenecl.strategies.spec import LAST, StrategySpec
 
 FIGURE_FRAMES = (0.1, 0.4, 0.6, 0.9)  # positions of the adaptation frames shown in figures
@@ -171,9 +183,6 @@ def scores_cache(cfg: Config) -> Path:
 def label_with(cfg: Config, frames: SceneFrames, model, device) -> PseudoLabels:
     """Pseudo-labels of the scene fused from ``model``'s predictions (``model=None``: from
     ground truth)."""
-    from scenecl.benchmark.evaluate import predict
-    from scenecl.benchmark.models.inference import inference_copy
-    from scenecl.benchmark.scenario import weights_hash
 
     cache = Path(cfg.data.cache_dir) / "pseudo"
     if model is None:
@@ -195,8 +204,6 @@ def training_labels(cfg: Config, spec: StrategySpec, frames: SceneFrames, model,
 def run_job(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
             env: JobEnv) -> JobResult:
     """Run one job (seeded by its identity) and return what it measured and made."""
-    from scenecl.benchmark.data.cache import merge_issues
-    from scenecl.benchmark.device import seed_everything
 
     t0 = time.perf_counter()
     seed_everything(job.seed_value)
@@ -212,7 +219,6 @@ def run_job(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
 
 
 def _load(cfg: Config, path: Path, device):
-    from scenecl.benchmark.checkpoint import model_from_checkpoint
 
     model, _ = model_from_checkpoint(path, device, cfg.model, tuple(cfg.data.image_size))
     return model
@@ -220,7 +226,6 @@ def _load(cfg: Config, path: Path, device):
 
 def reference_job(cfg: Config, job: Job, inputs: JobInputs, env: JobEnv) -> JobResult:
     """1-Pred (test + generalization), 1-Pse and GT-Pse of a scene."""
-    from scenecl.benchmark.evaluate import predict
 
     model = _load(cfg, inputs.pretrained, env.device)
     frames = env.frames.scene(job.scene)
@@ -259,10 +264,6 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
     """One adaptation job, top to bottom: label the scene with the network it starts from,
     adapt on the pseudo-labels (an oracle: on its ground-truth targets), score every checkpoint
     selection, save, label again."""
-    from scenecl.benchmark.checkpoint import save_checkpoint
-    from scenecl.benchmark.pipeline.adaptation import adapt
-    from scenecl.benchmark.scenario import scene_experience
-    from scenecl.strategies.spec import resolve
 
     spec = resolve(job.strategy)
     model = _load(cfg, inputs.start, env.device)
@@ -304,7 +305,6 @@ def _figures(job: Job, spec: StrategySpec, frames: SceneFrames, model, start: Ps
              final: PseudoLabels | None, device) -> dict:
     """The figures' data of an adaptation job: the map fused from the round-1 network's
     predictions (consistency), and the primary strategy's round-1 predictions (qualitative)."""
-    from scenecl.benchmark.evaluate import predict
 
     figures = {}
     idx = figure_frames(frames)
@@ -318,8 +318,6 @@ def _figures(job: Job, spec: StrategySpec, frames: SceneFrames, model, start: Ps
 
 
 def _context(cfg: Config, job: Job, env: JobEnv, memory, pretrain_data):
-    from scenecl.benchmark.metrics.plugin import default_evaluator
-    from scenecl.strategies.base import StrategyContext
 
     return StrategyContext(cfg=cfg, device=env.device, seed=job.seed_value,
                            evaluator=default_evaluator(env.loggers), memory=memory,
@@ -330,8 +328,6 @@ def _context(cfg: Config, job: Job, env: JobEnv, memory, pretrain_data):
 def pretrain_memory(cfg: Config, env: JobEnv):
     """N_M pre-training frames with ground truth, the same in every job of a run: the replay
     memory, and the data that primes regularisers (LwF, EWC) with the pre-training task."""
-    from scenecl.benchmark.scenario import segmentation_dataset
-    from scenecl.strategies.replay import draw_memory
 
     pool = env.frames.pretrain("train")
     idx = draw_memory(len(pool), cfg.adapt.replay, seed=0)
@@ -344,7 +340,6 @@ def replay_memory(cfg: Config, inputs: JobInputs, memory, nbytes: int):
     ``replay.scene_memory_size`` pseudo-labelled samples kept by earlier scenes' jobs."""
     from avalanche.benchmarks.utils import concat_datasets
 
-    from scenecl.benchmark.scenario import segmentation_dataset
 
     slots = cfg.adapt.replay.scene_memory_size
     if not inputs.scene_memory or not slots:
@@ -363,7 +358,6 @@ def keep_scene_memory(cfg: Config, job: Job, spec: StrategySpec, frames: SceneFr
                       labels: np.ndarray, path: Path) -> Path | None:
     """Sequential replay: keep a seeded random subset of this scene's samples with the
     ``labels`` it trained on (any prefix is a random subset) for the scenes adapted later."""
-    from scenecl.benchmark.files import save_npz_atomic
 
     slots = cfg.adapt.replay.scene_memory_size
     if (cfg.protocol != "sequential" or not spec.needs_memory or not slots

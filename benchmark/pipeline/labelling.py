@@ -19,8 +19,8 @@ from scenecl.benchmark.config import MappingConfig
 from scenecl.benchmark.data.cache import fingerprint, open_scene
 from scenecl.benchmark.data.frames import SceneFrames
 from scenecl.benchmark.files import file_lock, save_npz_atomic
-from scenecl.benchmark.metrics import ConfusionMatrix
-from scenecl.benchmark.progress import Progress
+from scenecl.benchmark.metrics.confusion import ConfusionMatrix
+from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping import PseudoLabelRenderer, SemanticVolume, apply_fallback, scale_intrinsics
 from scenecl.mapping.evidence import confidence as evidence_confidence
 from scenecl.mapping.evidence import majority_share

@@ -10,7 +10,8 @@ from pathlib import Path
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.prepare import ensure_dataset
 from scenecl.benchmark.data.splits import adaptation_split
-from scenecl.benchmark.pretrain import ensure_pretrained, network_seeds
+from scenecl.benchmark.models.pretrained import network_seeds
+from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
 
 
 def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> list[Path]:

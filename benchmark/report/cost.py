@@ -7,13 +7,13 @@ import numpy as np
 import pandas as pd
 
 from scenecl.benchmark.pipeline.measurement import LABELLED, PSE
-from scenecl.benchmark.progress import duration
 from scenecl.benchmark.report.tables import (
     check_metrics,
     markdown_table,
     method_meta,
     method_order,
 )
+from scenecl.benchmark.runtime.progress import duration
 
 COST_COLUMNS = ("wall_s", "grad_steps", "samples_seen", "peak_rss_mb", "memory_bytes")
 

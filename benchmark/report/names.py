@@ -16,7 +16,8 @@ import pandas as pd
 
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.pipeline.measurement import GROUND_TRUTH, PRED, PRETRAINED, PSE
-from scenecl.strategies.spec import AVALANCHE_PREFIX, BUILTIN, StrategySpec, resolve
+from scenecl.strategies.registry import BUILTIN, resolve
+from scenecl.strategies.spec import AVALANCHE_PREFIX, StrategySpec
 
 UPPER_BOUND = "GT-Pse"
 ORACLE = " (oracle)"  # suffix of an oracle strategy's networks: an upper bound, not a method

@@ -22,6 +22,7 @@ import yaml
 
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.pipeline.measurement import TIMINGS, TIMINGS_FILE
+from scenecl.benchmark.tracking.tracker import check_reachable, client
 
 RUN_NAME_TAG = "scenecl.run_name"  # = benchmark.tracking.RUN_NAME_TAG (not imported: no mlflow)
 PARENT_FILTER = "tags.`scenecl.kind` = 'parent'"
@@ -122,7 +123,6 @@ def _unflatten(params: dict[str, str]) -> dict:
 
 def from_mlflow(uri: str, experiment: str, name: str | None, download_dir: Path) -> list[RunData]:
     """The latest parent run of each run name (or of ``name``) that has a metrics.csv."""
-    from scenecl.benchmark.tracking import check_reachable, client
 
     check_reachable(uri)
     c = client(uri)

@@ -12,21 +12,12 @@ Modules, in data-flow order:
 - :mod:`.pose_error`, :mod:`.label_filt` — realism factors (off by default): the recorded poses'
   error, unlabelled pixels in the written labels.
 - :mod:`.writer` — atomic ScanNet-layout output; :mod:`.categories` — raw ids and the tsv.
-- :mod:`.generate` — orchestration, ``generate_dataset``, ``generate_scene``, ``cli``;
+- :mod:`.generate` — orchestration, ``generate_dataset``, ``generate_scene``;
   :mod:`.preview` — ``preview.png``.
 
-``generate_dataset`` and ``generate_scene`` are re-exported here (imported on first use:
-the renderer pulls in Open3D).
+``generate_dataset`` and ``generate_scene`` are re-exported here.
 """
 
-from __future__ import annotations
+from scenecl.benchmark.data.synthetic.generate import generate_dataset, generate_scene
 
 __all__ = ["generate_dataset", "generate_scene"]
-
-
-def __getattr__(name: str):
-    if name in __all__:
-        from scenecl.benchmark.data.synthetic import generate
-
-        return getattr(generate, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -41,15 +41,25 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from scenecl.benchmark.config import SyntheticConfig, load_config
+from scenecl.benchmark.config import SyntheticConfig
 from scenecl.benchmark.data.scannet import LABELS_TSV
+from scenecl.benchmark.data.synthetic.camera import intrinsics, trajectory
 from scenecl.benchmark.data.synthetic.categories import RAW_ID, nyu40_lookup, write_label_tsv
-from scenecl.benchmark.data.synthetic.label_filt import LabelFilt
-from scenecl.benchmark.data.synthetic.pose_error import PoseError
+from scenecl.benchmark.data.synthetic.label_filt import (
+    LabelFilt,
+    filtered_labels,
+    unannotated_objects,
+)
+from scenecl.benchmark.data.synthetic.pose_error import PoseError, recorded_poses
+from scenecl.benchmark.data.synthetic.preview import write_preview
+from scenecl.benchmark.data.synthetic.render import ViewGrid, build_scene, render
+from scenecl.benchmark.data.synthetic.rooms import build_room
+from scenecl.benchmark.data.synthetic.sensor import ColorCamera, blur_flow, depth_measurement
 from scenecl.benchmark.data.synthetic.shift import CLUTTER_ITEMS, Shift
+from scenecl.benchmark.data.synthetic.styles import assign_materials, sample_lighting
+from scenecl.benchmark.data.synthetic.writer import SequenceWriter, read_stats
 from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.files import reported_full
-from scenecl.benchmark.progress import Progress
+from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
 
 log = logging.getLogger(__name__)
@@ -177,14 +187,6 @@ def _render_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame=None)
 
 
 def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> dict:
-    from scenecl.benchmark.data.synthetic.camera import intrinsics, trajectory
-    from scenecl.benchmark.data.synthetic.label_filt import filtered_labels, unannotated_objects
-    from scenecl.benchmark.data.synthetic.pose_error import recorded_poses
-    from scenecl.benchmark.data.synthetic.render import ViewGrid, build_scene, render
-    from scenecl.benchmark.data.synthetic.rooms import build_room
-    from scenecl.benchmark.data.synthetic.sensor import ColorCamera, blur_flow, depth_measurement
-    from scenecl.benchmark.data.synthetic.styles import assign_materials, sample_lighting
-    from scenecl.benchmark.data.synthetic.writer import SequenceWriter
 
     shift = job.shift
     room = build_room(job.rng(_LAYOUT, per_sequence=False),
@@ -240,7 +242,6 @@ def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> di
 
 def _existing_stats(job: SequenceJob, root: Path) -> dict | None:
     """Stats of a finished sequence with the same settings; None if it is not there yet."""
-    from scenecl.benchmark.data.synthetic.writer import read_stats
 
     final = root / "scans" / job.name
     if not final.exists():
@@ -384,7 +385,6 @@ def generate_dataset(cfg: SyntheticConfig, out, workers: int | None = None,
         "config": cfg.model_dump(mode="json"),
     }
     if todo or not (root / "preview.png").exists() or not (root / "summary.json").exists():
-        from scenecl.benchmark.data.synthetic.preview import write_preview
 
         write_preview(root, [j.name for j in jobs if j.kind == "pretrain"],
                       [j.name for j in jobs if j.kind == "adaptation"], target_shift(cfg))
@@ -407,10 +407,3 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def cli(args) -> int:
-    cfg = load_config(args.config, args.overrides)
-    out = args.out or cfg.data.root
-    with reported_full(out):
-        summary = generate_dataset(cfg.synthetic, out)
-    print(format_summary(summary))
-    return 0

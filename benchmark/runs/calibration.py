@@ -33,7 +33,10 @@ import pandas as pd
 
 from scenecl.benchmark.config import Config, load_config
 from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.sweep import FACTORS, share_pool
+from scenecl.benchmark.report.sources import read_csv
+from scenecl.benchmark.report.stats import t_interval
+from scenecl.benchmark.report.tables import check_metrics, markdown_table
+from scenecl.benchmark.runs.sweep import FACTORS
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +81,6 @@ def properties(df: pd.DataFrame) -> dict[str, float]:
     source = _scene_means(df, "1-Pred", "pretrain_test", "accuracy")
     target = _scene_means(df, "1-Pred", "test", "accuracy")
     gap = (source - target).dropna()
-    from scenecl.benchmark.report.stats import t_interval
 
     lo, hi = t_interval(gap.to_numpy())
     out = {
@@ -124,7 +126,6 @@ def choose(summary: pd.DataFrame) -> float:
 
 def summarise(metrics: dict[float, pd.DataFrame],
               unlabelled: dict[float, float] | None = None) -> pd.DataFrame:
-    from scenecl.benchmark.report.tables import check_metrics
 
     unlabelled = unlabelled or {}
     rows = [{"strength": s, **properties(check_metrics(raw, candidate_name(s))),
@@ -134,7 +135,6 @@ def summarise(metrics: dict[float, pd.DataFrame],
 
 
 def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
-    from scenecl.benchmark.report.tables import markdown_table
 
     cols = ["source accuracy", "1-Pred test", "domain gap", "GT-Pse", "GT-Pse coverage",
             "GT-Pse on mapped", "unlabelled"]
@@ -171,7 +171,6 @@ def to_markdown(summary: pd.DataFrame, chosen: float) -> str:
 
 def write_calibration(results: Path, runs: dict[float, Path],
                       cfgs: dict[float, Config] | None = None) -> list[Path]:
-    from scenecl.benchmark.report.sources import read_csv
 
     metrics = {s: read_csv(folder / "metrics.csv", f"{folder}/metrics.csv")
                for s, folder in runs.items()}
@@ -186,26 +185,3 @@ def write_calibration(results: Path, runs: dict[float, Path],
     return out
 
 
-def cli(args) -> int:
-    from scenecl.benchmark.runner import Runner
-    from scenecl.benchmark.tracking import check_reachable, tracking_uri
-    from scenecl.strategies.spec import resolve_all
-
-    strengths = sorted(set(args.strengths or STRENGTHS))
-    if any(not 0.0 <= s <= 1.0 for s in strengths):
-        raise UserError("--strengths: each must lie in [0, 1] (a share of full strength)")
-    cfgs = {s: candidate_config(args.config, args.overrides, s) for s in strengths}
-    base = load_config(args.config, args.overrides)
-    uri = tracking_uri(base, args.tracking_uri)
-    check_reachable(uri)
-    roots = [Path(base.data.root)]
-    runs = {}
-    for s, cfg in cfgs.items():
-        print(f"calibration: strength {s:.2f} ({cfg.synthetic.shift.model_dump()})")
-        share_pool(roots, Path(cfg.data.root))
-        runs[s] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run().parent
-        roots.append(Path(cfg.data.root))
-    out = write_calibration(Path(base.results_dir) / FOLDER, runs, cfgs)
-    print(out[1].read_text())
-    print("calibration: " + ", ".join(str(p) for p in out))
-    return 0

@@ -41,13 +41,13 @@ from PIL import Image
 from pydantic import ValidationError
 
 from scenecl.benchmark.config import MappingConfig, load_config
+from scenecl.benchmark.data.predictions import read_prediction
 from scenecl.benchmark.data.scannet import ScanNetScene
 from scenecl.benchmark.errors import BadFrameError, ConfigError, UserError
-from scenecl.benchmark.evaluate import read_prediction
 from scenecl.benchmark.files import write_json_atomic
 from scenecl.benchmark.pipeline.labelling import Observation, fuse
-from scenecl.benchmark.progress import Progress
 from scenecl.benchmark.report.figures import label_grid
+from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping import PseudoLabelRenderer, apply_fallback, scale_intrinsics
 
 log = logging.getLogger(__name__)

@@ -27,7 +27,10 @@ import yaml
 
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import write_json_atomic
-from scenecl.benchmark.progress import duration
+from scenecl.benchmark.models.checkpoint import model_from_checkpoint, weights_hash
+from scenecl.benchmark.models.pretrained import network_seeds, pretrained_path
+from scenecl.benchmark.runtime.device import resolve_device
+from scenecl.benchmark.runtime.progress import duration
 
 log = logging.getLogger(__name__)
 
@@ -204,9 +207,6 @@ def pretrained_weights(cfg) -> list[dict]:
     seed that uses it, its path (where ``ensure_pretrained`` finds it, without training it) and
     its weights hash, the one that names its pseudo-labels (None when the checkpoint is gone or
     damaged)."""
-    from scenecl.benchmark.checkpoint import model_from_checkpoint
-    from scenecl.benchmark.pretrain import network_seeds, pretrained_path
-    from scenecl.benchmark.scenario import weights_hash
 
     out = []
     for seed in network_seeds(cfg):
@@ -226,7 +226,6 @@ def collect(cfg, jobs: tuple[int, int] = (0, 0), nodes: list[dict] | None = None
     workers saw them (:func:`machine`): with the Ray executor, every node that fits a job;
     default: this process's (the local executor); ``seconds``: the wall time of each stage
     it ran (data, pre-training, jobs; cached stages take next to nothing)."""
-    from scenecl.benchmark.device import resolve_device
 
     commit, changed = _running_code()
     here = machine(resolve_device(cfg.device))

@@ -18,90 +18,22 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
+from scenecl.benchmark.config import load_config
 from scenecl.benchmark.data.cache import resize_image
+from scenecl.benchmark.data.predictions import read_prediction
 from scenecl.benchmark.data.scannet import ScanNetScene
-from scenecl.benchmark.errors import BadFrameError, UserError
-from scenecl.benchmark.metrics import ConfusionMatrix
-from scenecl.benchmark.progress import Progress
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.metrics.confusion import ConfusionMatrix
+from scenecl.benchmark.models.checkpoint import model_from_checkpoint
+from scenecl.benchmark.models.inference import inference_copy
+from scenecl.benchmark.models.prediction import predict
+from scenecl.benchmark.runtime.device import configure_threads, resolve_device
+from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping.camera import resize_labels
-from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
+from scenecl.mapping.nyu40 import NAMES
 
 log = logging.getLogger(__name__)
-
-CHUNK = 256  # frames predicted per chunk when scoring, bounding memory on large pools
-
-
-def predict(model, images: np.ndarray, batch_size: int = 16, device=None,
-            progress: str | None = None) -> np.ndarray:
-    """NYU40 ids (N, H, W) uint8 for uint8 images (N, H, W, 3) (arrays or memmaps).
-
-    Runs an inference copy of ``model`` (eval mode, batch norms folded; the model itself is not
-    changed; pass one from :func:`scenecl.benchmark.models.inference.inference_copy` to reuse it)
-    under ``torch.inference_mode`` on ``device`` (default: the model's). Sides that are not
-    multiples of 32 are padded (edge-replicated) and the logits cropped back.
-    """
-    import torch
-    import torch.nn.functional as F
-
-    from scenecl.benchmark.data.datasets import as_tensor, predicted_nyu40, to_image_tensor
-    from scenecl.benchmark.models.inference import as_inference
-
-    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
-        raise ValueError(f"expected uint8 images (N, H, W, 3), got {images.dtype} {images.shape}")
-    device = torch.device(device) if device is not None else next(model.parameters()).device
-    net = as_inference(model).to(device)
-    n, h, w = images.shape[:3]
-    pad_h, pad_w = -h % 32, -w % 32
-    out = np.empty((n, h, w), np.uint8)
-    starts = range(0, n, batch_size)
-    with torch.inference_mode():
-        for s in Progress(starts, desc=progress, disable=progress is None, leave=False):
-            batch = as_tensor(np.ascontiguousarray(images[s : s + batch_size]))
-            x = to_image_tensor(batch.to(device, non_blocking=True))
-            if pad_h or pad_w:
-                x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
-            logits = net(x)[..., :h, :w]
-            out[s : s + batch_size] = predicted_nyu40(logits).cpu().numpy()
-    return out
-
-
-def score_model(model, images: np.ndarray, labels: np.ndarray, batch_size: int = 16,
-                device=None, progress: str | None = None) -> ConfusionMatrix:
-    """Confusion matrix of ``model`` on frames with NYU40 ``labels`` (N, H, W)."""
-    from scenecl.benchmark.models.inference import as_inference
-
-    net = as_inference(model)
-    cm = ConfusionMatrix()
-    for s in Progress(range(0, len(images), CHUNK), desc=progress, disable=progress is None,
-                  leave=False):
-        pred = predict(net, images[s : s + CHUNK], batch_size, device)
-        cm.update(pred, np.asarray(labels[s : s + CHUNK]))
-    return cm
-
-
-# -- scoring a scene folder -------------------------------------------------------------------
-def read_prediction(path: Path, shape: tuple[int, int] | None = None) -> np.ndarray:
-    """A uint8 NYU40 id PNG (of ``shape``, when given); anything else is a
-    :class:`BadFrameError`."""
-    try:
-        with Image.open(path) as im:
-            mode = im.mode
-            arr = np.asarray(im)
-    except OSError as e:
-        raise BadFrameError(f"{path}: cannot read prediction PNG ({e})") from None
-    if arr.ndim != 2 or arr.dtype != np.uint8:
-        raise BadFrameError(
-            f"{path}: expected a single-channel uint8 PNG of NYU40 ids, got mode {mode} "
-            f"{arr.dtype} {arr.shape}; write class ids (0..40), not colours"
-        )
-    if shape is not None and arr.shape != shape:
-        raise BadFrameError(f"{path}: prediction is {arr.shape}, labels are {shape} (h, w)")
-    if arr.max(initial=0) > NUM_CLASSES:
-        raise BadFrameError(f"{path}: values up to {arr.max()}; NYU40 ids are 0..40")
-    return arr
-
 
 def _labelled_scene(scene_dir: str | Path | ScanNetScene) -> ScanNetScene:
     scene = scene_dir if isinstance(scene_dir, ScanNetScene) else ScanNetScene(scene_dir)
@@ -147,9 +79,6 @@ def score_prediction_dir(pred_dir: str | Path, scene_dir: str | Path | ScanNetSc
 def score_checkpoint(ckpt_path: str | Path, scene_dir: str | Path | ScanNetScene, device="auto",
                      batch_size: int = 16) -> tuple[ConfusionMatrix, int]:
     """(confusion matrix, frames scored) of a checkpoint's network on every frame of the scene."""
-    from scenecl.benchmark.checkpoint import model_from_checkpoint
-    from scenecl.benchmark.device import configure_threads, resolve_device
-    from scenecl.benchmark.models.inference import inference_copy
 
     configure_threads()
     scene = _labelled_scene(scene_dir)
@@ -210,7 +139,6 @@ def cli(args) -> int:
     else:
         device = "auto"
         if args.config or args.overrides:
-            from scenecl.benchmark.config import load_config
 
             device = load_config(args.config, args.overrides).device
         cm, n = score_checkpoint(args.checkpoint, scene, device)

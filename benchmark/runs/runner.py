@@ -25,13 +25,13 @@ from pathlib import Path
 
 import yaml
 
-from scenecl.benchmark.config import EXECUTION_SECTIONS, Config, load_config, save_config
+from scenecl.benchmark.config import EXECUTION_SECTIONS, Config, save_config
 from scenecl.benchmark.errors import DiskFullError, JobFailedError, UserError
 from scenecl.benchmark.executors import Executor, JobTask, WorkerLost
+from scenecl.benchmark.executors.base import JobError
 from scenecl.benchmark.executors.inline import InlineExecutor
 from scenecl.benchmark.executors.local import LocalExecutor, local_workers
-from scenecl.benchmark.executors.ray import RayExecutor, check_address, import_ray
-from scenecl.benchmark.executors.worker import JobError
+from scenecl.benchmark.executors.ray import RayExecutor
 from scenecl.benchmark.files import (
     atomic_open,
     save_npz_atomic,
@@ -39,7 +39,9 @@ from scenecl.benchmark.files import (
     write_json_atomic,
     write_text_atomic,
 )
-from scenecl.benchmark.path_names import check_name
+from scenecl.benchmark.metrics.continual import backward_transfer, forgetting
+from scenecl.benchmark.models.checkpoint import CorruptCheckpointError, load_checkpoint
+from scenecl.benchmark.models.pretrained import pretrained_path
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, plan
 from scenecl.benchmark.pipeline.measurement import (
     COLUMNS,
@@ -49,44 +51,24 @@ from scenecl.benchmark.pipeline.measurement import (
     Measurement,
 )
 from scenecl.benchmark.pipeline.prepare import timed
-from scenecl.benchmark.progress import Progress
-from scenecl.benchmark.provenance import stage_times, write_provenance
-from scenecl.benchmark.tracking import (
+from scenecl.benchmark.report.headline import headline
+from scenecl.benchmark.report.sources import from_results
+from scenecl.benchmark.report.writer import write_report
+from scenecl.benchmark.runtime.progress import Progress
+from scenecl.benchmark.tracking.provenance import stage_times, write_provenance
+from scenecl.benchmark.tracking.tracker import (
     Tracker,
     TrackingError,
-    check_reachable,
     local_artifacts,
     measurement_metrics,
-    tracking_uri,
 )
-from scenecl.strategies.spec import StrategySpec, resolve_all
+from scenecl.benchmark.tracking.view import save_compare_view, view_url
+from scenecl.strategies.registry import resolve_all
+from scenecl.strategies.spec import StrategySpec
 
 log = logging.getLogger(__name__)
 # what tells the MLflow runs of a run's jobs apart (their params, with the strategy's own settings)
 RUN_PARAMS = ("strategy", "round", "seed", "scene", "selection")
-
-
-def cli(args) -> int:
-    cfg, run_name, specs = check_run(args)
-    if cfg.executor.kind == "ray":
-        import_ray()  # installed?
-        check_address(cfg.executor.address, cfg.executor.wait_timeout_s)
-    uri = tracking_uri(cfg, args.tracking_uri)
-    check_reachable(uri, cfg.executor.wait_timeout_s)
-    print(f"MLflow tracking: {uri}")
-    Runner(cfg, run_name, uri, specs, force=args.force).run()
-    return 0
-
-
-def check_run(args) -> tuple[Config, str, dict[str, StrategySpec]]:
-    """What ``scenecl run`` checks before any work, each fault a :class:`UserError`: the config
-    (its keys, types, ranges and names), the run name, every strategy and its settings."""
-    executor = [f"executor.kind={args.executor}"] if args.executor else []
-    if args.ray_address:
-        executor.append(f"executor.address={args.ray_address}")
-    cfg = load_config(args.config, [*args.overrides, *executor])
-    run_name = cfg.name if args.run_name is None else check_name(args.run_name, "--run-name")
-    return cfg, run_name, resolve_all(cfg)
 
 
 def read_record(path: Path) -> dict | None:
@@ -172,7 +154,6 @@ class Runner:
         self.tracker.retire(aside)
 
     def pretrained(self, seed: int) -> Path:
-        from scenecl.benchmark.pretrain import pretrained_path
 
         return pretrained_path(self.cfg, seed)
 
@@ -197,7 +178,6 @@ class Runner:
             return False
         if job.is_reference:
             return True
-        from scenecl.benchmark.checkpoint import CorruptCheckpointError, load_checkpoint
 
         path = self.ckpt_path(job)
         try:  # non-finite weights are not redone: the same job would make them again
@@ -259,7 +239,6 @@ class Runner:
     def _save_view(self) -> None:
         """Save the run's view in MLflow (its networks and pseudo-labels compared) and say
         where it opens."""
-        from scenecl.benchmark.mlflow_view import save_compare_view, view_url
 
         vid = save_compare_view(self.tracker)
         if self.tracking_uri.startswith(("http://", "https://")):
@@ -280,9 +259,6 @@ class Runner:
 
     def write_report(self) -> list[Path]:
         """Tables, statistics and figures of the run into results/<run> (``scenecl report``)."""
-        from scenecl.benchmark.report import write_report
-        from scenecl.benchmark.report.headline import headline
-        from scenecl.benchmark.report.sources import from_results
 
         report = write_report(from_results(self.results_dir.parent, self.run_name),
                               self.results_dir)
@@ -302,7 +278,6 @@ class Runner:
 
     def link_pretraining(self, pretrained: list[Path]) -> None:
         """Tag the run with the MLflow runs that trained its networks."""
-        from scenecl.benchmark.checkpoint import load_checkpoint
 
         ids = [(load_checkpoint(p).get("extra") or {}).get("mlflow_run_id") for p in pretrained]
         self.tracker.link_pretraining([i for i in ids if i])
@@ -578,7 +553,6 @@ def write_sequential(cfg: Config, specs: dict[str, StrategySpec], rows: list[dic
     ``kind`` is ``matrix`` (one cell per row), ``bwt`` or ``forgetting``."""
     import numpy as np
 
-    from scenecl.benchmark.metrics.continual import backward_transfer, forgetting
 
     scenes = cfg.data.scenes
     out = []
@@ -611,4 +585,4 @@ def write_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
         w.writerows(rows)
 
 
-__all__ = ["Runner", "cli", "write_sequential"]
+__all__ = ["Runner", "write_sequential"]

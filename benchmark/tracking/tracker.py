@@ -25,9 +25,11 @@ import urllib.request
 from pathlib import Path
 from urllib.parse import urlparse
 
+import scenecl
 from scenecl.benchmark.errors import DiskFullError, UserError
 from scenecl.benchmark.files import DISK_FULL, file_lock
-from scenecl.benchmark.interrupts import deferred_interrupts
+from scenecl.benchmark.runtime.interrupts import deferred_interrupts
+from scenecl.benchmark.tracking.provenance import git_commit
 
 RUN_NAME_TAG = "scenecl.run_name"
 JOB_TAG = "scenecl.job"
@@ -35,7 +37,7 @@ KIND_TAG = "scenecl.kind"  # parent | job | pretrain
 PRETRAIN_RUN_TAG = "scenecl.pretrain_run_id"
 EXPERIMENT = "scenecl"
 # The experiment's kind, as MLflow's kind selector sets it. MLflow 3.18's UI opens the view of
-# the page's workflowType instead (the link of :mod:`scenecl.benchmark.mlflow_view` sets it)
+# the page's workflowType instead (the link of :mod:`scenecl.benchmark.tracking.view` sets it)
 EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
 
 
@@ -220,8 +222,6 @@ def experiment_id(client, name: str, artifacts: str | Path | None = None) -> str
 
 def source_tags(entry_point: str) -> dict[str, str]:
     """``mlflow.source.*`` tags and the code version of this process."""
-    import scenecl
-    from scenecl.benchmark.provenance import git_commit
 
     commit, dirty = git_commit()
     tags = {"mlflow.source.name": entry_point, "mlflow.source.type": "LOCAL",

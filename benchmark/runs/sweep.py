@@ -24,7 +24,10 @@ import numpy as np
 import pandas as pd
 
 from scenecl.benchmark.config import Config, load_config
-from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.data.synthetic.generate import FIRST_PRETRAIN_SCENE
+from scenecl.benchmark.report.sources import read_csv
+from scenecl.benchmark.report.stats import t_interval
+from scenecl.benchmark.report.tables import check_metrics, markdown_table
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +64,6 @@ def sweep_name(cfg: Config) -> str:
 def link_pool(src: Path, dst: Path) -> None:
     """Hard-link (else copy) the pre-training pool's sequences of ``src`` into ``dst``: the same
     settings give the same bytes, so the generator skips them instead of rendering them again."""
-    from scenecl.benchmark.data.synthetic.generate import FIRST_PRETRAIN_SCENE
 
     for seq in sorted((src / "scans").glob("scene*_*")):
         if int(seq.name[5:9]) < FIRST_PRETRAIN_SCENE or (dst / "scans" / seq.name).exists():
@@ -112,8 +114,6 @@ def _paired(df: pd.DataFrame, a: str, b: str, stream: str) -> np.ndarray:
 def summarise(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
     """One row per setting: diagnostics of the pre-trained network's map (1-Pse) and the gains
     with their 95% CIs."""
-    from scenecl.benchmark.report.stats import t_interval
-    from scenecl.benchmark.report.tables import check_metrics
 
     rows = []
     for setting, raw in metrics.items():
@@ -137,7 +137,6 @@ def summarise(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
 
 
 def to_markdown(summary: pd.DataFrame) -> str:
-    from scenecl.benchmark.report.tables import markdown_table
 
     def pct(v):
         return "—" if pd.isna(v) else f"{v:.1f}"
@@ -194,7 +193,6 @@ def gains_figure(summary: pd.DataFrame, path: Path) -> Path:
 
 
 def write_sweep_report(results: Path, runs: dict[str, Path]) -> list[Path]:
-    from scenecl.benchmark.report.sources import read_csv
 
     metrics = {s: read_csv(folder / "metrics.csv", f"{folder}/metrics.csv")
                for s, folder in runs.items()}
@@ -207,26 +205,3 @@ def write_sweep_report(results: Path, runs: dict[str, Path]) -> list[Path]:
     return out
 
 
-def cli(args) -> int:
-    from scenecl.benchmark.runner import Runner
-    from scenecl.benchmark.tracking import check_reachable, tracking_uri
-    from scenecl.strategies.spec import resolve_all
-
-    settings = args.settings or list(SETTINGS)
-    unknown = [s for s in settings if s not in SETTINGS]
-    if unknown:
-        raise UserError(f"--settings: unknown {', '.join(unknown)}; known: {', '.join(SETTINGS)}")
-    cfgs = {s: setting_config(args.config, args.overrides, s, args.seeds) for s in settings}
-    base = load_config(args.config, args.overrides)
-    uri = tracking_uri(base, args.tracking_uri)
-    check_reachable(uri)
-    runs = {}
-    roots = [Path(base.data.root)]  # data roots that may hold the pool: the base's, then each run's
-    for setting, cfg in cfgs.items():
-        print(f"shift sweep: setting {setting!r} ({cfg.synthetic.shift.model_dump()})")
-        share_pool(roots, Path(cfg.data.root))
-        runs[setting] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run().parent
-        roots.append(Path(cfg.data.root))
-    out = write_sweep_report(Path(cfgs[settings[0]].results_dir), runs)
-    print("shift sweep report: " + ", ".join(str(p) for p in out))
-    return 0

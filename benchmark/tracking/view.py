@@ -24,7 +24,7 @@ import re
 import time
 from urllib.parse import quote
 
-from scenecl.benchmark.tracking import RUN_NAME_TAG, Tracker, retried
+from scenecl.benchmark.tracking.tracker import RUN_NAME_TAG, Tracker, retried
 
 VIEW_TAG = "mlflow.sharedViewState."
 TRAINING_RUNS = "workflowType=machine_learning"

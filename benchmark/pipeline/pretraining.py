@@ -10,8 +10,6 @@ run continues from it. Metrics go to the project's MLflow store (a run tagged
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import time
 from pathlib import Path
@@ -20,66 +18,34 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from scenecl.benchmark import tracking
-from scenecl.benchmark.augment import augment
-from scenecl.benchmark.checkpoint import (
+from scenecl.benchmark.config import Config
+from scenecl.benchmark.data.augment import augment
+from scenecl.benchmark.data.cache import FrameArrays, load_frames
+from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
+from scenecl.benchmark.data.splits import pretrain_split
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.files import file_lock
+from scenecl.benchmark.models.checkpoint import (
     CorruptCheckpointError,
     check_compatible,
     load_checkpoint,
     load_weights,
     save_checkpoint,
 )
-from scenecl.benchmark.config import Config, load_config
-from scenecl.benchmark.data.cache import FrameArrays, load_frames
-from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
-from scenecl.benchmark.data.splits import adaptation_split, pool_exclusions, pretrain_split
-from scenecl.benchmark.device import configure_threads, resolve_device, seed_everything
-from scenecl.benchmark.errors import UserError
-from scenecl.benchmark.evaluate import score_model
-from scenecl.benchmark.files import file_lock
-from scenecl.benchmark.models import build_model
 from scenecl.benchmark.models.inference import inference_copy
-from scenecl.benchmark.progress import Progress
-from scenecl.benchmark.stage_clock import NO_CLOCK
+from scenecl.benchmark.models.prediction import score_model
+from scenecl.benchmark.models.pretrained import for_seed, pretrain_key, pretrained_path
+from scenecl.benchmark.models.registry import build_model
+from scenecl.benchmark.runtime.device import configure_threads, resolve_device, seed_everything
+from scenecl.benchmark.runtime.progress import Progress
+from scenecl.benchmark.runtime.stage_clock import NO_CLOCK
+from scenecl.benchmark.tracking import tracker as tracking
 
 log = logging.getLogger(__name__)
 
 EVAL_BATCH = 16
 SHOW_LOSS_EVERY = 25  # steps between the progress bar's loss readings
 SCORES = ("accuracy", "miou", "mean_class_accuracy")
-
-
-# -- cache key --------------------------------------------------------------------------------
-def pretrain_key(cfg: Config) -> str:
-    """Hash of the settings that change the pre-trained network, and nothing else."""
-    d = cfg.to_dict()
-    data = dict(d["data"])
-    # adaptation-only settings and the cache location do not change the pool or the training
-    for k in ("frame_step", "adapt_fraction", "cache_dir"):
-        data.pop(k)
-    data["scenes"] = pool_exclusions(cfg)  # the adaptation scenes only matter by exclusion
-    model = dict(d["model"])
-    model.pop("pretrained_checkpoint")
-    pre = dict(d["pretrain"])
-    for k in ("num_workers", "log_mlflow", "per_seed"):  # per_seed acts through pretrain.seed
-        pre.pop(k)
-    key = {"data": data, "model": model, "pretrain": pre}
-    if data["source"] == "synthetic":
-        from scenecl.benchmark.data.synthetic.generate import GENERATOR_VERSION
-
-        synthetic = dict(d["synthetic"])
-        # the adaptation scenes' settings leave the pool as it is; the generator's version not
-        for k in ("shift", "revisit", "sequences_per_scene", "frames_per_sequence", "workers"):
-            synthetic.pop(k)
-        synthetic.pop("pose_error", None)  # in the config only when on (SyntheticConfig)
-        key["synthetic"] = synthetic | {"generator_version": GENERATOR_VERSION}
-        data.pop("root")  # the generator's settings fix the pool's content wherever it is
-    blob = json.dumps(key, sort_keys=True).encode()
-    return hashlib.sha256(blob).hexdigest()[:12]
-
-
-def pretrain_dir(cfg: Config) -> Path:
-    return Path(cfg.data.cache_dir) / "pretrain" / pretrain_key(cfg)
 
 
 def poly_lr(step: int, total: int, lr: float, lr_end: float, power: float) -> float:
@@ -193,7 +159,7 @@ def source_test_scores(model, frames: FrameArrays, device) -> dict:
 def train_epoch(model, loader, optimizer, cfg: Config, gen, device, first_step: int,
                 total_steps: int, desc: str, clock=NO_CLOCK) -> tuple[float, float]:
     """One pass over ``loader`` with per-step poly lr; returns (mean loss, last lr). ``clock``:
-    a :class:`~scenecl.benchmark.stage_clock.StageClock` to time its stages."""
+    a :class:`~scenecl.benchmark.runtime.stage_clock.StageClock` to time its stages."""
     pc = cfg.pretrain
     model.train()
     loss_sum, steps = torch.zeros((), dtype=torch.float64, device=device), 0
@@ -315,29 +281,6 @@ def train(cfg: Config, out: Path) -> Path:
     return path
 
 
-def for_seed(cfg: Config, seed: int) -> Config:
-    """``cfg`` as it pre-trains the network of the run's ``seed`` (``pretrain.per_seed``: seeded
-    ``pretrain.seed + seed``; else every seed's is the same)."""
-    if not cfg.pretrain.per_seed or seed == 0:
-        return cfg
-    pre = cfg.pretrain.model_copy(update={"seed": cfg.pretrain.seed + seed})
-    return cfg.model_copy(update={"pretrain": pre})
-
-
-def network_seeds(cfg: Config) -> list[int]:
-    """The run's seeds that have a pre-trained network of their own (the first seed's is every
-    seed's without ``pretrain.per_seed`` or with ``model.pretrained_checkpoint``)."""
-    own = cfg.pretrain.per_seed and not cfg.model.pretrained_checkpoint
-    return list(dict.fromkeys(cfg.seeds)) if own else cfg.seeds[:1]
-
-
-def pretrained_path(cfg: Config, seed: int = 0) -> Path:
-    """Where the pre-trained network of the run's ``seed`` is (or will be, once trained)."""
-    if cfg.model.pretrained_checkpoint:
-        return Path(cfg.model.pretrained_checkpoint)
-    return pretrain_dir(for_seed(cfg, seed)) / "model.pt"
-
-
 def ensure_pretrained(cfg: Config, force: bool = False, seed: int = 0) -> Path:
     """Path of the pre-trained checkpoint of the run's ``seed``: ``model.pretrained_checkpoint``
     if set (checked against the config), else the cached result, training it first if missing."""
@@ -377,33 +320,3 @@ def _discard_if_corrupt(path: Path, what: str, then: str) -> None:
         path.unlink(missing_ok=True)
 
 
-def _gap_rows(cfg: Config, path: Path, device) -> list[tuple[str, dict]]:
-    """Scores on the adaptation scenes' test frames (the domain gap)."""
-    from scenecl.benchmark.checkpoint import model_from_checkpoint
-
-    model, _ = model_from_checkpoint(path, device)
-    net = inference_copy(model)
-    rows = []
-    for scene in cfg.data.scenes:
-        _, test_refs = adaptation_split(cfg, scene)
-        frames = load_frames(test_refs, tuple(cfg.data.image_size), cfg.data.cache_dir,
-                             cfg.data.on_bad_frame, desc=f"{scene} test frames")
-        rows.append((scene, score_model(net, frames.images, frames.labels, EVAL_BATCH,
-                                        device).compute()))
-    return rows
-
-
-def cli(args) -> int:
-    cfg = load_config(args.config, args.overrides)
-    for seed in network_seeds(cfg):
-        t0 = time.perf_counter()
-        path = ensure_pretrained(cfg, force=args.force, seed=seed)
-        ckpt = load_checkpoint(path)
-        print(f"pre-trained network of seed {seed}: {path} ({time.perf_counter() - t0:.0f} s)")
-        src = (ckpt.get("metrics") or {}).get("source_test")
-        if src:
-            print(f"  pre-training pool test: accuracy {src['accuracy']:.4f}  "
-                  f"mIoU {src['miou']:.4f}")
-        for scene, s in _gap_rows(cfg, path, resolve_device(cfg.device)):
-            print(f"  {scene} test frames:    accuracy {s['accuracy']:.4f}  mIoU {s['miou']:.4f}")
-    return 0

@@ -14,15 +14,17 @@ Reading refuses, with a :class:`UserError` that names the file and says what to 
 
 - :class:`CorruptCheckpointError` (``.path``, ``.found``): the file cannot be read as a scenecl
   checkpoint (empty, truncated, text, another program's file). Files scenecl can make again
-  are made again by their owner: :func:`scenecl.benchmark.pretrain.ensure_pretrained` rebuilds a
-  damaged cached network and drops a damaged ``last.pt``; ``scenecl run`` redoes a job whose
-  checkpoint (``runs/<run>/checkpoints/<job>.pt``) is damaged.
+  are made again by their owner:
+  :func:`scenecl.benchmark.pipeline.pretraining.ensure_pretrained` rebuilds a damaged cached
+  network and drops a damaged ``last.pt``; ``scenecl run`` redoes a job whose checkpoint
+  (``runs/<run>/checkpoints/<job>.pt``) is damaged.
 - :class:`NonFiniteWeightsError`: the weights hold NaN or inf. Training again with the same
   settings makes the same weights, so nothing rebuilds it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import pickle
 import zipfile
@@ -35,7 +37,7 @@ from torch import nn
 from scenecl.benchmark.config import ModelConfig
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import atomic_path
-from scenecl.benchmark.models import build_model
+from scenecl.benchmark.models.registry import build_model
 from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES
 
 log = logging.getLogger(__name__)
@@ -288,3 +290,11 @@ def model_from_checkpoint(
     model = build_model(model_config_of(ckpt))
     load_weights(model, ckpt, path)
     return model.to(device), ckpt
+
+
+def weights_hash(model: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]

@@ -7,28 +7,29 @@ import argparse
 import functools
 import importlib
 import logging
+import os
 import signal
 import sys
 import textwrap
 import traceback
 
 from scenecl import __version__
-from scenecl.benchmark.allocator import keep_freed_memory
 from scenecl.benchmark.config import preset_names
 from scenecl.benchmark.errors import DiskFullError, UserError
 from scenecl.benchmark.files import DISK_FULL
+from scenecl.benchmark.runtime.allocator import keep_freed_memory
 
-# subcommand → "module:function"; each function takes the parsed args and returns an exit code.
+# subcommand → its module under scenecl.benchmark.cli; its cli(args) returns an exit code.
 COMMANDS = {
-    "generate": "scenecl.benchmark.data.synthetic.generate:cli",
-    "pretrain": "scenecl.benchmark.pretrain:cli",
-    "pseudo-label": "scenecl.benchmark.pseudo_labels:cli",
-    "evaluate": "scenecl.benchmark.evaluate:cli",
-    "run": "scenecl.benchmark.runner:cli",
-    "sweep": "scenecl.benchmark.sweep:cli",
-    "calibrate": "scenecl.benchmark.calibration:cli",
-    "report": "scenecl.benchmark.report:cli",
-    "bench": "scenecl.benchmark.bench:cli",
+    "generate": "generate",
+    "pretrain": "pretrain",
+    "pseudo-label": "pseudo_label",
+    "evaluate": "evaluate",
+    "run": "run",
+    "sweep": "sweep",
+    "calibrate": "calibrate",
+    "report": "report",
+    "bench": "bench",
 }
 
 
@@ -201,17 +202,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # OpenMP threads that spin while waiting collapse when processes share the cores (parallel
+    # jobs, tests): measured 0.36 s vs 10.8 s per training step with 2 threads on 2 busy cores.
+    # Set before a command imports torch (libgomp reads it once); a user's own setting wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     keep_freed_memory()  # before the first large allocation: the training steps reuse it
     args = parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     if args.quiet:  # MLflow logs through a handler of its own
         logging.getLogger("mlflow").setLevel(logging.WARNING)
-    module, func = COMMANDS[args.command].split(":")
+    module = f"scenecl.benchmark.cli.{COMMANDS[args.command]}"
     # a cluster scheduler stops a job with SIGTERM: the same clean stop as Ctrl-C
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        return int(getattr(importlib.import_module(module), func)(args) or 0)
+        return int(importlib.import_module(module).cli(args) or 0)
     except UserError as e:
         return _fail(args, str(e), getattr(e, "trace", ""))
     except OSError as e:  # an output or cache location: read-only, full, a file for a folder

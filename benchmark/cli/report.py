@@ -1,0 +1,49 @@
+"""``scenecl report``: tables, statistics and figures of a run (:mod:`scenecl.benchmark.report`),
+from its metrics.csv or from MLflow; ``--check``: whether a results folder may be stale."""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.path_names import check_name
+from scenecl.benchmark.report.sources import from_mlflow, from_results
+from scenecl.benchmark.report.writer import Report, _log_to_mlflow, write_report
+from scenecl.benchmark.tracking import provenance
+
+
+def cli(args) -> int:
+    if args.check:
+        return provenance.check(args.check)
+    if args.run is not None:
+        check_name(args.run, "--run")
+    if args.tracking_uri:
+        with tempfile.TemporaryDirectory(prefix="scenecl-report-") as tmp:
+            runs = from_mlflow(args.tracking_uri, args.experiment or "scenecl", args.run, Path(tmp))
+            for run in runs:  # each run's name, as the store has it, becomes a folder
+                check_name(run.name, f"run name at {args.tracking_uri}")
+            for run in runs:
+                if args.out:
+                    out = Path(args.out) / run.name if len(runs) > 1 else Path(args.out)
+                else:
+                    out = Path(args.results_dir) / run.name
+                report = write_report(run, out)
+                _log_to_mlflow(run, report)
+                _announce(report)
+        return 0
+    if args.experiment:
+        raise UserError("--experiment needs --tracking-uri (the MLflow server to read it from)")
+    if not args.run:
+        raise UserError(
+            "say which run: --run NAME (reads <results-dir>/NAME/metrics.csv) or "
+            "--tracking-uri URI [--experiment NAME] (reads the runs logged to MLflow)"
+        )
+    run = from_results(args.results_dir, args.run)
+    _announce(write_report(run, args.out or Path(args.results_dir) / args.run))
+    return 0
+
+
+def _announce(report: Report) -> None:
+    print(report.markdown)
+    print(f"report: {len(report.files)} files in {report.out}")

@@ -1,0 +1,35 @@
+"""``scenecl sweep``: the benchmark under several domain shifts, one run per setting
+(:mod:`scenecl.benchmark.runs.sweep`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from scenecl.benchmark.config import load_config
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.runs.runner import Runner
+from scenecl.benchmark.runs.sweep import SETTINGS, setting_config, share_pool, write_sweep_report
+from scenecl.benchmark.tracking.tracker import check_reachable, tracking_uri
+from scenecl.strategies.registry import resolve_all
+
+
+def cli(args) -> int:
+
+    settings = args.settings or list(SETTINGS)
+    unknown = [s for s in settings if s not in SETTINGS]
+    if unknown:
+        raise UserError(f"--settings: unknown {', '.join(unknown)}; known: {', '.join(SETTINGS)}")
+    cfgs = {s: setting_config(args.config, args.overrides, s, args.seeds) for s in settings}
+    base = load_config(args.config, args.overrides)
+    uri = tracking_uri(base, args.tracking_uri)
+    check_reachable(uri)
+    runs = {}
+    roots = [Path(base.data.root)]  # data roots that may hold the pool: the base's, then each run's
+    for setting, cfg in cfgs.items():
+        print(f"shift sweep: setting {setting!r} ({cfg.synthetic.shift.model_dump()})")
+        share_pool(roots, Path(cfg.data.root))
+        runs[setting] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run().parent
+        roots.append(Path(cfg.data.root))
+    out = write_sweep_report(Path(cfgs[settings[0]].results_dir), runs)
+    print("shift sweep report: " + ", ".join(str(p) for p in out))
+    return 0

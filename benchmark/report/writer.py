@@ -1,0 +1,156 @@
+"""``scenecl report``: the paper's table (Markdown, LaTeX, CSV), paired statistics, the cost
+table, the sequential protocol's transfer summary, and figures, from a run's ``metrics.csv``.
+
+Outputs, in ``<results-dir>/<run>/`` unless ``--out`` says otherwise:
+
+- ``table.md`` / ``table.tex`` / ``table.csv``: Table tab:verify (``tables``), plus in table.md
+  the pseudo-labels' quality on the adaptation frames;
+- ``stats.md`` / ``stats.csv``: paired comparisons with the scene as the unit (``stats``);
+- ``findings.md`` / ``findings.csv``: the paper's findings tested on the run, with verdicts
+  (``findings``);
+- ``cost.md`` / ``cost.csv``: time, steps, samples, memory per strategy and round (``cost``);
+- ``diagnostics.md`` / ``diagnostics.csv``: per scene and label source, the labelling network
+  next to its pseudo-labels and the map's consistency (``diagnostics``; not for a metrics.csv
+  without the diagnostic columns);
+- ``sequential.md`` and ``sequential_accuracy.png`` when the run is sequential (``sequential``);
+- ``paper.md`` for ScanNet runs (``data.source: scannet``): ours next to the published numbers;
+- ``provenance.md``: the code, versions and machine of the run, from the ``provenance.json``
+  that ``scenecl run`` writes beside ``metrics.csv`` (``scenecl report --check`` compares it with
+  the code's history);
+- ``bars_accuracy.png`` / ``bars_miou.png`` and the figures of ``figures_data/*.npz``
+  (``plots``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.files import reported_full
+from scenecl.benchmark.report import (
+    cost,
+    diagnostics,
+    findings,
+    paper,
+    plots,
+    sequential,
+    stats,
+    tables,
+)
+from scenecl.benchmark.report.sources import RunData
+from scenecl.benchmark.tracking import provenance
+from scenecl.benchmark.tracking.tracker import client
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Report:
+    out: Path
+    table: tables.ResultTable
+    markdown: str
+    files: list[Path] = field(default_factory=list)
+
+
+def write_report(run: RunData, out: str | Path) -> Report:
+    """The run's tables, statistics and figures into ``out``."""
+    with reported_full(out):  # a full disk: one line naming the report's folder
+        return _write_report(run, Path(out))
+
+
+def _write_report(run: RunData, out: Path) -> Report:
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+
+    def write(name: str, text: str) -> None:
+        (out / name).write_text(text)
+        files.append(out / name)
+
+    run.metrics = tables.check_metrics(run.metrics, run.source)  # display names, kinds
+    table = tables.build_table(run.metrics, scenes=run.scenes, title=run.name, source=run.source)
+    markdown = f"## Run {run.name}\n\n" + tables.to_markdown(table)
+    if (run.metrics["stream"] == tables.PSEUDO_LABELS.stream).any():
+        pl = tables.build_table(
+            run.metrics, blocks=(tables.PSEUDO_LABELS,), scenes=run.scenes, title=run.name,
+            source=run.source,
+        )  # fmt: skip
+        markdown += f"\n## {tables.PSEUDO_LABELS.name}\n\n" + tables.to_markdown(pl)
+    write("table.md", markdown)
+    write("table.tex", tables.to_latex(table))
+    tables.to_csv(table, out / "table.csv")
+    files.append(out / "table.csv")
+
+    comparisons = stats.compare_all(table)
+    write("stats.md", f"## Paired comparisons, run {run.name}\n\n" + stats.to_markdown(comparisons))
+    stats.to_frame(comparisons).to_csv(out / "stats.csv", index=False)
+    files.append(out / "stats.csv")
+
+    tested = findings.findings(table)
+    write("findings.md", f"## Findings of the paper, run {run.name}\n\n"
+          + findings.to_markdown(tested, table))  # fmt: skip
+    findings.to_frame(tested).to_csv(out / "findings.csv", index=False)
+    files.append(out / "findings.csv")
+
+    costs = cost.cost_table(run.metrics)
+    write("cost.md", f"## Cost, run {run.name}\n\n" + cost.to_markdown(costs))
+    if not costs.empty:
+        cost.to_csv(costs, out / "cost.csv")
+        files.append(out / "cost.csv")
+
+    diag = diagnostics.diagnostics_table(run.metrics, scenes=run.scenes)
+    if diag is not None:
+        write("diagnostics.md", f"## Pseudo-label diagnostics, run {run.name}\n\n"
+              + diagnostics.to_markdown(diag))  # fmt: skip
+        diag.round(4).to_csv(out / "diagnostics.csv", index=False)
+        files.append(out / "diagnostics.csv")
+
+    seq = (
+        sequential.matrix_rows(run.sequential) if run.sequential is not None
+        else sequential.rows_from_metrics(run.metrics)
+    )  # fmt: skip
+    if seq is not None and not seq.empty:
+        write("sequential.md", f"## Sequential protocol, run {run.name}\n\n"
+              + sequential.to_markdown(seq))  # fmt: skip
+        matrices = {s: sequential.matrix(seq, s) for s in dict.fromkeys(seq["strategy"])}
+        files.append(plots.sequential_heatmap(
+            matrices, out / "sequential_accuracy.png", "accuracy (%)",
+            title=f"{run.name}: accuracy after each sequential step"))  # fmt: skip
+
+    if run.data_source == "scannet":
+        write("paper.md", f"## Run {run.name} next to Frey et al. 2022 (Table tab:verify)\n\n"
+              + paper.comparison_markdown(table) + "\n## The published table\n\n"
+              + tables.to_markdown(paper.paper_table()))  # fmt: skip
+
+    if (prov := _provenance(run)) is not None:
+        write("provenance.md", provenance.to_markdown(prov, f"Provenance, run {run.name}"))
+
+    for metric in tables.METRICS:
+        files.append(plots.bar_chart(table, metric, out / f"bars_{metric}.png"))
+    if run.figures_data is not None:
+        files += plots.figures_from_data(run.figures_data, out)
+    return Report(out=out, table=table, markdown=markdown, files=files)
+
+
+def _provenance(run: RunData) -> dict | None:
+    """The provenance.json beside a results folder's metrics.csv (MLflow sources have none)."""
+    path = Path(run.source).with_name(provenance.FILE)
+    if run.mlflow is not None or Path(run.source).name != "metrics.csv" or not path.is_file():
+        return None
+    try:
+        return provenance.read_provenance(path)
+    except UserError as e:  # the tables do not depend on it
+        log.warning("no provenance.md: %s", e)
+        return None
+
+
+def _log_to_mlflow(run: RunData, report: Report) -> None:
+
+    uri, run_id = run.mlflow
+    c = client(uri)
+    for f in report.files:
+        c.log_artifact(run_id, str(f), "report")
+
+
+__all__ = ["write_report", "Report", "RunData"]

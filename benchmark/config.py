@@ -198,8 +198,12 @@ class DataConfig(Section):
 
 
 class MappingConfig(Section):
-    """Semantic TSDF fusion and pseudo-label rendering (``mapping``)."""
+    """Semantic mapping and pseudo-label rendering (``mapping``): the backend and the built-in
+    semantic TSDF's options."""
 
+    backend: str = Field(
+        "tsdf", description="the map: tsdf (the semantic TSDF) or 'package.module:Class', a "
+        "LabelMapper of one's own (docs/extending/mapping.md)")
     voxel_size: float = Field(0.03, gt=0.0, description="metres")
     truncation_voxels: float = Field(4.0, gt=0.0, description="TSDF truncation, in voxels")
     depth_min: float = Field(0.1, ge=0.0, description="metres; nearer readings are ignored")
@@ -222,6 +226,15 @@ class MappingConfig(Section):
     device: str = Field("auto", description="TSDF device: cpu, cuda, cuda:N or auto")
 
     _depth_range = _ordered("depth_min", "depth_max", strict=True)
+
+    @model_serializer(mode="wrap")
+    def _leave_out_the_default_backend(self, handler):
+        # added after runs and caches had been made: the built-in is left out of the dump, so
+        # their config hashes and pseudo-label cache keys stay what they were
+        d = handler(self)
+        if self.backend == type(self).model_fields["backend"].default:
+            d.pop("backend")
+        return d
 
 
 class ModelConfig(Section):

@@ -53,6 +53,13 @@ def confidence(counts: np.ndarray, measurement_prob: float) -> np.ndarray:
     return 1.0 / np.exp(_shifted_logits(counts, measurement_prob)).sum(axis=-1)
 
 
+def mean_confidence(counts: np.ndarray, measurement_prob: float) -> float:
+    """Mean :func:`confidence` of ``(M, 40)`` counts (0 for none: an empty map)."""
+    if len(counts) == 0:
+        return 0.0
+    return float(confidence(counts, measurement_prob).mean())
+
+
 def entropy(counts: np.ndarray, measurement_prob: float) -> np.ndarray:
     """Posterior entropy in nats (log 40 for a voxel without evidence)."""
     logits = _shifted_logits(counts, measurement_prob)

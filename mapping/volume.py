@@ -309,10 +309,7 @@ class SemanticVolume:
 
     def mean_confidence(self) -> float:
         """Mean confidence over the voxels carrying evidence (0 for an empty map)."""
-        _, counts = self.counts.voxels()
-        if len(counts) == 0:
-            return 0.0
-        return float(evidence.confidence(counts, self.measurement_prob).mean())
+        return evidence.mean_confidence(self.counts.voxels()[1], self.measurement_prob)
 
     def extract_mesh(self, weight_threshold: float | None = None) -> SemanticMesh:
         """Marching-cubes mesh with per-vertex and per-triangle class evidence.

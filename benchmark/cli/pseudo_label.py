@@ -16,7 +16,8 @@ Output layout::
                              unusable): uint8 NYU40 at the colour resolution, 0 = undefined.
                              Only frame PNGs: ``scenecl evaluate --pred OUT/labels`` scores them,
                              ``--labels pred:OUT/labels`` fuses them again
-    OUT/mesh.ply             the map's mesh in NYU40 colours
+    OUT/mesh.ply             the map's mesh in NYU40 colours (a backend with a mesh:
+                             :class:`~scenecl.mapping.backend.HasMesh`, as the built-in TSDF)
     OUT/confidence.ply       viridis: dark = uncertain, yellow = certain, grey = no evidence
     OUT/preview.png          three frames: image, ground truth, pseudo-label
     OUT/summary.json         frames fused, rendered and skipped (with reasons), timings, map
@@ -48,7 +49,9 @@ from scenecl.benchmark.files import write_json_atomic
 from scenecl.benchmark.pipeline.labelling import Observation, fuse
 from scenecl.benchmark.report.figures import label_grid
 from scenecl.benchmark.runtime.progress import Progress
-from scenecl.mapping import PseudoLabelRenderer, apply_fallback, scale_intrinsics
+from scenecl.mapping import apply_fallback, scale_intrinsics
+from scenecl.mapping.backend import HasMesh, class_evidence
+from scenecl.mapping.evidence import mean_confidence
 
 log = logging.getLogger(__name__)
 
@@ -214,13 +217,13 @@ def pseudo_label_scene(
 def _render(scene: ScanNetScene, source: LabelSource, out: Path, labels_dir: Path,
             poses: dict[str, np.ndarray], predicted: set[str], fusion, mapping: MappingConfig,
             skipped: dict[str, str], progress: bool) -> dict:
-    """Mesh and render the fused map at every pose into ``labels_dir``; write the extras into
-    ``out``; return the summary."""
+    """Finish (the TSDF: mesh) and render the fused map at every pose into ``labels_dir``; write
+    the extras into ``out``; return the summary."""
     K_color, color_size = scene.intrinsic_color, scene.color_size
-    volume = fusion.volume
+    mapper = fusion.mapper
     t0 = time.perf_counter()
-    renderer = PseudoLabelRenderer(volume, min_confidence=mapping.min_confidence)
-    mesh_s = time.perf_counter() - t0
+    mapper.finish()
+    mesh_s = time.perf_counter() - t0  # the TSDF meshes itself in finish()
     fallback = "ignore" if source.is_gt else mapping.fallback
     render_ms: list[float] = []
     defined: list[float] = []
@@ -230,7 +233,7 @@ def _render(scene: ScanNetScene, source: LabelSource, out: Path, labels_dir: Pat
     preview: list[tuple] = []  # (image, ground truth or None, pseudo-label) of the shown frames
     for name, pose in Progress(poses.items(), desc=f"rendering {scene.name}", disable=not progress):
         t0 = time.perf_counter()
-        labels, _ = renderer.render(pose, K_color, color_size)
+        labels, _ = mapper.render(pose, K_color, color_size)
         render_ms.append((time.perf_counter() - t0) * 1e3)
         defined.append(float((labels > 0).mean()))
         if scene.has_labels:
@@ -248,8 +251,11 @@ def _render(scene: ScanNetScene, source: LabelSource, out: Path, labels_dir: Pat
         what = "ground truth" if source.is_gt else "predictions"
         label_grid(np.stack(images), rows, out / "preview.png",
                    title=f"{scene.name}: {what} fused in 3D and rendered back")
-    renderer.mesh.save(out / "mesh.ply", colors="labels")
-    renderer.mesh.save(out / "confidence.ply", colors="confidence")
+    mesh = mapper.mesh() if isinstance(mapper, HasMesh) else None
+    if mesh is not None:
+        mesh.save(out / "mesh.ply", colors="labels")
+        mesh.save(out / "confidence.ply", colors="confidence")
+    counts, _ = class_evidence(mapper)
     return {
         "scene": scene.name,
         "labels": "gt" if source.is_gt else f"pred:{source.pred_dir}",
@@ -265,15 +271,15 @@ def _render(scene: ScanNetScene, source: LabelSource, out: Path, labels_dir: Pat
         "render_size": list(color_size),
         "defined_fraction_mean": _mean(defined),
         "fallback": fallback,
-        "map_bytes": volume.memory_bytes(),
-        "voxels": volume.num_voxels,
-        "mean_confidence": volume.mean_confidence(),
+        "map_bytes": mapper.memory_bytes(),
+        "voxels": len(counts),
+        "mean_confidence": mean_confidence(counts, mapping.measurement_prob),
         # Rendered labels (before fallback) against the scene's ground truth, where it has one.
         "gt_labelled_pixels": int(agreement[0]),
         "gt_defined_fraction": _ratio(agreement[1], agreement[0]),
         "gt_accuracy_defined": _ratio(agreement[2], agreement[1]),
-        "mesh_vertices": len(renderer.mesh.vertices),
-        "mesh_triangles": len(renderer.mesh),
+        "mesh_vertices": None if mesh is None else len(mesh.vertices),
+        "mesh_triangles": None if mesh is None else len(mesh),
         "mapping": mapping.model_dump(mode="json"),
         "data_issues": scene.warn_issues(),  # counts: scenecl.benchmark.data.scannet.ISSUE_KEYS
     }
@@ -334,10 +340,11 @@ def cli(args) -> int:
             f"{s['gt_accuracy_defined']:.1%} of those correct"
         )
     out = Path(args.out)
+    written = [n for n in ("mesh.ply", "confidence.ply", "preview.png") if (out / n).is_file()]
+    files = ", ".join(written) + " and summary.json" if written else "summary.json"
     lines.append(
         f"wrote {s['frames_rendered']} pseudo-label PNGs to {out / LABELS} (score them with "
-        f"`scenecl evaluate --pred {out / LABELS} --scene {scene.dir}`); mesh.ply, "
-        f"confidence.ply, preview.png and summary.json to {out}"
+        f"`scenecl evaluate --pred {out / LABELS} --scene {scene.dir}`); {files} to {out}"
     )
     print("\n".join(lines))
     return 0

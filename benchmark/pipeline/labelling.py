@@ -1,7 +1,9 @@
-"""2D → 3D → 2D: fuse per-frame labels of a sequence in a semantic volume, render it back.
+"""2D → 3D → 2D: fuse per-frame labels of a sequence in a semantic map, render it back.
 
 :func:`fuse` is the one fusion loop, used by :func:`label_scene` (a benchmark scene at training
 resolution, cached) and by ``scenecl pseudo-label`` (a ScanNet folder at colour resolution).
+The map is the backend ``mapping.backend`` names, used through the
+:class:`~scenecl.mapping.backend.LabelMapper` protocol only.
 """
 
 from __future__ import annotations
@@ -21,9 +23,10 @@ from scenecl.benchmark.data.frames import SceneFrames
 from scenecl.benchmark.files import file_lock, save_npz_atomic
 from scenecl.benchmark.metrics.confusion import ConfusionMatrix
 from scenecl.benchmark.runtime.progress import Progress
-from scenecl.mapping import PseudoLabelRenderer, SemanticVolume, apply_fallback, scale_intrinsics
+from scenecl.mapping import apply_fallback, scale_intrinsics
+from scenecl.mapping.backend import LabelMapper, build_mapper, class_evidence
 from scenecl.mapping.evidence import confidence as evidence_confidence
-from scenecl.mapping.evidence import majority_share
+from scenecl.mapping.evidence import majority_share, mean_confidence
 
 GROUND_TRUTH_SOURCE = "gt"
 MULTI_VIEW = 3  # frames that must observe a voxel for it to count as seen from several views
@@ -44,7 +47,7 @@ class Observation:
 
 @dataclass
 class Fusion:
-    volume: SemanticVolume
+    mapper: LabelMapper
     fused: list[str] = field(default_factory=list)  # frames that added evidence
     empty: list[str] = field(default_factory=list)  # frames without usable depth
     integrate_ms: list[float] = field(default_factory=list)
@@ -52,12 +55,12 @@ class Fusion:
 
 def fuse(observations: Iterable[Observation], mapping: MappingConfig, desc: str | None = None,
          progress: bool = True, total: int | None = None) -> Fusion:
-    """Integrate every observation into a new :class:`SemanticVolume`."""
-    out = Fusion(SemanticVolume.from_config(mapping))
+    """Integrate every observation into a new map of the ``mapping.backend``."""
+    out = Fusion(build_mapper(mapping))
 
     def add(ob: Observation) -> None:
         t0 = time.perf_counter()
-        ok = out.volume.integrate(ob.depth, ob.K_depth, ob.pose, ob.labels, ob.K_labels)
+        ok = out.mapper.integrate(ob.depth, ob.K_depth, ob.pose, ob.labels, ob.K_labels)
         out.integrate_ms.append((time.perf_counter() - t0) * 1e3)
         (out.fused if ok else out.empty).append(ob.name)
 
@@ -218,9 +221,9 @@ def _label_scene(frames: SceneFrames, predict, mapping: MappingConfig, path: Pat
              for i in idx),
             mapping, desc=f"mapping {scene.name}", total=len(idx),
         )  # fmt: skip
-        volume = fusion.volume
+        mapper = fusion.mapper
         summary["frames_integrated"] += len(fusion.fused)
-        renderer = PseudoLabelRenderer(volume, min_confidence=mapping.min_confidence)
+        mapper.finish()
         for split, out, pred, conf_out in (
             ("adapt", adapt, fused, confidence),
             ("test", test, test_pred, None),
@@ -229,21 +232,21 @@ def _label_scene(frames: SceneFrames, predict, mapping: MappingConfig, path: Pat
             for i, r in enumerate(arrays.refs):
                 if r.scene_dir != seq:
                     continue
-                lab, conf = renderer.render(arrays.poses[i], k_label, size)
+                lab, conf = mapper.render(arrays.poses[i], k_label, size)
                 mapped[split] += mapped_pixels(lab, arrays.labels[i])
                 out[i] = lab if pred is None else apply_fallback(lab, pred[i], fallback)
                 if conf_out is not None:
                     conf_out[i] = conf
-        _, counts, seen = volume.labelled_voxels(with_frames=True)
+        counts, seen = class_evidence(mapper)
         voxel_confidence.append(evidence_confidence(counts, mapping.measurement_prob))
         views["voxels"] += len(counts)
         views["majority"] += float(majority_share(counts).sum(dtype=np.float64))
         views["multi_view"] += int(np.count_nonzero(seen >= MULTI_VIEW))
-        summary["voxels"] += volume.num_voxels
-        summary["map_bytes"] += volume.memory_bytes()
+        summary["voxels"] += len(counts)
+        summary["map_bytes"] += mapper.memory_bytes()
         summary["sequences"][scene.name] = {
-            "voxels": volume.num_voxels,
-            "mean_confidence": float(volume.mean_confidence()),
+            "voxels": len(counts),
+            "mean_confidence": mean_confidence(counts, mapping.measurement_prob),
         }
     scores = {split: _score(out, getattr(frames, split).labels,
                             f"the pseudo-labels of the {split} frames of {frames.scene}")

@@ -50,7 +50,7 @@ from scenecl.benchmark.pipeline.labelling import Observation, fuse
 from scenecl.benchmark.report.figures import label_grid
 from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping import apply_fallback, scale_intrinsics
-from scenecl.mapping.backend import HasMesh, class_evidence
+from scenecl.mapping.backend import HasMesh, check_backend, class_evidence
 from scenecl.mapping.evidence import mean_confidence
 
 log = logging.getLogger(__name__)
@@ -322,6 +322,7 @@ def cli(args) -> int:
         fallback=args.fallback,
         min_confidence=args.min_confidence,
     )
+    check_backend(mapping.backend)
     scene = ScanNetScene(args.scene)
     source = LabelSource.parse(args.labels)
     if source.is_gt and not scene.has_labels:

@@ -8,6 +8,7 @@ from scenecl.benchmark.executors.ray import check_address, import_ray
 from scenecl.benchmark.path_names import check_name
 from scenecl.benchmark.runs.runner import Runner
 from scenecl.benchmark.tracking.tracker import check_reachable, tracking_uri
+from scenecl.mapping.backend import check_backend
 from scenecl.strategies.registry import resolve_all
 from scenecl.strategies.spec import StrategySpec
 
@@ -26,10 +27,13 @@ def cli(args) -> int:
 
 def check_run(args) -> tuple[Config, str, dict[str, StrategySpec]]:
     """What ``scenecl run`` checks before any work, each fault a :class:`UserError`: the config
-    (its keys, types, ranges and names), the run name, every strategy and its settings."""
+    (its keys, types, ranges and names), the run name, every strategy and its settings, the
+    mapping backend."""
     executor = [f"executor.kind={args.executor}"] if args.executor else []
     if args.ray_address:
         executor.append(f"executor.address={args.ray_address}")
     cfg = load_config(args.config, [*args.overrides, *executor])
     run_name = cfg.name if args.run_name is None else check_name(args.run_name, "--run-name")
-    return cfg, run_name, resolve_all(cfg)
+    specs = resolve_all(cfg)
+    check_backend(cfg.mapping.backend)
+    return cfg, run_name, specs

@@ -1,14 +1,17 @@
 """The documentation's code runs and its references hold. The examples are read from their pages
-(a strategy and a model of one's own, the Avalanche script on the stream) and executed, so the
-documentation cannot rot; the README's and the pages' links name files that exist, every page is
-in the site's navigation, and every ``make`` target they name is in the Makefile."""
+(a strategy, a model and a mapping backend of one's own, the Avalanche script on the stream) and
+executed, so the documentation cannot rot; the README's and the pages' links name files that
+exist, every page is in the site's navigation, and every ``make`` target they name is in the
+Makefile."""
 
+import json
 import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 import yaml
 
@@ -67,7 +70,7 @@ def test_a_strategy_of_ones_own_named_in_the_config(smoke_cfg, tmp_path):
     package(tmp_path, "strategies", docs_block("extending/baseline.md", "docs-strategy"))
     cfg_path = tmp_path / "cfg.yaml"
     save_config(smoke_cfg, cfg_path)
-    code = ("import sys; from scenecl.benchmark.cli import main; sys.exit(main(sys.argv[1:]))")
+    code = ("import sys; from scenecl.benchmark.cli.entry import main; sys.exit(main(sys.argv[1:]))")
     cmd = [sys.executable, "-c", code, "run", "--config", str(cfg_path),
            "adapt.strategies=['mylab.strategies:make_frozen_stem']", "data.scenes=[scene0000]"]
     out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
@@ -110,6 +113,39 @@ print("dropout", net.classifier[0].p)
     out = run_python(code, tmp_path, env=importable(tmp_path))
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.split() == ["dropout", "0.2"]
+
+
+def test_a_mapping_backend_of_ones_own_named_in_the_config(smoke_root, tmp_path):
+    """The page's nearest-frame backend, named as the page does, maps a smoke scene: every
+    frame renders its own ground truth, unlike the TSDF's, and there is no mesh to write."""
+    from PIL import Image
+
+    from scenecl.benchmark.cli.entry import main
+    from scenecl.benchmark.data.scannet import ScanNetScene
+
+    package(tmp_path, "mapping", docs_block("extending/mapping.md", "docs-mapper"))
+    scene = ScanNetScene(smoke_root / "scans" / "scene0000_00")
+    args = ["pseudo-label", "--config", "smoke", "--scene", str(scene.dir), "--labels", "gt"]
+    code = "import sys; from scenecl.benchmark.cli.entry import main; sys.exit(main(sys.argv[1:]))"
+    out = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / "nearest"),
+                          "mapping.backend=mylab.mapping:NearestFrame"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=600,
+                         env={**os.environ, **importable(tmp_path)})
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "; preview.png and summary.json to" in out.stdout
+    assert main([*args, "--out", str(tmp_path / "tsdf")]) == 0
+    summary = json.loads((tmp_path / "nearest" / "summary.json").read_text())
+    assert summary["mapping"]["backend"] == "mylab.mapping:NearestFrame"
+    assert summary["voxels"] == 0 and summary["mesh_vertices"] is None
+    assert not (tmp_path / "nearest" / "mesh.ply").exists()
+    assert summary["frames_rendered"] > 1
+    differ = 0
+    for png in sorted((tmp_path / "nearest" / "labels").glob("*.png")):
+        nearest = np.asarray(Image.open(png))
+        np.testing.assert_array_equal(nearest, scene.label(png.stem))
+        differ += not np.array_equal(nearest, np.asarray(Image.open(tmp_path / "tsdf" /
+                                                                   "labels" / png.name)))
+    assert differ == summary["frames_rendered"]
 
 
 LINK = re.compile(r"\]\(([^)\s]+)\)|<img src=\"([^\"]+)\"")

@@ -1,13 +1,23 @@
-"""``mapping.backend``: the built-in TSDF behind the ``LabelMapper`` protocol, and the one-line
-errors for a name that does not resolve, before any work."""
+"""``mapping.backend``: the built-in TSDF and a backend of one's own through the ``LabelMapper``
+protocol, and the one-line errors for a name that does not resolve, before any work."""
 
+import numpy as np
 import pytest
 from test_bad_data import cli, make_scene, one_line_error
+from test_docs import docs_block, package
 
 from scenecl.benchmark.config import MappingConfig, load_config
 from scenecl.mapping.backend import HasClassEvidence, HasMesh, LabelMapper, mapper_class
 
 NEAREST = "mylab.mapping:NearestFrame"
+
+
+@pytest.fixture
+def nearest_frame(tmp_path, monkeypatch):
+    """The docs' nearest-frame backend, importable as :data:`NEAREST`."""
+    package(tmp_path, "mapping", docs_block("extending/mapping.md", "docs-mapper"))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return NEAREST
 
 
 def test_the_tsdf_is_the_default_and_a_label_mapper_with_evidence_and_mesh():
@@ -25,6 +35,30 @@ def test_the_default_backend_leaves_config_hashes_and_cache_keys_as_they_were():
     cfg = load_config("smoke", [f"mapping.backend={NEAREST}"])
     assert cfg.mapping.model_dump()["backend"] == NEAREST
     assert cfg.hash() != load_config("smoke").hash()
+
+
+def test_label_scene_maps_with_the_named_backend(smoke_cfg, nearest_frame):
+    """The run's labelling stage: the nearest-frame map gives each adaptation frame its own
+    labels, the TSDF does not, and the two are cached apart."""
+    from scenecl.benchmark.data.frames import FrameStore
+    from scenecl.benchmark.pipeline.labelling import GROUND_TRUTH_SOURCE, cache_key, label_scene
+
+    frames = FrameStore(smoke_cfg).scene("scene0000")
+    cache = f"{smoke_cfg.data.cache_dir}/pseudo"
+    nearest_cfg = load_config("smoke", [f"mapping.backend={nearest_frame}"]).mapping
+    size = frames.adapt.images.shape[1:3]
+    assert cache_key(frames, GROUND_TRUTH_SOURCE, nearest_cfg, size) != \
+        cache_key(frames, GROUND_TRUTH_SOURCE, smoke_cfg.mapping, size)
+    tsdf = label_scene(frames, None, smoke_cfg.mapping, cache, GROUND_TRUTH_SOURCE)
+    nearest = label_scene(frames, None, nearest_cfg, cache, GROUND_TRUTH_SOURCE)
+    np.testing.assert_array_equal(nearest.adapt, frames.adapt.labels)
+    assert not np.array_equal(tsdf.adapt, frames.adapt.labels)
+    assert not np.array_equal(nearest.test, tsdf.test)
+    assert nearest.scores["adapt"]["accuracy"] == 1.0
+    # no class evidence: the map's diagnostics are empty, not made up
+    assert nearest.summary["voxels"] == 0 and len(nearest.voxel_confidence) == 0
+    assert nearest.diagnostics["map"] == {"majority_share": None, "multi_view_share": None}
+    assert tsdf.summary["voxels"] > 0 and tsdf.diagnostics["map"]["majority_share"] > 0.5
 
 
 BAD = [

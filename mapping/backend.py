@@ -78,7 +78,8 @@ class HasClassEvidence(Protocol):
         """``(counts, views)`` of every labelled element: votes per NYU40 id ``(M, 40)`` and the
         number of frames that voted in each ``(M,)``. Their confidence under Kimera's
         ``mapping.measurement_prob``, the majority share and the multi-view share are the map's
-        diagnostics; without this capability they are empty."""
+        diagnostics; without this capability they are empty, and there is no consistency
+        figure."""
         ...
 
 

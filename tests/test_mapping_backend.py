@@ -61,6 +61,26 @@ def test_label_scene_maps_with_the_named_backend(smoke_cfg, nearest_frame):
     assert tsdf.summary["voxels"] > 0 and tsdf.diagnostics["map"]["majority_share"] > 0.5
 
 
+def test_a_run_maps_with_the_named_backend(smoke_cfg, nearest_frame, tmp_path, capsys):
+    """The reference jobs and the report of a run on a backend without class evidence: GT-Pse
+    is each adaptation frame's ground truth, 1-Pse its prediction, and no consistency figure."""
+    import pandas as pd
+
+    from scenecl.benchmark.config import save_config
+
+    save_config(smoke_cfg, tmp_path / "cfg.yaml")
+    rc, _, err = cli(capsys, "run", "--config", tmp_path / "cfg.yaml", "adapt.strategies=[]",
+                     f"mapping.backend={nearest_frame}")
+    assert rc == 0, err[-3000:]
+    results = tmp_path / "results" / "smoke"
+    rows = pd.read_csv(results / "metrics.csv").query("stream == 'adapt'")
+    by = rows.set_index(["scene", "strategy", "kind"])["accuracy"]
+    for scene in smoke_cfg.data.scenes:
+        assert by[scene, "ground_truth", "pse"] == 1.0
+        assert by[scene, "pretrained", "pse"] == by[scene, "pretrained", "pred"]
+    assert not list(results.rglob("consistency_*"))
+
+
 BAD = [
     ("nosuch.module:Backend", ["cannot import module 'nosuch.module'"]),
     ("json:NoSuchClass", ["module 'json' has no attribute 'NoSuchClass'"]),

@@ -245,7 +245,7 @@ def reference_job(cfg: Config, job: Job, inputs: JobInputs, env: JobEnv) -> JobR
             figure_key("pse", PRETRAINED, 0): pl.adapt[idx],
             figure_key("pse", GROUND_TRUTH, 0): gt.adapt[idx],
         },
-        "consistency": _consistency(pl, idx[0], PRETRAINED, 0),
+        **_consistency(pl, idx[0], PRETRAINED, 0),
     }  # fmt: skip
     summaries = {k: {"scores": v.scores, "summary": v.summary}
                  for k, v in ((PRETRAINED, pl), (GROUND_TRUTH, gt))}
@@ -253,10 +253,13 @@ def reference_job(cfg: Config, job: Job, inputs: JobInputs, env: JobEnv) -> JobR
 
 
 def _consistency(pl: PseudoLabels, view: int, strategy: str, round: int) -> dict:
-    """The multi-view consistency figure's data: voxel confidences of the map, and the
-    rendered confidence at one adaptation pose."""
-    return {figure_key("conf", strategy, round): pl.voxel_confidence,
-            figure_key("view", strategy, round): pl.confidence[view]}
+    """The multi-view consistency figure's data, ``{"consistency": ...}``: voxel confidences of
+    the map, and the rendered confidence at one adaptation pose. Nothing (``{}``) for a mapping
+    backend without class evidence: it has no voxel confidences to draw."""
+    if len(pl.voxel_confidence) == 0:
+        return {}
+    return {"consistency": {figure_key("conf", strategy, round): pl.voxel_confidence,
+                            figure_key("view", strategy, round): pl.confidence[view]}}
 
 
 def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
@@ -310,7 +313,7 @@ def _figures(job: Job, spec: StrategySpec, frames: SceneFrames, model, start: Ps
     idx = figure_frames(frames)
     round1 = start if job.round == 2 else final if job.round == 1 else None
     if round1 is not None:
-        figures["consistency"] = _consistency(round1, idx[0], job.strategy, 1)
+        figures |= _consistency(round1, idx[0], job.strategy, 1)
     if spec.primary and job.round == 1:
         figures["qualitative"] = {figure_key("pred", job.strategy, 1): predict(
             model, frames.adapt.images[idx], 16, device)}

@@ -70,7 +70,7 @@ def test_a_strategy_of_ones_own_named_in_the_config(smoke_cfg, tmp_path):
     package(tmp_path, "strategies", docs_block("extending/baseline.md", "docs-strategy"))
     cfg_path = tmp_path / "cfg.yaml"
     save_config(smoke_cfg, cfg_path)
-    code = ("import sys; from scenecl.benchmark.cli.entry import main; sys.exit(main(sys.argv[1:]))")
+    code = ("import sys; from scenecl.benchmark.cli import main; sys.exit(main(sys.argv[1:]))")
     cmd = [sys.executable, "-c", code, "run", "--config", str(cfg_path),
            "adapt.strategies=['mylab.strategies:make_frozen_stem']", "data.scenes=[scene0000]"]
     out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
@@ -126,7 +126,7 @@ def test_a_mapping_backend_of_ones_own_named_in_the_config(smoke_root, tmp_path)
     package(tmp_path, "mapping", docs_block("extending/mapping.md", "docs-mapper"))
     scene = ScanNetScene(smoke_root / "scans" / "scene0000_00")
     args = ["pseudo-label", "--config", "smoke", "--scene", str(scene.dir), "--labels", "gt"]
-    code = "import sys; from scenecl.benchmark.cli.entry import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from scenecl.benchmark.cli import main; sys.exit(main(sys.argv[1:]))"
     out = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / "nearest"),
                           "mapping.backend=mylab.mapping:NearestFrame"], cwd=tmp_path,
                          capture_output=True, text=True, timeout=600,

@@ -291,7 +291,8 @@ class PretrainConfig(Section):
         True, description="each of the run's seeds pre-trains its own network (seeded "
         "pretrain.seed + the run's seed), so seeds measure the whole pipeline's spread; false: one "
         "network for every seed, which then varies the adaptation only")
-    log_mlflow: bool = Field(True, description="log params/metrics (tracking.uri or the cache)")
+    log_mlflow: bool = Field(True, description="the commands log params/metrics to tracking.uri "
+                             "(default <runs_dir>/mlflow.db); a script only where it is told")
 
     _lr_range = _ordered("lr_end", "lr")
 

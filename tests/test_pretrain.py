@@ -14,6 +14,7 @@ from scenecl.benchmark.models.checkpoint import load_checkpoint
 from scenecl.benchmark.models.pretrained import pretrain_dir, pretrain_key
 from scenecl.benchmark.pipeline import pretraining as pretrain
 from scenecl.benchmark.pipeline.pretraining import ensure_pretrained, load_pool, poly_lr, train
+from scenecl.benchmark.tracking.tracker import tracking_uri
 
 
 def test_poly_lr():
@@ -38,7 +39,7 @@ def test_cache_key_ignores_adaptation_settings():
 
 def test_pretrain_learns_logs_and_is_cached(smoke_cfg):
     smoke_cfg.pretrain.epochs = 3  # a pre-training of its own: logged in this test's store
-    path = ensure_pretrained(smoke_cfg)
+    path = ensure_pretrained(smoke_cfg, tracking_uri=tracking_uri(smoke_cfg))
     assert path == pretrain_dir(smoke_cfg) / "model.pt" and path.is_file()
     assert not (path.parent / "last.pt").exists()
     ckpt = load_checkpoint(path)
@@ -126,17 +127,31 @@ def test_the_pretraining_run_retries_its_store_then_says_which_failed(tmp_path, 
     monkeypatch.setattr(tracking, "RETRY_WAIT_S", 0.01)
     cfg = load_config("smoke", [f"runs_dir={tmp_path / 'runs'}"])
     # a gone run (a rerun after the store lost it) is not resumed: a new run takes its place
-    run = pretrain.PretrainRun(cfg, "k", run_id="0" * 32)
+    run = pretrain.PretrainRun(tracking.tracking_uri(cfg), cfg, "k", run_id="0" * 32)
     assert run.run_id != "0" * 32 and "is gone" in caplog.text
     # a store that does not answer: one TrackingError naming it, after the retries
     uri = f"http://127.0.0.1:{free_port()}"
     calls, real = [], tracking.experiment_id
     monkeypatch.setattr(tracking, "experiment_id", lambda *a: calls.append(a) or real(*a))
-    cfg.tracking.uri = uri
     with pytest.raises(tracking.TrackingError, match=f"MLflow tracking at {uri} failed to open"):
-        pretrain.PretrainRun(cfg, "k", None)
+        pretrain.PretrainRun(uri, cfg, "k", None)
     assert len(calls) == tracking.RETRIES
     # marking a failed pre-training's run killed is best effort: its own error is reported
     run.uri, run.client = uri, tracking.client(uri)
     run.killed()
     assert "failed to mark the pre-training's run killed" in caplog.text
+
+
+def test_a_scripts_pretraining_makes_no_tracking_store(smoke_root, tmp_path, monkeypatch):
+    """A library call pre-trains without MLflow: no ``mlflow.db`` in the runs folder, the
+    current folder or anywhere else, until a tracking URI is given."""
+    home, elsewhere = tmp_path / "home", tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.setenv("SCENECL_HOME", str(home))
+    monkeypatch.chdir(elsewhere)
+    # a pre-training of its own (one epoch); the runs folder is the preset's, relative
+    cfg = load_config("smoke", [f"data.root={smoke_root}", f"data.cache_dir={tmp_path / 'cache'}",
+                                "pretrain.epochs=1"])
+    assert load_checkpoint(ensure_pretrained(cfg))["extra"]["mlflow_run_id"] is None
+    assert not list(tmp_path.rglob("mlflow.db")) and not list(tmp_path.rglob("mlruns"))
+    assert not (home / "runs").exists() and list(elsewhere.iterdir()) == []

@@ -117,12 +117,13 @@ def test_mlflow_runs_compare_under_the_same_keys(full_run):
     assert len(networks) == len(plan(cfg, specs)) + extra
     assert all(r.info.status == "FINISHED" for r in jobs)
     # the run links to the MLflow run of its pre-training (the project's store; here the
-    # session's tests share one cached pre-training, logged where it was first made)
+    # session's tests share one cached pre-training, logged where it was first made: by a run,
+    # or by no one when a test's script call made it first, and then there is no link)
     from scenecl.benchmark.models.checkpoint import load_checkpoint
     from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
 
     logged = load_checkpoint(ensure_pretrained(cfg))["extra"]["mlflow_run_id"]
-    assert parent.data.tags["scenecl.pretrain_run_id"] == logged
+    assert parent.data.tags.get("scenecl.pretrain_run_id") == logged
     assert parent.data.tags["mlflow.source.git.commit"]
     for r in jobs:  # all children of the run's parent: a search lists them flat
         assert r.data.tags["mlflow.parentRunId"] == parent.info.run_id

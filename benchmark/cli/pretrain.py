@@ -15,6 +15,7 @@ from scenecl.benchmark.models.prediction import score_model
 from scenecl.benchmark.models.pretrained import network_seeds
 from scenecl.benchmark.pipeline.pretraining import EVAL_BATCH, ensure_pretrained
 from scenecl.benchmark.runtime.device import resolve_device
+from scenecl.benchmark.tracking.tracker import tracking_uri
 
 
 def _gap_rows(cfg: Config, path: Path, device) -> list[tuple[str, dict]]:
@@ -36,7 +37,8 @@ def cli(args) -> int:
     cfg = load_config(args.config, args.overrides)
     for seed in network_seeds(cfg):
         t0 = time.perf_counter()
-        path = ensure_pretrained(cfg, force=args.force, seed=seed)
+        path = ensure_pretrained(cfg, force=args.force, seed=seed,
+                                 tracking_uri=tracking_uri(cfg))
         ckpt = load_checkpoint(path)
         print(f"pre-trained network of seed {seed}: {path} ({time.perf_counter() - t0:.0f} s)")
         src = (ckpt.get("metrics") or {}).get("source_test")

@@ -12,6 +12,7 @@ from scenecl.benchmark.data.prepare import ensure_dataset
 from scenecl.benchmark.data.splits import adaptation_split
 from scenecl.benchmark.models.pretrained import network_seeds
 from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
+from scenecl.benchmark.tracking.tracker import tracking_uri
 
 
 def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> list[Path]:
@@ -24,7 +25,9 @@ def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> list[Pa
         for scene in cfg.data.scenes:
             adaptation_split(cfg, scene)
     with timed(seconds, "pre-training"):
-        return [ensure_pretrained(cfg, seed=s) for s in network_seeds(cfg)]
+        # logged in the config's store, as the pre-training has always been
+        uri = tracking_uri(cfg)
+        return [ensure_pretrained(cfg, seed=s, tracking_uri=uri) for s in network_seeds(cfg)]
 
 
 @contextlib.contextmanager

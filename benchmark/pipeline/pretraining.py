@@ -4,8 +4,9 @@ Adam, polynomial learning-rate decay per step (``pretrain.lr`` → ``lr_end`` wi
 over ``schedule_epochs`` or ``epochs``), the shared augmentation, and a test of the pool's held-out
 scenes after every epoch. The result is cached by a hash of everything that changes it, at
 ``<cache_dir>/pretrain/<hash>/model.pt``; ``last.pt`` is written after each epoch, and a killed
-run continues from it. Metrics go to the project's MLflow store (a run tagged
-``scenecl.kind = pretrain``, linked from the benchmark runs that use the network).
+run continues from it. The commands log its metrics to the project's MLflow store (a run tagged
+``scenecl.kind = pretrain``, linked from the benchmark runs that use the network); a script's
+:func:`ensure_pretrained` logs only where it is given a tracking URI.
 """
 
 from __future__ import annotations
@@ -56,14 +57,14 @@ def poly_lr(step: int, total: int, lr: float, lr_end: float, power: float) -> fl
 
 # -- MLflow -----------------------------------------------------------------------------------
 class PretrainRun:
-    """The MLflow run of a pre-training, in the project's store (``tracking.uri``, default
-    ``<runs_dir>/mlflow.db``), tagged ``scenecl.kind = pretrain``; the runs that use the network
-    link to it (tag ``scenecl.pretrain_run_id``). Every call is retried as a benchmark run's
-    (:func:`tracking.retried`): a store that stays down stops the pre-training with one line,
-    and the rerun resumes it from its last epoch."""
+    """The MLflow run of a pre-training in the store at ``uri`` (the commands': the project's,
+    ``tracking.uri``, default ``<runs_dir>/mlflow.db``), tagged ``scenecl.kind = pretrain``;
+    the runs that use the network link to it (tag ``scenecl.pretrain_run_id``). Every call is
+    retried as a benchmark run's (:func:`tracking.retried`): a store that stays down stops the
+    pre-training with one line, and the rerun resumes it from its last epoch."""
 
-    def __init__(self, cfg: Config, key: str, run_id: str | None):
-        self.uri = tracking.tracking_uri(cfg)
+    def __init__(self, uri: str, cfg: Config, key: str, run_id: str | None):
+        self.uri = uri
         self.client = tracking.client(self.uri, cfg.executor.wait_timeout_s)
         exp_id = self._call("open the experiment", tracking.experiment_id, self.client,
                             cfg.tracking.experiment or tracking.EXPERIMENT,
@@ -207,8 +208,9 @@ def pretrain_loader(frames: FrameArrays, cfg: Config, gen, device) -> DataLoader
     )
 
 
-def train(cfg: Config, out: Path) -> Path:
-    """Pre-train into ``out`` (resuming from ``out/last.pt``); returns ``out/model.pt``."""
+def train(cfg: Config, out: Path, tracking_uri: str | None = None) -> Path:
+    """Pre-train into ``out`` (resuming from ``out/last.pt``); returns ``out/model.pt``. The
+    metrics go to the MLflow store at ``tracking_uri`` (with ``pretrain.log_mlflow``)."""
     pc = cfg.pretrain
     out.mkdir(parents=True, exist_ok=True)
     configure_threads()
@@ -239,7 +241,8 @@ def train(cfg: Config, out: Path) -> Path:
         start, history = ckpt["epoch"], list(ckpt["extra"]["history"])
         run_id = ckpt["extra"].get("mlflow_run_id")
         log.info("resuming pre-training from %s (epoch %d of %d)", last, start, pc.epochs)
-    tracker = PretrainRun(cfg, key, run_id) if pc.log_mlflow else None
+    uri = tracking_uri if pc.log_mlflow else None
+    tracker = PretrainRun(uri, cfg, key, run_id) if uri else None
 
     log.info("pre-training %s on %d frames (%d test), %d epochs x %d steps, device %s",
              cfg.model.name, len(train_set), len(test_set), pc.epochs, steps_per_epoch, device)
@@ -281,9 +284,12 @@ def train(cfg: Config, out: Path) -> Path:
     return path
 
 
-def ensure_pretrained(cfg: Config, force: bool = False, seed: int = 0) -> Path:
+def ensure_pretrained(cfg: Config, force: bool = False, seed: int = 0,
+                      tracking_uri: str | None = None) -> Path:
     """Path of the pre-trained checkpoint of the run's ``seed``: ``model.pretrained_checkpoint``
-    if set (checked against the config), else the cached result, training it first if missing."""
+    if set (checked against the config), else the cached result, training it first if missing.
+    A training logs to the MLflow store at ``tracking_uri`` (the commands pass the project's);
+    without one, as from a script, no store is made."""
     if cfg.model.pretrained_checkpoint:
         path = pretrained_path(cfg)
         if force:
@@ -303,7 +309,7 @@ def ensure_pretrained(cfg: Config, force: bool = False, seed: int = 0) -> Path:
         if not model.is_file():
             _discard_if_corrupt(out / "last.pt", "pre-training resume file",
                                 "pre-training restarts from its first epoch")
-            train(cfg, out)
+            train(cfg, out, tracking_uri)
         else:
             log.info("using cached pre-trained network %s", model)
     return model

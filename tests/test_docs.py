@@ -48,12 +48,20 @@ def run_python(code: str, cwd: Path, env: dict | None = None) -> subprocess.Comp
 
 
 def test_the_avalanche_script_runs_on_the_stream(smoke_root, smoke_cache, tmp_path):
-    # the preset's relative data and cache folders, pointing at the session's smoke data
-    (tmp_path / ".cache").mkdir()
-    (tmp_path / ".cache" / "smoke-data").symlink_to(smoke_root)
-    (tmp_path / ".cache" / "scenecl").symlink_to(smoke_cache)
-    out = run_python(docs_block("extending/baseline.md", "docs-stream"), tmp_path)
+    # the preset's relative data and cache folders under the project home, pointing at the
+    # session's smoke data; the script runs in another folder
+    home, elsewhere = tmp_path / "home", tmp_path / "elsewhere"
+    (home / ".cache").mkdir(parents=True)
+    (home / ".cache" / "smoke-data").symlink_to(smoke_root)
+    (home / ".cache" / "scenecl").symlink_to(smoke_cache)
+    elsewhere.mkdir()
+    out = run_python(docs_block("extending/baseline.md", "docs-stream"), elsewhere,
+                     env={"SCENECL_HOME": str(home)})
     assert out.returncode == 0, out.stderr[-3000:]
+    # the data was found under the home, and nothing was made beside the script: no ./.cache,
+    # ./runs, mlflow.db; nor a tracking store in the home
+    assert list(elsewhere.iterdir()) == []
+    assert [p.name for p in home.iterdir()] == [".cache"]
     lines = [line for line in out.stdout.splitlines() if line.startswith("scene")]
     assert [line.split()[0] for line in lines] == ["scene0000", "scene0001"]
     # dense stream accuracy from the default evaluator, a fraction

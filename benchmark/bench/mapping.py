@@ -28,6 +28,7 @@ from scenecl.benchmark.config import load_config
 from scenecl.benchmark.data.scannet import ScanNetScene
 from scenecl.benchmark.data.synthetic.generate import generate_scene
 from scenecl.benchmark.data.synthetic.writer import read_stats
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping import PseudoLabelRenderer, SemanticVolume
 from scenecl.mapping.camera import world_to_camera
@@ -42,7 +43,7 @@ SCENE = "scene0000_00"
 def bench_scene(cfg) -> ScanNetScene:
     """The benchmark sequence: room 0 of the config's synthetic seed, 320x640 depth."""
 
-    root = Path(cfg.data.cache_dir) / "bench" / f"mapping-{DEPTH_SIZE[0]}x{DEPTH_SIZE[1]}"
+    root = project_path(cfg.data.cache_dir) / "bench" / f"mapping-{DEPTH_SIZE[0]}x{DEPTH_SIZE[1]}"
     generate_scene(root, SCENE, cfg.synthetic, kind="adaptation", depth_size=DEPTH_SIZE,
                    frames=FRAMES, progress=True)
     return ScanNetScene(root / "scans" / SCENE)

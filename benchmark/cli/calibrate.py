@@ -3,10 +3,9 @@ scenes (:mod:`scenecl.benchmark.runs.calibration`)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from scenecl.benchmark.config import load_config
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.runs.calibration import (
     FOLDER,
     STRENGTHS,
@@ -28,14 +27,14 @@ def cli(args) -> int:
     base = load_config(args.config, args.overrides)
     uri = tracking_uri(base, args.tracking_uri)
     check_reachable(uri)
-    roots = [Path(base.data.root)]
+    roots = [project_path(base.data.root)]
     runs = {}
     for s, cfg in cfgs.items():
         print(f"calibration: strength {s:.2f} ({cfg.synthetic.shift.model_dump()})")
-        share_pool(roots, Path(cfg.data.root))
+        share_pool(roots, project_path(cfg.data.root))
         runs[s] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run().parent
-        roots.append(Path(cfg.data.root))
-    out = write_calibration(Path(base.results_dir) / FOLDER, runs, cfgs)
+        roots.append(project_path(cfg.data.root))
+    out = write_calibration(project_path(base.results_dir) / FOLDER, runs, cfgs)
     print(out[1].read_text())
     print("calibration: " + ", ".join(str(p) for p in out))
     return 0

@@ -169,8 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", help="run name under results/")
     p.add_argument("--tracking-uri", help="read runs from this MLflow server")
     p.add_argument("--experiment", help="MLflow experiment name (with --tracking-uri)")
-    p.add_argument("--out", help="output folder (default: results/<run>)")
-    p.add_argument("--results-dir", default="results", help="where runs' metrics.csv live")
+    p.add_argument("--out", help="output folder (default: <results-dir>/<run>)")
+    p.add_argument("--results-dir", help="where runs' metrics.csv live (default: results/ in "
+                   "the project home, as `scenecl run` writes them)")
     p.add_argument("--check", metavar="RESULTS_FOLDER", help="only say whether the results in "
                    "RESULTS_FOLDER may be stale: whether the code changed since its "
                    "provenance.json (exit 1), comments and formatting apart; a sweep's folder "

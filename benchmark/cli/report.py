@@ -7,6 +7,7 @@ import tempfile
 from pathlib import Path
 
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.path_names import check_name
 from scenecl.benchmark.report.sources import from_mlflow, from_results
 from scenecl.benchmark.report.writer import Report, _log_to_mlflow, write_report
@@ -18,6 +19,8 @@ def cli(args) -> int:
         return provenance.check(args.check)
     if args.run is not None:
         check_name(args.run, "--run")
+    # where `scenecl run` writes with the default results_dir
+    results_dir = Path(args.results_dir) if args.results_dir else project_path("results")
     if args.tracking_uri:
         with tempfile.TemporaryDirectory(prefix="scenecl-report-") as tmp:
             runs = from_mlflow(args.tracking_uri, args.experiment or "scenecl", args.run, Path(tmp))
@@ -27,7 +30,7 @@ def cli(args) -> int:
                 if args.out:
                     out = Path(args.out) / run.name if len(runs) > 1 else Path(args.out)
                 else:
-                    out = Path(args.results_dir) / run.name
+                    out = results_dir / run.name
                 report = write_report(run, out)
                 _log_to_mlflow(run, report)
                 _announce(report)
@@ -39,8 +42,8 @@ def cli(args) -> int:
             "say which run: --run NAME (reads <results-dir>/NAME/metrics.csv) or "
             "--tracking-uri URI [--experiment NAME] (reads the runs logged to MLflow)"
         )
-    run = from_results(args.results_dir, args.run)
-    _announce(write_report(run, args.out or Path(args.results_dir) / args.run))
+    run = from_results(results_dir, args.run)
+    _announce(write_report(run, args.out or results_dir / args.run))
     return 0
 
 

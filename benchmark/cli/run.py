@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from scenecl.benchmark.config import Config, load_config
 from scenecl.benchmark.executors.ray import check_address, import_ray
+from scenecl.benchmark.home import HOME_ENV, project_home, project_path
 from scenecl.benchmark.path_names import check_name
 from scenecl.benchmark.runs.runner import Runner
 from scenecl.benchmark.tracking.tracker import check_reachable, tracking_uri
@@ -20,6 +21,9 @@ def cli(args) -> int:
         check_address(cfg.executor.address, cfg.executor.wait_timeout_s)
     uri = tracking_uri(cfg, args.tracking_uri)
     check_reachable(uri, cfg.executor.wait_timeout_s)
+    print(f"project home: {project_home()} (the config's relative paths; {HOME_ENV} moves it)")
+    print(f"data: {project_path(cfg.data.root)}, runs: {project_path(cfg.runs_dir) / run_name}, "
+          f"results: {project_path(cfg.results_dir) / run_name}")
     print(f"MLflow tracking: {uri}")
     Runner(cfg, run_name, uri, specs, force=args.force).run()
     return 0

@@ -3,10 +3,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from scenecl.benchmark.config import load_config
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.runs.runner import Runner
 from scenecl.benchmark.runs.sweep import SETTINGS, setting_config, share_pool, write_sweep_report
 from scenecl.benchmark.tracking.tracker import check_reachable, tracking_uri
@@ -24,12 +23,13 @@ def cli(args) -> int:
     uri = tracking_uri(base, args.tracking_uri)
     check_reachable(uri)
     runs = {}
-    roots = [Path(base.data.root)]  # data roots that may hold the pool: the base's, then each run's
+    # data roots that may hold the pool: the base's, then each run's
+    roots = [project_path(base.data.root)]
     for setting, cfg in cfgs.items():
         print(f"shift sweep: setting {setting!r} ({cfg.synthetic.shift.model_dump()})")
-        share_pool(roots, Path(cfg.data.root))
+        share_pool(roots, project_path(cfg.data.root))
         runs[setting] = Runner(cfg, cfg.name, uri, resolve_all(cfg)).run().parent
-        roots.append(Path(cfg.data.root))
-    out = write_sweep_report(Path(cfgs[settings[0]].results_dir), runs)
+        roots.append(project_path(cfg.data.root))
+    out = write_sweep_report(project_path(cfgs[settings[0]].results_dir), runs)
     print("shift sweep report: " + ", ".join(str(p) for p in out))
     return 0

@@ -30,6 +30,7 @@ from scenecl.benchmark.data.scannet import ScanNetScene, add_issues, describe_is
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import BadFrameError
 from scenecl.benchmark.files import file_lock, reported_full, temp_path
+from scenecl.benchmark.home import key_path
 from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping.camera import resize_labels
 
@@ -84,11 +85,12 @@ def open_scene(scene_dir: str) -> ScanNetScene:
 
 def fingerprint(refs: list[FrameRef], size: tuple[int, int]) -> str:
     """Hash of the frames' files (path, size, modification time of colour, depth, labels and
-    pose) at ``size``: regenerated or edited data gets another key."""
+    pose) at ``size``: regenerated or edited data gets another key. Paths inside the project
+    home count relative to it (:func:`~scenecl.benchmark.home.key_path`)."""
     h = hashlib.sha256(json.dumps([CACHE_VERSION, *size]).encode())
     for r in refs:
         scene = open_scene(r.scene_dir)
-        h.update(f"{r.scene_dir}/{r.name}".encode())
+        h.update(f"{key_path(r.scene_dir)}/{r.name}".encode())
         for kind in ("color", "depth", "label-filt", "pose"):
             p = scene.path(kind, r.name)
             try:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.cache import FrameArrays, load_frames
 from scenecl.benchmark.data.splits import adaptation_split, pretrain_split
+from scenecl.benchmark.home import project_path
 
 
 @dataclass
@@ -29,7 +30,7 @@ class FrameStore:
 
     def _load(self, refs, desc: str) -> FrameArrays:
         d = self.cfg.data
-        return load_frames(refs, d.image_size, d.cache_dir, d.on_bad_frame, desc)
+        return load_frames(refs, d.image_size, project_path(d.cache_dir), d.on_bad_frame, desc)
 
     def scene(self, scene: str) -> SceneFrames:
         if scene not in self._scenes:

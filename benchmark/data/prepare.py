@@ -8,12 +8,13 @@ from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.synthetic.generate import generate_dataset
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import file_lock, reported_full
+from scenecl.benchmark.home import project_path
 
 
 def ensure_dataset(cfg: Config) -> Path:
     """Synthetic: generate what is missing (generation resumes scene by scene). ScanNet: check
     that the export is there."""
-    root = Path(cfg.data.root)
+    root = project_path(cfg.data.root)
     if cfg.data.source == "synthetic":
 
         # runs started together generate it once; a full disk is one line naming the data

@@ -22,6 +22,7 @@ from scenecl.benchmark.data.synthetic.generate import adaptation_scene_ids
 from scenecl.benchmark.data.synthetic.writer import read_stats
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import write_json_atomic
+from scenecl.benchmark.home import project_path
 
 log = logging.getLogger(__name__)
 
@@ -50,12 +51,13 @@ def adaptation_split(cfg: Config, scene: str) -> tuple[list[FrameRef], list[Fram
     """Adaptation and test frames of a scene id (all of its sequences)."""
     adapt: list[FrameRef] = []
     test: list[FrameRef] = []
-    for seq in scene_sequences(cfg.data.root, scene):
+    root = project_path(cfg.data.root)
+    for seq in scene_sequences(root, scene):
         a, t = split_sequence(seq, cfg.data.frame_step, cfg.data.adapt_fraction)
         adapt += a
         test += t
     if not adapt or not test:
-        raise UserError(f"scene {scene} under {cfg.data.root} has too few valid frames to split")
+        raise UserError(f"scene {scene} under {root} has too few valid frames to split")
     return adapt, test
 
 
@@ -63,13 +65,14 @@ def pretrain_scene_ids(cfg: Config) -> list[str]:
     d = cfg.data
     if d.pretrain_scenes != "rest":
         return list(d.pretrain_scenes)
-    ids = [s for s in list_scenes(d.root) if s not in set(d.scenes) and not _shifted(d.root, s)]
+    root = project_path(d.root)
+    ids = [s for s in list_scenes(root) if s not in set(d.scenes) and not _shifted(root, s)]
     if d.pretrain_scene_range is not None:
         lo, hi = d.pretrain_scene_range
         ids = [s for s in ids if s[5:].isdigit() and lo <= int(s[5:]) <= hi]
     if len(ids) < 2:
         raise UserError(
-            f"need at least 2 pre-training scenes under {d.root}/scans besides the adaptation "
+            f"need at least 2 pre-training scenes under {root}/scans besides the adaptation "
             f"scenes {d.scenes}; found {ids}"
         )
     return ids
@@ -109,7 +112,11 @@ def manifest_path(cfg: Config) -> Path:
     data = cfg.to_dict()["data"] | {"scenes": pool_exclusions(cfg)}
     blob = json.dumps([SPLIT_VERSION, data], sort_keys=True).encode()
     key = hashlib.sha256(blob).hexdigest()[:12]
-    return Path(cfg.data.cache_dir) / "splits" / f"pretrain-{key}.json"
+    return project_path(cfg.data.cache_dir) / "splits" / f"pretrain-{key}.json"
+
+
+def _refs(rows: list[list[str]]) -> list[FrameRef]:
+    return [FrameRef(str(project_path(scene_dir)), name) for scene_dir, name in rows]
 
 
 def pretrain_split(cfg: Config, seed: int = 0) -> tuple[list[FrameRef], list[FrameRef]]:
@@ -119,7 +126,8 @@ def pretrain_split(cfg: Config, seed: int = 0) -> tuple[list[FrameRef], list[Fra
         m = json.loads(path.read_text())
         if m.get("checksum") != _checksum(m["train"], m["test"]):
             raise UserError(f"split manifest {path} fails its checksum; delete it to rebuild")
-        return [FrameRef(*r) for r in m["train"]], [FrameRef(*r) for r in m["test"]]
+        # a manifest written while paths resolved against the current folder has relative ones
+        return _refs(m["train"]), _refs(m["test"])
 
     ids = pretrain_scene_ids(cfg)
     rng = np.random.default_rng(seed)
@@ -129,7 +137,7 @@ def pretrain_split(cfg: Config, seed: int = 0) -> tuple[list[FrameRef], list[Fra
     train: list[list[str]] = []
     test: list[list[str]] = []
     for sid in ids:
-        for seq in scene_sequences(cfg.data.root, sid):
+        for seq in scene_sequences(project_path(cfg.data.root), sid):
             refs = [[str(seq.dir), n] for n in seq.valid_frames()[:: cfg.data.pretrain_frame_step]]
             (test if sid in test_ids else train).extend(refs)
     cap = cfg.data.pretrain_max_frames
@@ -137,7 +145,7 @@ def pretrain_split(cfg: Config, seed: int = 0) -> tuple[list[FrameRef], list[Fra
         keep = np.sort(rng.choice(len(train), cap, replace=False))
         train = [train[i] for i in keep]
     manifest = {
-        "root": str(cfg.data.root),
+        "root": str(project_path(cfg.data.root)),
         "train_scenes": sorted(set(ids) - test_ids),
         "test_scenes": sorted(test_ids),
         "train": train,

@@ -6,7 +6,8 @@ once the job it starts from has finished, that Ray places on whichever node has 
 ``device: auto`` picks the worker's GPU). Only files are shared between jobs, so every node
 must see the run's storage (:func:`check_storage`). Ray does not retry a task itself: a worker
 that died comes back :class:`~.base.WorkerLost`, and the runner runs the job again as on every
-executor. A job reads the config's relative paths from the driver's working directory.
+executor. A job runs in the driver's working directory and resolves the config's relative
+paths against the driver's project home (its workers get ``SCENECL_HOME``).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from scenecl.benchmark.errors import DiskFullError, JobFailedError, UserError
 from scenecl.benchmark.executors.base import Finished, JobError, JobTask, Outcome, WorkerLost
 from scenecl.benchmark.executors.worker import WORKER_ENV, execute, worker_state
 from scenecl.benchmark.files import HOST
+from scenecl.benchmark.home import HOME_ENV, project_home, project_path
 from scenecl.benchmark.pipeline.job import Job, JobResult
 from scenecl.benchmark.pipeline.prepare import prepare_run
 from scenecl.benchmark.runtime.device import configure_threads, resolve_device
@@ -111,8 +113,8 @@ def storage_task(roots: list[str], token: str, node_id: str) -> list[str]:
 def storage_roots(cfg: Config, run_name: str) -> list[Path]:
     """What every node reads and writes: the run's folder, the caches, the data (its parent
     while a synthetic data set is still to be generated)."""
-    data = Path(cfg.data.root)
-    return [Path(cfg.runs_dir) / run_name, Path(cfg.data.cache_dir),
+    data = project_path(cfg.data.root)
+    return [project_path(cfg.runs_dir) / run_name, project_path(cfg.data.cache_dir),
             data if data.exists() else data.parent]
 
 
@@ -186,7 +188,8 @@ class RayExecutor:
             on_term = signal.getsignal(signal.SIGTERM)
             try:
                 # "local": a new instance here, never one that `ray start` left on this machine
-                ctx = ray.init(address=ex.address or "local", runtime_env={"env_vars": WORKER_ENV},
+                env = {**WORKER_ENV, HOME_ENV: str(project_home())}
+                ctx = ray.init(address=ex.address or "local", runtime_env={"env_vars": env},
                                logging_level=logging.WARNING)
             except (ConnectionError, RuntimeError, ValueError) as e:
                 if isinstance(e, getattr(ray.exceptions, "AuthenticationError", ())):

@@ -10,6 +10,7 @@ from pathlib import Path
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.splits import pool_exclusions
 from scenecl.benchmark.data.synthetic.generate import GENERATOR_VERSION
+from scenecl.benchmark.home import project_path
 
 
 # -- cache key --------------------------------------------------------------------------------
@@ -41,7 +42,7 @@ def pretrain_key(cfg: Config) -> str:
 
 
 def pretrain_dir(cfg: Config) -> Path:
-    return Path(cfg.data.cache_dir) / "pretrain" / pretrain_key(cfg)
+    return project_path(cfg.data.cache_dir) / "pretrain" / pretrain_key(cfg)
 
 
 def for_seed(cfg: Config, seed: int) -> Config:
@@ -63,5 +64,5 @@ def network_seeds(cfg: Config) -> list[int]:
 def pretrained_path(cfg: Config, seed: int = 0) -> Path:
     """Where the pre-trained network of the run's ``seed`` is (or will be, once trained)."""
     if cfg.model.pretrained_checkpoint:
-        return Path(cfg.model.pretrained_checkpoint)
+        return project_path(cfg.model.pretrained_checkpoint)
     return pretrain_dir(for_seed(cfg, seed)) / "model.pt"

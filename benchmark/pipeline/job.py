@@ -26,6 +26,7 @@ from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.cache import merge_issues
 from scenecl.benchmark.data.frames import FrameStore, SceneFrames
 from scenecl.benchmark.files import save_npz_atomic
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.metrics.plugin import default_evaluator
 from scenecl.benchmark.models.checkpoint import model_from_checkpoint, save_checkpoint, weights_hash
 from scenecl.benchmark.models.inference import inference_copy
@@ -177,14 +178,14 @@ def eval_streams(cfg: Config, job: Job, env: JobEnv) -> list[EvalStream]:
 
 def scores_cache(cfg: Config) -> Path:
     """Where networks' scores are cached (:func:`evaluate`)."""
-    return Path(cfg.data.cache_dir) / "scores"
+    return project_path(cfg.data.cache_dir) / "scores"
 
 
 def label_with(cfg: Config, frames: SceneFrames, model, device) -> PseudoLabels:
     """Pseudo-labels of the scene fused from ``model``'s predictions (``model=None``: from
     ground truth)."""
 
-    cache = Path(cfg.data.cache_dir) / "pseudo"
+    cache = project_path(cfg.data.cache_dir) / "pseudo"
     if model is None:
         return label_scene(frames, None, cfg.mapping, cache, GROUND_TRUTH_SOURCE)
     net = inference_copy(model)

@@ -26,6 +26,7 @@ from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
 from scenecl.benchmark.data.splits import pretrain_split
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import file_lock
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.models.checkpoint import (
     CorruptCheckpointError,
     check_compatible,
@@ -137,7 +138,7 @@ def mlflow_metrics(epoch: dict) -> dict[str, float]:
 def load_pool(cfg: Config) -> tuple[FrameArrays, FrameArrays]:
     """(train, test) frames of the pre-training pool at the training resolution."""
     train_refs, test_refs = pretrain_split(cfg)
-    args = (tuple(cfg.data.image_size), cfg.data.cache_dir, cfg.data.on_bad_frame)
+    args = (tuple(cfg.data.image_size), project_path(cfg.data.cache_dir), cfg.data.on_bad_frame)
     return (load_frames(train_refs, *args, desc="pre-training frames"),
             load_frames(test_refs, *args, desc="pre-training test frames"))
 
@@ -217,8 +218,8 @@ def train(cfg: Config, out: Path, tracking_uri: str | None = None) -> Path:
     device = resolve_device(cfg.device)
     train_set, test_set = load_pool(cfg)
     if len(train_set) == 0 or len(test_set) == 0:
-        raise UserError(f"pre-training pool under {cfg.data.root} has {len(train_set)} train / "
-                        f"{len(test_set)} test frames; need both")
+        raise UserError(f"pre-training pool under {project_path(cfg.data.root)} has "
+                        f"{len(train_set)} train / {len(test_set)} test frames; need both")
     size = tuple(cfg.data.image_size)
     key = pretrain_key(cfg)
 

@@ -21,6 +21,7 @@ import pandas as pd
 import yaml
 
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.pipeline.measurement import TIMINGS, TIMINGS_FILE
 from scenecl.benchmark.tracking.tracker import check_reachable, client
 
@@ -93,7 +94,7 @@ def from_results(results_dir: str | Path, name: str) -> RunData:
         )
     config = _read_yaml(folder / "config.yaml") if (folder / "config.yaml").is_file() else {}
     seq = folder / "sequential.csv"
-    runs_dir = Path(config.get("runs_dir", "runs"))
+    runs_dir = project_path(config.get("runs_dir", "runs"))
     figures = [runs_dir / name / "figures_data", folder / "figures_data"]
     return RunData(
         name=name, metrics=read_metrics(metrics, folder / TIMINGS_FILE), source=str(metrics),

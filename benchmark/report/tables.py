@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.pipeline.measurement import PRETRAINED, PSE
 from scenecl.benchmark.report.names import (
     UPPER_BOUND,
@@ -101,7 +102,7 @@ def _no_rows(source: str) -> str:
         runs_dir = (yaml.safe_load(config.read_text()) or {}).get("runs_dir", "runs")
     except (OSError, yaml.YAMLError):
         runs_dir = "runs"
-    jobs = Path(runs_dir) / path.parent.name / "jobs"
+    jobs = project_path(runs_dir) / path.parent.name / "jobs"
     records = sorted(jobs.glob("*.json"))
     issues: dict[str, int] = {}
     for r in records:

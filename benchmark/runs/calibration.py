@@ -33,6 +33,7 @@ import pandas as pd
 
 from scenecl.benchmark.config import Config, load_config
 from scenecl.benchmark.errors import UserError
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.report.sources import read_csv
 from scenecl.benchmark.report.stats import t_interval
 from scenecl.benchmark.report.tables import check_metrics, markdown_table
@@ -174,7 +175,8 @@ def write_calibration(results: Path, runs: dict[float, Path],
 
     metrics = {s: read_csv(folder / "metrics.csv", f"{folder}/metrics.csv")
                for s, folder in runs.items()}
-    unlabelled = {s: unlabelled_share(c.data.root, c.data.scenes) for s, c in (cfgs or {}).items()}
+    unlabelled = {s: unlabelled_share(project_path(c.data.root), c.data.scenes)
+                  for s, c in (cfgs or {}).items()}
     summary = summarise(metrics, unlabelled)
     chosen = choose(summary)
     results.mkdir(parents=True, exist_ok=True)

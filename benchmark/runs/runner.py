@@ -39,6 +39,7 @@ from scenecl.benchmark.files import (
     write_json_atomic,
     write_text_atomic,
 )
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.metrics.continual import backward_transfer, forgetting
 from scenecl.benchmark.models.checkpoint import CorruptCheckpointError, load_checkpoint
 from scenecl.benchmark.models.pretrained import pretrained_path
@@ -118,8 +119,8 @@ class Runner:
         self.specs = specs if specs is not None else resolve_all(cfg)
         self.run_name = run_name
         self.force = force
-        self.run_dir = Path(cfg.runs_dir) / run_name
-        self.results_dir = Path(cfg.results_dir) / run_name
+        self.run_dir = project_path(cfg.runs_dir) / run_name
+        self.results_dir = project_path(cfg.results_dir) / run_name
         self.tracking_uri = tracking_uri
         self.jobs = plan(cfg, self.specs)
         self.tracker: Tracker | None = None

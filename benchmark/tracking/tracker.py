@@ -28,6 +28,7 @@ from urllib.parse import urlparse
 import scenecl
 from scenecl.benchmark.errors import DiskFullError, UserError
 from scenecl.benchmark.files import DISK_FULL, file_lock
+from scenecl.benchmark.home import project_path
 from scenecl.benchmark.runtime.interrupts import deferred_interrupts
 from scenecl.benchmark.tracking.provenance import git_commit
 
@@ -42,8 +43,8 @@ EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
 
 
 def default_tracking_uri(runs_dir: str | Path) -> str:
-    """The project's one store: a SQLite file next to the runs."""
-    return f"sqlite:///{Path(runs_dir).resolve() / 'mlflow.db'}"
+    """The project's one store: a SQLite file next to the runs (the config's ``runs_dir``)."""
+    return f"sqlite:///{project_path(runs_dir).resolve() / 'mlflow.db'}"
 
 
 def tracking_uri(cfg, override: str | None = None) -> str:
@@ -200,7 +201,9 @@ def flatten_params(d: dict, prefix: str = "") -> dict[str, str]:
 
 def local_artifacts(uri: str, runs_dir: str | Path) -> Path | None:
     """Where a local store keeps artifacts (beside it, not in the working directory)."""
-    return None if uri.startswith(("http://", "https://")) else Path(runs_dir) / "mlartifacts"
+    if uri.startswith(("http://", "https://")):
+        return None
+    return project_path(runs_dir) / "mlartifacts"
 
 
 def experiment_id(client, name: str, artifacts: str | Path | None = None) -> str:

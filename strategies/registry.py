@@ -6,12 +6,12 @@ from __future__ import annotations
 from dataclasses import replace
 
 from scenecl.benchmark.errors import ConfigError
+from scenecl.benchmark.imports import import_attr
 from scenecl.strategies.spec import (
     AVALANCHE_PREFIX,
     LAST,
     ORACLE_BEST_EPOCH,
     StrategySpec,
-    import_target,
 )
 
 
@@ -52,7 +52,7 @@ def resolve(name: str, key: str = "adapt.strategies") -> StrategySpec:
 
         return avalanche_spec(name)
     if ":" in name and "." in name.partition(":")[0]:
-        target = import_target(name, f"{key}: {name}")
+        target = import_attr(name, f"{key}: {name}")
         if isinstance(target, StrategySpec):
             return replace(target, name=name)  # jobs and adapt.rounds know it by this name
         if callable(target):

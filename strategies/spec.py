@@ -19,12 +19,11 @@ factory is imported only when a job builds its strategy.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args
 
-from scenecl.benchmark.errors import ConfigError
+from scenecl.benchmark.imports import import_attr
 
 AVALANCHE_PREFIX = "avalanche:"
 LAST = "last"
@@ -87,7 +86,7 @@ class StrategySpec:
         """The Avalanche template that adapts ``model`` (the factory, imported now)."""
         factory = self.factory
         if isinstance(factory, str):
-            factory = import_target(factory, f"strategy {self.name}")
+            factory = import_attr(factory, f"strategy {self.name}")
         return factory(model, ctx)
 
     def own_settings(self, cfg) -> dict:
@@ -105,11 +104,3 @@ class StrategySpec:
     def check(self, cfg) -> None:
         if self.validate is not None:
             self.validate(cfg)
-
-
-def import_target(target: str, what: str):
-    module, _, attr = target.partition(":")
-    try:
-        return getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as e:
-        raise ConfigError(f"{what}: cannot import {target!r} ({e})") from None

@@ -280,7 +280,7 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path):
     ("adapt.strategies=[replay, 'avalanche:EWK']", "avalanche:EWK is neither a plugin"),
     ("adapt.replay.ratio=[3,1]", "adapt.replay.ratio 3:1 with adapt.batch_size"),
     ("adapt.plugin_args={EWC: {ewc_lambda: 1}}", "adapt.plugin_args: EWC names no strategy"),
-    ("adapt.strategies=[mypkg.nowhere:make_it]", "cannot import 'mypkg.nowhere:make_it'"),
+    ("adapt.strategies=[mypkg.nowhere:make_it]", "cannot import module 'mypkg.nowhere'"),
 ])  # fmt: skip
 def test_strategy_errors_come_before_any_work(smoke_cfg, tmp_path, capsys, override, message):
     cfg_path = tmp_path / "cfg.yaml"

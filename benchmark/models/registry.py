@@ -19,13 +19,13 @@ that its ``@register_model`` runs.
 
 from __future__ import annotations
 
-import importlib
 import inspect
 from collections.abc import Callable
 
 from torch import nn
 
 from scenecl.benchmark.errors import ConfigError
+from scenecl.benchmark.imports import import_module
 from scenecl.benchmark.models import fast_scnn
 
 # the built-in networks; register_model adds to them
@@ -54,12 +54,7 @@ def _lookup(name: str) -> Callable[..., nn.Module]:
     key = name
     if ":" in name:
         module, key = name.split(":", 1)
-        try:
-            importlib.import_module(module)
-        except ImportError as e:
-            raise ConfigError(
-                f"model.name {name!r}: cannot import module {module!r} ({e})"
-            ) from None
+        import_module(module, f"model.name {name!r}")
     if key not in _REGISTRY:
         raise ConfigError(
             f"model.name {name!r} is not a registered network; available: "

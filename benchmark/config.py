@@ -161,9 +161,10 @@ class SyntheticConfig(Section):
 
 
 class DataConfig(Section):
-    """Where the ScanNet-layout data is, and how it is split and subsampled."""
+    """The data set (its reader and where it is), and how it is split and subsampled."""
 
-    source: Literal["synthetic", "scannet"] = "synthetic"
+    source: str = Field("synthetic", description="the data set's reader: synthetic, scannet, or "
+                        "'package.module:Reader' for your own (docs: Adding a dataset)")
     root: str = "data/synthetic"
     labels_tsv: str = "scannetv2-labels.combined.tsv"
     scenes: NameSet = Field(["scene0000", "scene0001", "scene0002", "scene0003", "scene0004"],
@@ -180,6 +181,16 @@ class DataConfig(Section):
     pretrain_test_fraction: float = Field(0.2, gt=0.0, lt=1.0)
     on_bad_frame: Literal["error", "skip"] = "error"
     cache_dir: str = ".cache/scenecl"
+
+    @field_validator("source")
+    @classmethod
+    def _reader_name(cls, v: str) -> str:
+        # the form only: the reader is imported and checked before a run (data/reader.py)
+        module, _, attr = v.partition(":")
+        if v not in ("synthetic", "scannet") and not (module and attr.isidentifier()):
+            raise ValueError(f"{v!r} is neither a built-in reader (synthetic, scannet) nor "
+                             "'package.module:Reader'")
+        return v
 
     @field_validator("image_size")
     @classmethod

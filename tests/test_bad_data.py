@@ -17,7 +17,12 @@ from PIL import Image
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import ModelConfig, load_config
 from scenecl.benchmark.data.cache import load_frames, merge_issues
-from scenecl.benchmark.data.scannet import LABELS_TSV, ScanNetScene, read_label_table
+from scenecl.benchmark.data.scannet import (
+    LABELS_TSV,
+    ScanNetReader,
+    ScanNetScene,
+    read_label_table,
+)
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.metrics.confusion import ConfusionMatrix, NothingToScoreError
@@ -56,6 +61,12 @@ def make_scene(root: Path, frames: int = 4, *, depth_mm: int = 1000, left: int =
         Image.fromarray(raw).save(d / "label-filt" / f"{i}.png")
     (root / LABELS_TSV).write_text(tsv)
     return d
+
+
+def reader_of(scene: Path) -> ScanNetReader:
+    """The ScanNet reader of the data ``scene`` (a folder ``<root>/scans/<seq>``) is part of."""
+    return ScanNetReader(load_config(None, ["data.source=scannet",
+                                            f"data.root={scene.parent.parent}"]))
 
 
 def write_predictions(scene_dir: Path, out: Path, value: int | None = None) -> Path:
@@ -241,7 +252,8 @@ def test_tolerated_problems_are_counted_and_warned_once(tmp_path, caplog):
     Image.fromarray(np.full((H, W), 200, np.uint8)).save(scene / "depth" / "3.png")  # 8-bit
     refs = [FrameRef(str(scene), str(i)) for i in range(4)]
     desc = f"frames of {tmp_path.name}"
-    arrays = load_frames(refs, (H, W), tmp_path / "cache", desc=desc)
+    reader = reader_of(scene)
+    arrays = load_frames(reader, refs, (H, W), tmp_path / "cache", desc=desc)
     expected = {"label_frames_unmapped": 2, "label_pixels_unmapped": 24,
                 "label_pixels_mapped_to_0": 4, "files_unexpected_extension": 1,
                 "depth_8bit_frames": 1}
@@ -252,12 +264,12 @@ def test_tolerated_problems_are_counted_and_warned_once(tmp_path, caplog):
                  "color/2.JPG", "1 of 4 depth PNGs are 8-bit", "4 label pixels"):
         assert part in warning, (part, warning)
     # from the cache: the same counts, and no second warning in this process
-    again = load_frames(refs, (H, W), tmp_path / "cache", desc=desc)
+    again = load_frames(reader, refs, (H, W), tmp_path / "cache", desc=desc)
     assert again.issues == arrays.issues
     assert len([w for w in warnings_of(caplog) if desc in w]) == 1
 
     (scene / "label-filt" / "1.png").unlink()
-    skipped = load_frames(refs, (H, W), tmp_path / "cache", "skip", desc=desc)
+    skipped = load_frames(reader, refs, (H, W), tmp_path / "cache", "skip", desc=desc)
     assert len(skipped) == 3 and skipped.issue_counts["frames_skipped"] == 1
     assert skipped.issue_counts["label_frames_unmapped"] == 1
     merged = merge_issues(arrays, skipped)["scene0000_00"]  # what a job's record keeps
@@ -267,7 +279,8 @@ def test_tolerated_problems_are_counted_and_warned_once(tmp_path, caplog):
 def test_mapped_to_0_alone_is_counted_not_warned(tmp_path, caplog):
     scene = make_scene(tmp_path / "data", right=5, tsv=TSV + "5\t0\n")
     refs = [FrameRef(str(scene), str(i)) for i in range(4)]
-    arrays = load_frames(refs, (H, W), tmp_path / "cache", desc=f"frames of {tmp_path.name}")
+    arrays = load_frames(reader_of(scene), refs, (H, W), tmp_path / "cache",
+                         desc=f"frames of {tmp_path.name}")
     assert arrays.issue_counts == {"label_pixels_mapped_to_0": 4 * H * W // 2}
     assert not warnings_of(caplog)
 

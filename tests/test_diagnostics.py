@@ -245,7 +245,6 @@ def test_pseudo_label_cache_is_keyed_by_the_data_not_its_path(smoke_cfg):
     """Data regenerated in the same folder (other settings) must not hit the old labels."""
     import os
 
-    from scenecl.benchmark.data.cache import open_scene
     from scenecl.benchmark.data.frames import FrameStore
     from scenecl.benchmark.pipeline.labelling import cache_key
 
@@ -253,7 +252,7 @@ def test_pseudo_label_cache_is_keyed_by_the_data_not_its_path(smoke_cfg):
     size = frames.adapt.images.shape[1:3]
     before = cache_key(frames, "net", smoke_cfg.mapping, size)
     ref = frames.adapt.refs[0]
-    depth = open_scene(ref.scene_dir).path("depth", ref.name)
+    depth = frames.reader.sequence(ref.scene_dir).path("depth", ref.name)
     st = depth.stat()
     try:
         os.utime(depth, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))

@@ -50,6 +50,7 @@ def make_cfg(root: Path, cache: Path, *overrides: str):
     return load_config(
         None,
         [
+            "data.source=scannet",  # written here in ScanNet's layout, not generated
             f"data.root={root}",
             f"data.cache_dir={cache}",
             f"data.scenes=[{', '.join(ADAPT_SCENES)}]",
@@ -178,8 +179,8 @@ def test_generated_adaptation_scenes_never_pre_train(pool, tmp_path):
                       ("scene0003_00", "pretrain")):
         (pool / "scans" / seq / "synthetic.json").write_text(
             json.dumps({"generator": {"kind": kind}}))
-    cfg = load_config(None, [f"data.root={pool}", f"data.cache_dir={tmp_path / 'c'}",
-                             "data.scenes=[scene0000]"])
+    cfg = load_config(None, ["data.source=scannet", f"data.root={pool}",
+                             f"data.cache_dir={tmp_path / 'c'}", "data.scenes=[scene0000]"])
     train, test = pretrain_split(cfg)
     assert scenes_of(train) | scenes_of(test) == set(PRETRAIN_SCENES) - {"scene0002"}
 

@@ -25,9 +25,9 @@ import open3d as o3d
 import open3d.core as o3c
 
 from scenecl.benchmark.config import load_config
+from scenecl.benchmark.data.generated import read_stats
 from scenecl.benchmark.data.scannet import ScanNetScene
 from scenecl.benchmark.data.synthetic.generate import generate_scene
-from scenecl.benchmark.data.synthetic.writer import read_stats
 from scenecl.benchmark.home import project_path
 from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping import PseudoLabelRenderer, SemanticVolume

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from scenecl.benchmark.config import Config, load_config
 from scenecl.benchmark.data.cache import load_frames
+from scenecl.benchmark.data.reader import open_reader
 from scenecl.benchmark.data.splits import adaptation_split
 from scenecl.benchmark.home import project_path
 from scenecl.benchmark.models.checkpoint import load_checkpoint, model_from_checkpoint
@@ -25,9 +26,10 @@ def _gap_rows(cfg: Config, path: Path, device) -> list[tuple[str, dict]]:
     model, _ = model_from_checkpoint(path, device)
     net = inference_copy(model)
     rows = []
+    reader = open_reader(cfg)
     for scene in cfg.data.scenes:
         _, test_refs = adaptation_split(cfg, scene)
-        frames = load_frames(test_refs, tuple(cfg.data.image_size),
+        frames = load_frames(reader, test_refs, tuple(cfg.data.image_size),
                              project_path(cfg.data.cache_dir), cfg.data.on_bad_frame,
                              desc=f"{scene} test frames")
         rows.append((scene, score_model(net, frames.images, frames.labels, EVAL_BATCH,

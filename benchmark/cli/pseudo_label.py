@@ -43,7 +43,7 @@ from pydantic import ValidationError
 
 from scenecl.benchmark.config import MappingConfig, load_config
 from scenecl.benchmark.data.predictions import read_prediction
-from scenecl.benchmark.data.scannet import ScanNetScene
+from scenecl.benchmark.data.reader import RGBDSequence, open_reader
 from scenecl.benchmark.errors import BadFrameError, ConfigError, UserError
 from scenecl.benchmark.files import write_json_atomic
 from scenecl.benchmark.pipeline.labelling import Observation, fuse
@@ -84,7 +84,7 @@ class LabelSource:
     def is_gt(self) -> bool:
         return self.pred_dir is None
 
-    def read(self, scene: ScanNetScene, name: str) -> np.ndarray:
+    def read(self, scene: RGBDSequence, name: str) -> np.ndarray:
         """NYU40 uint8 labels of one frame (ground truth at colour resolution, or the PNG)."""
         if self.is_gt:
             return scene.label(name)
@@ -120,7 +120,7 @@ def check_out_dir(out: Path) -> None:
                         "old result")
 
 
-def _nothing_fused(scene: ScanNetScene, skipped: dict[str, str], mapping: MappingConfig,
+def _nothing_fused(scene: RGBDSequence, skipped: dict[str, str], mapping: MappingConfig,
                    what: str) -> str:
     """Why no frame of ``scene`` could be fused, counted by reason."""
     reasons: dict[str, int] = {}
@@ -131,7 +131,7 @@ def _nothing_fused(scene: ScanNetScene, skipped: dict[str, str], mapping: Mappin
     if reasons.get("invalid pose"):
         parts.append(f"{reasons['invalid pose']} have an invalid (-inf) pose")
     if reasons.get("no valid depth"):
-        eight = scene.issues.get("depth_8bit_frames", 0)
+        eight = scene.issues_of(scene.frames).get("depth_8bit_frames", 0)
         parts.append(f"{reasons['no valid depth']} have no depth reading within "
                      f"[{mapping.depth_min}, {mapping.depth_max}] m (mapping.depth_min/max)"
                      + (f", {eight} of them 8-bit depth PNGs (ScanNet depth is uint16 "
@@ -139,11 +139,11 @@ def _nothing_fused(scene: ScanNetScene, skipped: dict[str, str], mapping: Mappin
     if reasons.get("unreadable"):
         first = next(r for r in skipped.values() if r not in ("invalid pose", "no valid depth"))
         parts.append(f"{reasons['unreadable']} were skipped as unreadable (e.g. {first})")
-    return f"{scene.dir}: {what}: of its {len(scene.frames)} frames, " + "; ".join(parts)
+    return f"{scene.id}: {what}: of its {len(scene.frames)} frames, " + "; ".join(parts)
 
 
 def pseudo_label_scene(
-    scene: ScanNetScene,
+    scene: RGBDSequence,
     source: LabelSource,
     out_dir: str | Path,
     mapping: MappingConfig,
@@ -214,7 +214,7 @@ def pseudo_label_scene(
     return summary
 
 
-def _render(scene: ScanNetScene, source: LabelSource, out: Path, labels_dir: Path,
+def _render(scene: RGBDSequence, source: LabelSource, out: Path, labels_dir: Path,
             poses: dict[str, np.ndarray], predicted: set[str], fusion, mapping: MappingConfig,
             skipped: dict[str, str], progress: bool) -> dict:
     """Finish (the TSDF: mesh) and render the fused map at every pose into ``labels_dir``; write
@@ -281,18 +281,28 @@ def _render(scene: ScanNetScene, source: LabelSource, out: Path, labels_dir: Pat
         "mesh_vertices": None if mesh is None else len(mesh.vertices),
         "mesh_triangles": None if mesh is None else len(mesh),
         "mapping": mapping.model_dump(mode="json"),
-        "data_issues": scene.warn_issues(),  # counts: scenecl.benchmark.data.scannet.ISSUE_KEYS
+        "data_issues": _data_issues(scene),
     }
 
 
-def _preview_frame(scene: ScanNetScene, name: str, labels: np.ndarray) -> list[tuple]:
+def _data_issues(scene: RGBDSequence) -> dict[str, int]:
+    """The counts of tolerated data problems in the frames read (the ScanNet reader's keys:
+    :data:`scenecl.benchmark.data.scannet.ISSUE_KEYS`), warned about."""
+    counts = scene.issues_of(scene.frames)
+    line = scene.describe_issues(counts)
+    if line:
+        log.warning("%s", line)
+    return counts
+
+
+def _preview_frame(scene: RGBDSequence, name: str, labels: np.ndarray) -> list[tuple]:
     try:
         return [(scene.color(name), scene.label(name) if scene.has_labels else None, labels)]
     except BadFrameError:
         return []
 
 
-def _agreement(scene: ScanNetScene, name: str, labels: np.ndarray) -> np.ndarray:
+def _agreement(scene: RGBDSequence, name: str, labels: np.ndarray) -> np.ndarray:
     try:
         gt = scene.label(name)
     except BadFrameError:
@@ -323,10 +333,10 @@ def cli(args) -> int:
         min_confidence=args.min_confidence,
     )
     check_backend(mapping.backend)
-    scene = ScanNetScene(args.scene)
+    scene = open_reader(cfg).sequence(args.scene)
     source = LabelSource.parse(args.labels)
     if source.is_gt and not scene.has_labels:
-        raise UserError(f"--labels gt: {scene.dir} has no label-filt/ folder")
+        raise UserError(f"--labels gt: {scene.id} has no ground-truth labels (label-filt/)")
     s = pseudo_label_scene(scene, source, args.out, mapping, on_bad_frame=cfg.data.on_bad_frame)
     lines = [
         f"{s['scene']}: fused {s['frames_integrated']} frames, skipped "
@@ -345,7 +355,7 @@ def cli(args) -> int:
     files = ", ".join(written) + " and summary.json" if written else "summary.json"
     lines.append(
         f"wrote {s['frames_rendered']} pseudo-label PNGs to {out / LABELS} (score them with "
-        f"`scenecl evaluate --pred {out / LABELS} --scene {scene.dir}`); {files} to {out}"
+        f"`scenecl evaluate --pred {out / LABELS} --scene {scene.id}`); {files} to {out}"
     )
     print("\n".join(lines))
     return 0

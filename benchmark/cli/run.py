@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from scenecl.benchmark.config import Config, load_config
+from scenecl.benchmark.data.reader import open_reader
 from scenecl.benchmark.executors.ray import check_address, import_ray
 from scenecl.benchmark.home import HOME_ENV, project_home, project_path
 from scenecl.benchmark.path_names import check_name
@@ -38,6 +39,7 @@ def check_run(args) -> tuple[Config, str, dict[str, StrategySpec]]:
         executor.append(f"executor.address={args.ray_address}")
     cfg = load_config(args.config, [*args.overrides, *executor])
     run_name = cfg.name if args.run_name is None else check_name(args.run_name, "--run-name")
+    open_reader(cfg)  # data.source: its module imports and it is a SceneReader
     specs = resolve_all(cfg)
     check_backend(cfg.mapping.backend)
     return cfg, run_name, specs

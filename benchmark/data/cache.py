@@ -20,13 +20,13 @@ import os
 import shutil
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
-from scenecl.benchmark.data.scannet import ScanNetScene, add_issues, describe_issues
+from scenecl.benchmark.data.reader import SceneReader
+from scenecl.benchmark.data.scannet import add_issues, describe_issues
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import BadFrameError
 from scenecl.benchmark.files import file_lock, reported_full, temp_path
@@ -78,21 +78,15 @@ def merge_issues(*arrays: FrameArrays) -> dict[str, dict[str, int]]:
     return out
 
 
-@lru_cache(maxsize=256)
-def open_scene(scene_dir: str) -> ScanNetScene:
-    return ScanNetScene(scene_dir)
-
-
-def fingerprint(refs: list[FrameRef], size: tuple[int, int]) -> str:
-    """Hash of the frames' files (path, size, modification time of colour, depth, labels and
-    pose) at ``size``: regenerated or edited data gets another key. Paths inside the project
-    home count relative to it (:func:`~scenecl.benchmark.home.key_path`)."""
+def fingerprint(reader: SceneReader, refs: list[FrameRef], size: tuple[int, int]) -> str:
+    """Hash of the frames' files (path, size, modification time of each of
+    :meth:`RGBDSequence.files <scenecl.benchmark.data.reader.RGBDSequence.files>`: colour,
+    depth, labels and pose) at ``size``: regenerated or edited data gets another key. Paths
+    inside the project home count relative to it (:func:`~scenecl.benchmark.home.key_path`)."""
     h = hashlib.sha256(json.dumps([CACHE_VERSION, *size]).encode())
     for r in refs:
-        scene = open_scene(r.scene_dir)
         h.update(f"{key_path(r.scene_dir)}/{r.name}".encode())
-        for kind in ("color", "depth", "label-filt", "pose"):
-            p = scene.path(kind, r.name)
+        for p in reader.sequence(r.scene_dir).files(r.name):
             try:
                 st = p.stat()
                 h.update(f"{st.st_size}:{st.st_mtime_ns}".encode())
@@ -108,11 +102,11 @@ def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.asarray(Image.fromarray(img).resize((w, h), Image.BILINEAR))
 
 
-def _decode(ref: FrameRef, size: tuple[int, int]):
-    scene = open_scene(ref.scene_dir)
+def _decode(reader: SceneReader, ref: FrameRef, size: tuple[int, int]):
+    scene = reader.sequence(ref.scene_dir)
     pose = scene.pose(ref.name)
     if pose is None:
-        raise BadFrameError(f"{scene.path('pose', ref.name)}: pose is invalid (-inf)")
+        raise BadFrameError(f"{scene.id}: the pose of frame {ref.name} is invalid")
     image = resize_image(scene.color(ref.name), size)
     scene.check_depth(ref.name)  # read later by the mapping: missing or 8-bit depth shows now
     if scene.has_labels:
@@ -123,23 +117,25 @@ def _decode(ref: FrameRef, size: tuple[int, int]):
 
 
 def load_frames(
+    reader: SceneReader,
     refs: list[FrameRef],
     size: tuple[int, int],
     cache_dir: str | Path,
     on_bad_frame: str = "error",
     desc: str = "decoding frames",
 ) -> FrameArrays:
-    """Decode ``refs`` at ``size`` (h, w), or read them from the cache. Bad frames raise
+    """Decode ``refs`` (frames of ``reader``'s sequences) at ``size`` (h, w), or read them from
+    the cache. Bad frames raise
     :class:`BadFrameError` naming the file, or are skipped (and logged) with
     ``on_bad_frame=skip``."""
     size = tuple(size)
-    folder = Path(cache_dir) / "frames" / fingerprint(refs, size)
+    folder = Path(cache_dir) / "frames" / fingerprint(reader, refs, size)
     if (folder / "refs.json").is_file():
         return _cached_frames(folder)
     with file_lock(folder):  # jobs in parallel (the Ray executor) decode each entry once
         if (folder / "refs.json").is_file():
             return _cached_frames(folder)
-        return _decode_all(refs, size, folder, on_bad_frame, desc)
+        return _decode_all(reader, refs, size, folder, on_bad_frame, desc)
 
 
 def _cached_frames(folder: Path) -> FrameArrays:
@@ -156,8 +152,8 @@ def _cached_frames(folder: Path) -> FrameArrays:
     )
 
 
-def _decode_all(refs: list[FrameRef], size: tuple[int, int], folder: Path, on_bad_frame: str,
-                desc: str) -> FrameArrays:
+def _decode_all(reader: SceneReader, refs: list[FrameRef], size: tuple[int, int], folder: Path,
+                on_bad_frame: str, desc: str) -> FrameArrays:
     images = np.empty((len(refs), *size, 3), np.uint8)
     labels = np.empty((len(refs), *size), np.uint8)
     poses = np.empty((len(refs), 4, 4), np.float64)
@@ -165,7 +161,7 @@ def _decode_all(refs: list[FrameRef], size: tuple[int, int], folder: Path, on_ba
 
     def work(i: int):
         try:
-            images[i], labels[i], poses[i] = _decode(refs[i], size)
+            images[i], labels[i], poses[i] = _decode(reader, refs[i], size)
         except BadFrameError as e:
             if on_bad_frame != "skip":
                 raise
@@ -177,7 +173,7 @@ def _decode_all(refs: list[FrameRef], size: tuple[int, int], folder: Path, on_ba
                           leave=False):
             pass
     kept = [r for r, k in zip(refs, ok, strict=True) if k]
-    issues, warnings = _issues(refs, ok, desc)
+    issues, warnings = _issues(reader, refs, ok, desc)
     _warn(warnings)
     arrays = FrameArrays(images[ok], labels[ok], poses[ok], kept, issues, key=folder.name)
 
@@ -200,7 +196,7 @@ def _decode_all(refs: list[FrameRef], size: tuple[int, int], folder: Path, on_ba
     return arrays
 
 
-def _issues(refs: list[FrameRef], ok: np.ndarray, desc: str):
+def _issues(reader: SceneReader, refs: list[FrameRef], ok: np.ndarray, desc: str):
     """(issue counts per sequence, warning lines) of the frames ``refs``; ``ok`` marks the ones
     that were decoded (the others were skipped)."""
     by_seq: dict[str, list[int]] = {}
@@ -209,7 +205,7 @@ def _issues(refs: list[FrameRef], ok: np.ndarray, desc: str):
     issues: dict[str, dict[str, int]] = {}
     lines: list[str] = []
     for seq_dir, idx in by_seq.items():
-        scene = open_scene(seq_dir)
+        scene = reader.sequence(seq_dir)
         counts = scene.issues_of(refs[i].name for i in idx if ok[i])
         add_issues(counts, {"frames_skipped": int((~ok[idx]).sum())})
         if counts:

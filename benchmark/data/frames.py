@@ -7,17 +7,20 @@ from dataclasses import dataclass
 
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.cache import FrameArrays, load_frames
+from scenecl.benchmark.data.reader import SceneReader, open_reader
 from scenecl.benchmark.data.splits import adaptation_split, pretrain_split
 from scenecl.benchmark.home import project_path
 
 
 @dataclass
 class SceneFrames:
-    """A scene's adaptation frames (the first 80% of each sequence) and test frames."""
+    """A scene's adaptation frames (the first 80% of each sequence) and test frames, and the
+    reader of their sequences (None: frames made in memory, which cannot be mapped)."""
 
     scene: str
     adapt: FrameArrays
     test: FrameArrays
+    reader: SceneReader | None = None
 
 
 class FrameStore:
@@ -25,18 +28,21 @@ class FrameStore:
 
     def __init__(self, cfg: Config):
         self.cfg = cfg
+        self.reader = open_reader(cfg)
         self._scenes: dict[str, SceneFrames] = {}
         self._pretrain: dict[str, FrameArrays] = {}
 
     def _load(self, refs, desc: str) -> FrameArrays:
         d = self.cfg.data
-        return load_frames(refs, d.image_size, project_path(d.cache_dir), d.on_bad_frame, desc)
+        return load_frames(self.reader, refs, d.image_size, project_path(d.cache_dir),
+                           d.on_bad_frame, desc)
 
     def scene(self, scene: str) -> SceneFrames:
         if scene not in self._scenes:
             adapt, test = adaptation_split(self.cfg, scene)
             self._scenes[scene] = SceneFrames(
-                scene, self._load(adapt, f"{scene} adapt"), self._load(test, f"{scene} test")
+                scene, self._load(adapt, f"{scene} adapt"), self._load(test, f"{scene} test"),
+                self.reader,
             )
         return self._scenes[scene]
 

@@ -24,13 +24,16 @@ import threading
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
+from scenecl.benchmark.data.generated import read_stats
+from scenecl.benchmark.data.reader import SceneReader
 from scenecl.benchmark.errors import BadFrameError, UserError
+from scenecl.benchmark.home import project_path
 from scenecl.mapping.nyu40 import NUM_CLASSES
 
 log = logging.getLogger(__name__)
@@ -275,6 +278,11 @@ class ScanNetScene:
         self.unmapped_ids: set[int] = set()  # raw ids seen in label images, absent from the tsv
         self.odd_files: list[str] = []  # examples of files with an unexpected extension case
 
+    @property
+    def id(self) -> str:
+        """The folder, as the splits and the frame cache name the sequence."""
+        return str(self.dir)
+
     # -- files ----------------------------------------------------------------------------
     def _listing(self, kind: str) -> dict[str, str]:
         """Frame name → file name of ``kind`` files with the expected extension in any case
@@ -307,6 +315,10 @@ class ScanNetScene:
         if not found.endswith(ext):
             self._note(kind, name, {"files_unexpected_extension": 1}, odd=f"{kind}/{found}")
         return self.dir / kind / found
+
+    def files(self, name: str) -> list[Path]:
+        """The frame's colour, depth, label and pose files (the frame cache's key)."""
+        return [self.path(kind, name) for kind in ("color", "depth", "label-filt", "pose")]
 
     def _note(self, kind: str, name: str, counts: dict[str, int], odd: str | None = None,
               unmapped: Iterable[int] = ()) -> None:
@@ -511,3 +523,36 @@ def list_scenes(root: str | Path) -> list[str]:
             "or point data.root at a ScanNet export"
         )
     return sorted({p.name.rsplit("_", 1)[0] for p in scans.iterdir() if p.is_dir()})
+
+
+class ScanNetReader(SceneReader):
+    """``data.source: scannet``: a ScanNet export under ``data.root`` (the layout: this module's
+    docstring); a :class:`scenecl.benchmark.data.reader.SceneReader`."""
+
+    def __init__(self, cfg):
+        self.root = project_path(cfg.data.root)
+        # each folder opened once (it lists its files once and counts what it reads), a few
+        # hundred at a time
+        self._open = lru_cache(maxsize=256)(ScanNetScene)
+
+    def prepare(self) -> None:
+        if not (self.root / "scans").is_dir():
+            raise UserError(
+                f"no ScanNet export at {self.root} (expected {self.root}/scans/<scene>/...). "
+                "Set data.root to your export; see README 'Real ScanNet'"
+            )
+
+    def pool_scenes(self) -> list[str]:
+        """The scenes under ``<root>/scans``, less those the generator wrote as adaptation
+        scenes (they carry the synthetic domain shift; generated data reads as ScanNet too)."""
+        return [s for s in list_scenes(self.root) if not self._generated_for_adaptation(s)]
+
+    def sequences(self, scene: str) -> list[ScanNetScene]:
+        return scene_sequences(self.root, scene)
+
+    def sequence(self, id: str) -> ScanNetScene:
+        return self._open(id)
+
+    def _generated_for_adaptation(self, scene: str) -> bool:
+        stats = read_stats(self.root / "scans" / f"{scene}_00") or {}
+        return stats.get("generator", {}).get("kind") == "adaptation"

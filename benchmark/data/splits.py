@@ -17,9 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from scenecl.benchmark.config import Config
-from scenecl.benchmark.data.scannet import ScanNetScene, list_scenes, scene_sequences
-from scenecl.benchmark.data.synthetic.generate import adaptation_scene_ids
-from scenecl.benchmark.data.synthetic.writer import read_stats
+from scenecl.benchmark.data.reader import RGBDSequence, open_reader, sequences_of
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import write_json_atomic
 from scenecl.benchmark.home import project_path
@@ -29,7 +27,8 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, order=True)
 class FrameRef:
-    """A frame of a sequence: ``scene_dir`` is ``<root>/scans/<scene>_NN``."""
+    """A frame of a sequence: ``scene_dir`` is the sequence's :attr:`RGBDSequence.id` (the
+    built-in readers: its folder ``<root>/scans/<scene>_NN``)."""
 
     scene_dir: str
     name: str
@@ -39,11 +38,11 @@ class FrameRef:
         return Path(self.scene_dir).name
 
 
-def split_sequence(scene: ScanNetScene, step: int, adapt_fraction: float):
+def split_sequence(scene: RGBDSequence, step: int, adapt_fraction: float):
     """(adapt, test) FrameRefs of one sequence: every ``step``-th valid frame, split in time."""
     frames = scene.valid_frames()[::step]
     cut = int(round(len(frames) * adapt_fraction))
-    refs = [FrameRef(str(scene.dir), n) for n in frames]
+    refs = [FrameRef(scene.id, n) for n in frames]
     return refs[:cut], refs[cut:]
 
 
@@ -51,13 +50,13 @@ def adaptation_split(cfg: Config, scene: str) -> tuple[list[FrameRef], list[Fram
     """Adaptation and test frames of a scene id (all of its sequences)."""
     adapt: list[FrameRef] = []
     test: list[FrameRef] = []
-    root = project_path(cfg.data.root)
-    for seq in scene_sequences(root, scene):
+    for seq in sequences_of(open_reader(cfg), scene, cfg.data.source):
         a, t = split_sequence(seq, cfg.data.frame_step, cfg.data.adapt_fraction)
         adapt += a
         test += t
     if not adapt or not test:
-        raise UserError(f"scene {scene} under {root} has too few valid frames to split")
+        raise UserError(f"scene {scene} under {project_path(cfg.data.root)} has too few valid "
+                        "frames to split")
     return adapt, test
 
 
@@ -65,25 +64,18 @@ def pretrain_scene_ids(cfg: Config) -> list[str]:
     d = cfg.data
     if d.pretrain_scenes != "rest":
         return list(d.pretrain_scenes)
-    root = project_path(d.root)
-    ids = [s for s in list_scenes(root) if s not in set(d.scenes) and not _shifted(root, s)]
+    reader = open_reader(cfg)
+    ids = [s for s in reader.pool_scenes()
+           if s not in set(d.scenes) and not reader.adaptation_only(s)]
     if d.pretrain_scene_range is not None:
         lo, hi = d.pretrain_scene_range
         ids = [s for s in ids if s[5:].isdigit() and lo <= int(s[5:]) <= hi]
     if len(ids) < 2:
         raise UserError(
-            f"need at least 2 pre-training scenes under {root}/scans besides the adaptation "
-            f"scenes {d.scenes}; found {ids}"
+            f"need at least 2 pre-training scenes in {project_path(d.root)} besides the "
+            f"adaptation scenes {d.scenes}; found {ids}"
         )
     return ids
-
-
-def _shifted(root: str, scene: str) -> bool:
-    """A generated adaptation scene (it carries the synthetic domain shift): never in the
-    pre-training pool, also when a run adapts on a subset of them (``data.scenes=[...]``)."""
-
-    stats = read_stats(Path(root) / "scans" / f"{scene}_00") or {}
-    return stats.get("generator", {}).get("kind") == "adaptation"
 
 
 def _checksum(train: list, test: list) -> str:
@@ -92,17 +84,15 @@ def _checksum(train: list, test: list) -> str:
 
 def pool_exclusions(cfg: Config) -> list[str]:
     """The adaptation scenes whose leaving changes the pre-training pool: with
-    ``pretrain_scenes: rest`` each of ``data.scenes``, except the synthetic benchmark's generated
-    adaptation scenes, which are never in it (:func:`_shifted`). Runs on a subset of those share
-    the default's pool, manifest and pre-trained network."""
+    ``pretrain_scenes: rest`` each of ``data.scenes``, except those the reader never
+    pre-trains on (:meth:`SceneReader.adaptation_only`: the synthetic benchmark's generated
+    adaptation scenes). Runs on a subset of those share the default's pool, manifest and
+    pre-trained network."""
     d = cfg.data
     if d.pretrain_scenes != "rest":
         return []
-    if d.source == "synthetic":
-
-        generated = set(adaptation_scene_ids(cfg.synthetic))
-        return [s for s in d.scenes if s not in generated]
-    return list(d.scenes)
+    reader = open_reader(cfg)
+    return [s for s in d.scenes if not reader.adaptation_only(s)]
 
 
 SPLIT_VERSION = 2  # 2: the generated adaptation scenes never in the pool; keyed by the pool
@@ -136,9 +126,10 @@ def pretrain_split(cfg: Config, seed: int = 0) -> tuple[list[FrameRef], list[Fra
     test_ids = set(order[:n_test])
     train: list[list[str]] = []
     test: list[list[str]] = []
+    reader = open_reader(cfg)
     for sid in ids:
-        for seq in scene_sequences(project_path(cfg.data.root), sid):
-            refs = [[str(seq.dir), n] for n in seq.valid_frames()[:: cfg.data.pretrain_frame_step]]
+        for seq in sequences_of(reader, sid, cfg.data.source):
+            refs = [[seq.id, n] for n in seq.valid_frames()[:: cfg.data.pretrain_frame_step]]
             (test if sid in test_ids else train).extend(refs)
     cap = cfg.data.pretrain_max_frames
     if cap is not None and len(train) > cap:

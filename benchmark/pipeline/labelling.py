@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from scenecl.benchmark.config import MappingConfig
-from scenecl.benchmark.data.cache import fingerprint, open_scene
+from scenecl.benchmark.data.cache import fingerprint
 from scenecl.benchmark.data.frames import SceneFrames
 from scenecl.benchmark.files import file_lock, save_npz_atomic
 from scenecl.benchmark.metrics.confusion import ConfusionMatrix
@@ -155,7 +155,8 @@ def cache_key(frames: SceneFrames, source: str, mapping: MappingConfig, size) ->
     """Label source, the frames' files (their content: regenerated data in the same place is
     other data), mapping config and size."""
     blob = json.dumps([
-        source, frames.scene, fingerprint(frames.adapt.refs + frames.test.refs, tuple(size)),
+        source, frames.scene,
+        fingerprint(frames.reader, frames.adapt.refs + frames.test.refs, tuple(size)),
         mapping.model_dump(mode="json"), list(size),
     ])  # fmt: skip
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -212,7 +213,7 @@ def _label_scene(frames: SceneFrames, predict, mapping: MappingConfig, path: Pat
     mapped = {"adapt": np.zeros(2, np.int64), "test": np.zeros(2, np.int64)}  # mapped_pixels
     views = {"voxels": 0, "majority": 0.0, "multi_view": 0}  # sums over the maps' voxels
     for seq in sorted({r.scene_dir for r in frames.adapt.refs}):
-        scene = open_scene(seq)
+        scene = frames.reader.sequence(seq)
         k_label = scale_intrinsics(scene.intrinsic_color, scene.color_size, size)
         idx = [i for i, r in enumerate(frames.adapt.refs) if r.scene_dir == seq]
         fusion = fuse(

@@ -23,6 +23,7 @@ from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.augment import augment
 from scenecl.benchmark.data.cache import FrameArrays, load_frames
 from scenecl.benchmark.data.datasets import IGNORE_INDEX, SegmentationDataset
+from scenecl.benchmark.data.reader import open_reader
 from scenecl.benchmark.data.splits import pretrain_split
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.files import file_lock
@@ -138,9 +139,10 @@ def mlflow_metrics(epoch: dict) -> dict[str, float]:
 def load_pool(cfg: Config) -> tuple[FrameArrays, FrameArrays]:
     """(train, test) frames of the pre-training pool at the training resolution."""
     train_refs, test_refs = pretrain_split(cfg)
+    reader = open_reader(cfg)
     args = (tuple(cfg.data.image_size), project_path(cfg.data.cache_dir), cfg.data.on_bad_frame)
-    return (load_frames(train_refs, *args, desc="pre-training frames"),
-            load_frames(test_refs, *args, desc="pre-training test frames"))
+    return (load_frames(reader, train_refs, *args, desc="pre-training frames"),
+            load_frames(reader, test_refs, *args, desc="pre-training test frames"))
 
 
 def segmentation_loss(model, images, targets, aux: bool, aux_weight: float) -> torch.Tensor:

@@ -15,9 +15,4 @@ Modules, in data-flow order:
 - :mod:`.generate` — orchestration, ``generate_dataset``, ``generate_scene``;
   :mod:`.preview` — ``preview.png``.
 
-``generate_dataset`` and ``generate_scene`` are re-exported here.
 """
-
-from scenecl.benchmark.data.synthetic.generate import generate_dataset, generate_scene
-
-__all__ = ["generate_dataset", "generate_scene"]

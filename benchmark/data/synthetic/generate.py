@@ -42,6 +42,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from scenecl.benchmark.config import SyntheticConfig
+from scenecl.benchmark.data.generated import read_stats
 from scenecl.benchmark.data.scannet import LABELS_TSV
 from scenecl.benchmark.data.synthetic.camera import intrinsics, trajectory
 from scenecl.benchmark.data.synthetic.categories import RAW_ID, nyu40_lookup, write_label_tsv
@@ -57,7 +58,7 @@ from scenecl.benchmark.data.synthetic.rooms import build_room
 from scenecl.benchmark.data.synthetic.sensor import ColorCamera, blur_flow, depth_measurement
 from scenecl.benchmark.data.synthetic.shift import CLUTTER_ITEMS, Shift
 from scenecl.benchmark.data.synthetic.styles import assign_materials, sample_lighting
-from scenecl.benchmark.data.synthetic.writer import SequenceWriter, read_stats
+from scenecl.benchmark.data.synthetic.writer import SequenceWriter
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping.nyu40 import NAMES, NUM_CLASSES

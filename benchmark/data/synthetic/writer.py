@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-STATS_FILE = "synthetic.json"
+from scenecl.benchmark.data.generated import STATS_FILE
+
 JPEG_QUALITY = 90
 
 
@@ -95,11 +96,3 @@ class SequenceWriter:
         except OSError:
             pass  # other sequences still in progress
         return self.final
-
-
-def read_stats(scene_dir: str | Path) -> dict | None:
-    """The generator's ``synthetic.json`` of a finished sequence, None if absent/unreadable."""
-    try:
-        return json.loads((Path(scene_dir) / STATS_FILE).read_text())
-    except (OSError, ValueError):
-        return None

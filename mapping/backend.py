@@ -15,12 +15,12 @@ diagnostics and the consistency figure) and :class:`HasMesh` (``scenecl pseudo-l
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from scenecl.benchmark.errors import ConfigError
+from scenecl.benchmark.imports import import_attr
 from scenecl.mapping.nyu40 import NUM_CLASSES
 
 if TYPE_CHECKING:
@@ -104,20 +104,6 @@ def class_evidence(mapper: LabelMapper) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros((0, NUM_CLASSES), np.uint16), np.zeros(0, np.int64)
 
 
-def _import_attr(target: str, key: str) -> Any:
-    """The attribute ``package.module:attr`` names; a one-line :class:`ConfigError` naming the
-    module when it does not import. (The resolution ``model.name`` and ``adapt.strategies`` do
-    too: one shared helper can replace this.)"""
-    module, _, attr = target.partition(":")
-    try:
-        found = importlib.import_module(module)
-    except ImportError as e:
-        raise ConfigError(f"{key}: cannot import module {module!r} ({e})") from None
-    try:
-        return getattr(found, attr)
-    except AttributeError:
-        raise ConfigError(f"{key}: module {module!r} has no attribute {attr!r}") from None
-
 
 def mapper_class(name: str) -> type:
     """The backend class ``mapping.backend`` names (a built-in name or ``package.module:Class``),
@@ -128,7 +114,7 @@ def mapper_class(name: str) -> type:
     if not (module and attr):
         raise ConfigError(f"{key}: unknown backend; use {', '.join(BUILTIN)} (built in) or "
                           f"'package.module:Class' for your own (see {GUIDE})")
-    cls = _import_attr(target, key)
+    cls = import_attr(target, key)
     if not isinstance(cls, type):
         raise ConfigError(f"{key}: {attr} is not a class; a backend is a LabelMapper class "
                           f"(methods {', '.join(REQUIRED)}; see {GUIDE})")

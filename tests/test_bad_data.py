@@ -15,6 +15,7 @@ import torch
 from PIL import Image
 
 from scenecl.benchmark.cli import main
+from scenecl.benchmark.cli import pretrain as pretrain_command
 from scenecl.benchmark.config import ModelConfig, load_config
 from scenecl.benchmark.data.cache import load_frames, merge_issues
 from scenecl.benchmark.data.scannet import (
@@ -32,6 +33,7 @@ from scenecl.benchmark.models.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from scenecl.benchmark.models.pretrained import pretrain_dir
 from scenecl.benchmark.models.registry import build_model
 from scenecl.benchmark.pipeline import pretraining as pretrain
 
@@ -137,14 +139,14 @@ def _pretrain_cli(tmp_path, monkeypatch, capsys):
     cfg = load_config("smoke", overrides)
     trained = []
 
-    def fake_train(cfg, out):
+    def fake_train(cfg, out, tracking_uri=None):
         trained.append(not (out / "last.pt").exists())
         model = build_model(cfg.model)
         return save_checkpoint(out / "model.pt", model, cfg.model, cfg.data.image_size)
 
     monkeypatch.setattr(pretrain, "train", fake_train)
-    monkeypatch.setattr(pretrain, "_gap_rows", lambda *a: [])
-    folder = pretrain.pretrain_dir(cfg)
+    monkeypatch.setattr(pretrain_command, "_gap_rows", lambda *a: [])
+    folder = pretrain_dir(cfg)
     folder.mkdir(parents=True)
 
     def run():

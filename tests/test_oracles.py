@@ -11,10 +11,10 @@ import pytest
 import strategy_data as tiny
 import torch
 
-from scenecl.benchmark import scenario
 from scenecl.benchmark.config import load_config
 from scenecl.benchmark.data.frames import SceneFrames
 from scenecl.benchmark.errors import ConfigError
+from scenecl.benchmark.pipeline import experience
 from scenecl.benchmark.pipeline import job as jobs
 from scenecl.benchmark.pipeline.measurement import GROUND_TRUTH, PRED, PRETRAINED, PSE
 from scenecl.benchmark.report import stats
@@ -71,13 +71,13 @@ def tiny_job(monkeypatch, tmp_path):
         fill = 2 if model is None else 3
         return SimpleNamespace(adapt=np.full_like(f.adapt.labels, fill), source=str(fill))
 
-    real = scenario.scene_experience
+    real = experience.scene_experience
 
     def scene_experience(images, labels, scene, **kw):
         seen["targets"] = labels
         return real(images, labels, scene, **kw)
 
-    monkeypatch.setattr(scenario, "scene_experience", scene_experience)
+    monkeypatch.setattr(jobs, "scene_experience", scene_experience)
     monkeypatch.setattr(jobs, "label_with", label_with)
     monkeypatch.setattr(jobs, "_load", lambda cfg, path, device: tiny.model())
     cfg = tiny.tiny_config(rounds=2)

@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from in_process import scenecl
 
 from scenecl.benchmark.cli.entry import COMMANDS, build_parser
 from scenecl.benchmark.data import scannet
@@ -22,27 +20,28 @@ TINY = ["synthetic.pretrain_rooms=2", "synthetic.pretrain_frames_per_room=2",
         "synthetic.frames_per_sequence=5", "synthetic.workers=1"]
 
 
-def scenecl(*args: str, cwd: Path) -> tuple[int, str]:
-    """The command in a process of its own, its stderr a pipe (not a terminal): (exit code,
-    stderr). Read as bytes: text mode would turn a bar's \\r into a newline."""
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
-    env.pop("TQDM_DISABLE", None)
-    p = subprocess.run([sys.executable, "-m", "scenecl.benchmark.cli", *args], cwd=cwd, env=env,
-                       capture_output=True, timeout=300)
-    assert b"\r" not in p.stderr, p.stderr[-300:]
-    return p.returncode, p.stderr.decode()
+def stderr_of(capfd, *args: str, cwd: Path) -> tuple[int, str]:
+    """The command with its stderr a file, not a terminal: (exit code, stderr). A progress
+    bar's \\r redraws would be there as written."""
+    p = scenecl(capfd, *args, cwd=cwd, env={"TQDM_DISABLE": None})
+    assert "\r" not in p.stderr, p.stderr[-300:]
+    return p.returncode, p.stderr
 
 
-def test_a_stage_off_a_terminal_says_one_line_and_no_bar(tmp_path):
+def test_a_stage_off_a_terminal_says_one_line_and_no_bar(tmp_path, capfd):
+    root = logging.getLogger()
+    logging_before = list(root.handlers), root.level
     out = tmp_path / "data"
-    rc, err = scenecl("generate", "--config", "smoke", "--out", str(out), *TINY, cwd=tmp_path)
+    rc, err = stderr_of(capfd, "generate", "--config", "smoke", "--out", str(out), *TINY,
+                        cwd=tmp_path)
     assert rc == 0, err
     (line,) = [x for x in err.splitlines() if "generate:" in x]
     assert line.startswith("INFO scenecl.benchmark.runtime.progress: generate: 9/9 frame(s) in ")
     again = tmp_path / "again"
-    rc, err = scenecl("generate", "--quiet", "--config", "smoke", "--out", str(again), *TINY,
-                      cwd=tmp_path)
+    rc, err = stderr_of(capfd, "generate", "--quiet", "--config", "smoke", "--out", str(again),
+                        *TINY, cwd=tmp_path)
     assert rc == 0 and err == "", err
+    assert (list(root.handlers), root.level) == logging_before  # put back by each command
 
 
 def test_progress_rules(capsys, caplog):

@@ -210,9 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     keep_freed_memory()  # before the first large allocation: the training steps reuse it
     args = parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    if args.quiet:  # MLflow logs through a handler of its own
-        logging.getLogger("mlflow").setLevel(logging.WARNING)
+    restore_logging = _log_to_stderr(level, quiet=args.quiet)
     module = f"scenecl.benchmark.cli.{COMMANDS[args.command]}"
     # a cluster scheduler stops a job with SIGTERM: the same clean stop as Ctrl-C
     previous = signal.signal(signal.SIGTERM, _interrupt)
@@ -233,6 +231,26 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
+        restore_logging()
+
+
+def _log_to_stderr(level: int, quiet: bool):
+    """The command's log on stderr at ``level``; returns what puts the logging back as it was,
+    so that :func:`main` called again in one process (a script, the tests) logs alike, once."""
+    root, mlflow = logging.getLogger(), logging.getLogger("mlflow")
+    before = root.level, mlflow.level
+    handler = logging.StreamHandler()  # sys.stderr as it is now
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    root.addHandler(handler)
+    root.setLevel(level)
+    if quiet:  # MLflow logs through a handler of its own
+        mlflow.setLevel(logging.WARNING)
+
+    def restore():
+        root.removeHandler(handler)
+        root.setLevel(before[0])
+        mlflow.setLevel(before[1])
+    return restore
 
 
 def _interrupt(signum, frame):

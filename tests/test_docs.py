@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import yaml
+from in_process import python, scenecl
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs"
@@ -70,7 +71,7 @@ def test_the_avalanche_script_runs_on_the_stream(smoke_root, smoke_cache, tmp_pa
         assert values and all(0.0 < v <= 1.0 for v in values), line
 
 
-def test_a_strategy_of_ones_own_named_in_the_config(smoke_cfg, tmp_path):
+def test_a_strategy_of_ones_own_named_in_the_config(smoke_cfg, tmp_path, capfd):
     from scenecl.benchmark.config import save_config
     from scenecl.benchmark.models.checkpoint import load_checkpoint
     from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
@@ -78,11 +79,9 @@ def test_a_strategy_of_ones_own_named_in_the_config(smoke_cfg, tmp_path):
     package(tmp_path, "strategies", docs_block("extending/baseline.md", "docs-strategy"))
     cfg_path = tmp_path / "cfg.yaml"
     save_config(smoke_cfg, cfg_path)
-    code = ("import sys; from scenecl.benchmark.cli import main; sys.exit(main(sys.argv[1:]))")
-    cmd = [sys.executable, "-c", code, "run", "--config", str(cfg_path),
-           "adapt.strategies=['mylab.strategies:make_frozen_stem']", "data.scenes=[scene0000]"]
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
-                         env={**os.environ, **importable(tmp_path)})
+    out = scenecl(capfd, "run", "--config", cfg_path,
+                  "adapt.strategies=['mylab.strategies:make_frozen_stem']",
+                  "data.scenes=[scene0000]", cwd=tmp_path, import_from=(tmp_path,))
     assert out.returncode == 0, out.stderr[-3000:]
     table = (Path(smoke_cfg.results_dir) / "smoke" / "table.md").read_text()
     assert "2-frozen_stem" in table
@@ -99,9 +98,9 @@ def test_a_strategy_of_ones_own_named_in_the_config(smoke_cfg, tmp_path):
     assert any(not torch.equal(adapted[k], start[k]) for k in rest)
 
 
-def test_a_model_of_ones_own_built_by_name(tmp_path):
+def test_a_model_of_ones_own_built_by_name(tmp_path, capfd):
     package(tmp_path, "models", docs_block("extending/model.md", "docs-model"))
-    # as the page runs it: named in the config, with its option, in a process of its own
+    # as the page runs it: named in the config, with its option
     code = """
 import torch
 from scenecl.benchmark.config import load_config
@@ -118,12 +117,12 @@ with torch.no_grad():
     assert torch.equal(main, logits) and aux == []
 print("dropout", net.classifier[0].p)
 """
-    out = run_python(code, tmp_path, env=importable(tmp_path))
+    out = python(capfd, code, cwd=tmp_path, import_from=(tmp_path,))
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.split() == ["dropout", "0.2"]
 
 
-def test_a_mapping_backend_of_ones_own_named_in_the_config(smoke_root, tmp_path):
+def test_a_mapping_backend_of_ones_own_named_in_the_config(smoke_root, tmp_path, capfd):
     """The page's nearest-frame backend, named as the page does, maps a smoke scene: every
     frame renders its own ground truth, unlike the TSDF's, and there is no mesh to write."""
     from PIL import Image
@@ -134,11 +133,9 @@ def test_a_mapping_backend_of_ones_own_named_in_the_config(smoke_root, tmp_path)
     package(tmp_path, "mapping", docs_block("extending/mapping.md", "docs-mapper"))
     scene = ScanNetScene(smoke_root / "scans" / "scene0000_00")
     args = ["pseudo-label", "--config", "smoke", "--scene", str(scene.dir), "--labels", "gt"]
-    code = "import sys; from scenecl.benchmark.cli import main; sys.exit(main(sys.argv[1:]))"
-    out = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / "nearest"),
-                          "mapping.backend=mylab.mapping:NearestFrame"], cwd=tmp_path,
-                         capture_output=True, text=True, timeout=600,
-                         env={**os.environ, **importable(tmp_path)})
+    out = scenecl(capfd, *args, "--out", tmp_path / "nearest",
+                  "mapping.backend=mylab.mapping:NearestFrame", cwd=tmp_path,
+                  import_from=(tmp_path,))
     assert out.returncode == 0, out.stderr[-3000:]
     assert "; preview.png and summary.json to" in out.stdout
     assert main([*args, "--out", str(tmp_path / "tsdf")]) == 0

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import scannet_export as export  # tests/ is on sys.path (rootdir-relative test modules)
+from in_process import scenecl
 
 REPO = Path(__file__).resolve().parents[1]
 PRESET = REPO / "configs" / "scannet.yaml"
@@ -68,9 +67,7 @@ def scannet_run(tmp_path_factory):
         "pretrain.log_mlflow=false",
         "adapt.epochs=1", "adapt.urma.epochs=1",
     ]  # fmt: skip
-    cmd = [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", str(PRESET),
-           "--run-name", RUN, *overrides]  # fmt: skip
-    proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, timeout=600)
+    proc = scenecl(None, "run", "--config", PRESET, "--run-name", RUN, *overrides, cwd=tmp)
     return tmp, root, proc
 
 

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from in_process import scenecl
 from servers import killed_on_exit
 
 from scenecl.benchmark.cli import main
@@ -174,7 +175,7 @@ def test_a_worker_killed_mid_job_has_its_jobs_run_again(smoke_cfg, tmp_path, smo
 
 
 def test_sigterm_stops_the_workers_at_once_and_the_rerun_finishes(smoke_cfg, tmp_path,
-                                                                  smoke_grid):
+                                                                  smoke_grid, capfd):
     path = finetune_grid(smoke_cfg, tmp_path)
     proc = start_run(path)
     with killed_on_exit(proc):
@@ -186,9 +187,8 @@ def test_sigterm_stops_the_workers_at_once_and_the_rerun_finishes(smoke_cfg, tmp
     assert not [w for w in workers if Path(f"/proc/{w}").exists()
                 and b"spawn_main" in Path(f"/proc/{w}/cmdline").read_bytes()]
 
-    rerun = start_run(path)
-    _, err = rerun.communicate(timeout=TIMEOUT)
-    assert rerun.returncode == 0, err
+    rerun = scenecl(capfd, "run", "--config", path)  # in this process: not stopped
+    assert rerun.returncode == 0, rerun.stderr
     assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)
 
 

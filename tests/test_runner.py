@@ -8,6 +8,7 @@ from pathlib import Path
 
 import psutil
 import pytest
+from in_process import scenecl
 from servers import killed_on_exit
 
 from scenecl.benchmark.cli import main
@@ -248,8 +249,8 @@ def test_unreachable_tracking_server_fails_before_any_work(smoke_cfg, tmp_path, 
     assert not (tmp_path / "runs").exists()
 
 
-def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path):
-    """SIGKILL mid-run, rerun: same numbers as an uninterrupted run."""
+def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path, capfd):
+    """SIGKILL mid-run (a process of its own), rerun: same numbers as an uninterrupted run."""
     cfg = smoke_cfg.model_copy(deep=True)
     cfg.adapt.strategies = ["replay"]
     cfg.data.scenes = ["scene0000"]
@@ -257,9 +258,8 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path):
 
     cfg_path = tmp_path / "cfg.yaml"
     save_config(cfg, cfg_path)
-    cmd = [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", str(cfg_path),
-           "--run-name", "killed"]  # fmt: skip
-    proc = subprocess.Popen(cmd)
+    argv = ["run", "--config", str(cfg_path), "--run-name", "killed"]
+    proc = subprocess.Popen([sys.executable, "-m", "scenecl.benchmark.cli", *argv])
     jobs = tmp_path / "runs" / "killed" / "jobs"
     deadline = time.time() + 240
     with killed_on_exit(proc):
@@ -269,7 +269,7 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path):
         proc.kill()
         proc.wait()
     assert len(list(jobs.glob("*.json"))) < len(plan(cfg, resolve_all(cfg)))
-    assert subprocess.run(cmd, timeout=600).returncode == 0
+    assert scenecl(capfd, *argv).returncode == 0  # the rerun: in this process
     resumed = read_rows(tmp_path / "results" / "killed" / "metrics.csv")
     keys = ["method", "stream", "eval_scene", "accuracy", "miou", "grad_steps", "samples_seen"]
     assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in reference]

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from in_process import scenecl
 from servers import free_port, killed_on_exit, start_mlflow_server, stop
 
 from scenecl.benchmark.cli import main
@@ -34,9 +35,13 @@ def small(smoke_cfg):
     return cfg
 
 
+def run_args(cfg_path, *args) -> list[str]:
+    return ["run", "--config", str(cfg_path), *args]
+
+
 def cli(cfg_path, *args):
-    return [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", str(cfg_path),
-            *args]  # fmt: skip
+    """The run in a process of its own, where the test kills it, stops it or starts two."""
+    return [sys.executable, "-m", "scenecl.benchmark.cli", *run_args(cfg_path, *args)]
 
 
 def wait_for(predicate, proc, what, timeout=TIMEOUT):
@@ -78,9 +83,9 @@ def cfg_file(smoke_cfg, tmp_path):
     return cfg, path
 
 
-def test_an_interrupted_force_never_mixes_two_configs(cfg_file, tmp_path):
+def test_an_interrupted_force_never_mixes_two_configs(cfg_file, tmp_path, capfd):
     cfg, path = cfg_file
-    assert subprocess.run(cli(path), timeout=TIMEOUT).returncode == 0
+    assert scenecl(capfd, *run_args(path)).returncode == 0
     run_dir = Path(cfg.runs_dir) / "smoke"
     old_hash = records(run_dir)[0]["config_hash"]
     # --force with another config, killed after its first job
@@ -95,7 +100,7 @@ def test_an_interrupted_force_never_mixes_two_configs(cfg_file, tmp_path):
     aside = [p for p in run_dir.parent.iterdir() if p.name.startswith("smoke.replaced-")]
     assert len(aside) == 1 and {r["config_hash"] for r in records(aside[0])} == {old_hash}
     # the same command without --force finishes the new config only
-    done = subprocess.run(cli(path, "adapt.epochs=2"), timeout=TIMEOUT)
+    done = scenecl(capfd, *run_args(path, "adapt.epochs=2"))
     assert done.returncode == 0
     hashes = {r["config_hash"] for r in records(run_dir)}
     assert len(hashes) == 1 and old_hash not in hashes
@@ -178,7 +183,8 @@ def test_a_stop_inside_a_tracking_call_comes_when_the_call_returns(tmp_path, mon
     assert names == {"held", "job"}  # the parent, and the job's run: created, then stopped
 
 
-def test_losing_the_tracking_server_is_one_line_and_the_rerun_resumes(cfg_file, tmp_path):
+def test_losing_the_tracking_server_is_one_line_and_the_rerun_resumes(cfg_file, tmp_path,
+                                                                     capfd):
     from mlflow.tracking import MlflowClient
 
     cfg, path = cfg_file
@@ -198,7 +204,7 @@ def test_losing_the_tracking_server_is_one_line_and_the_rerun_resumes(cfg_file, 
         assert proc.returncode == 2, err
         one_line_error(err, f"MLflow tracking at {uri}", "rerun the same command to resume")
         server = start_mlflow_server(store, port)
-        assert subprocess.run(cli(path, "--tracking-uri", uri), timeout=TIMEOUT).returncode == 0
+        assert scenecl(capfd, *run_args(path, "--tracking-uri", uri)).returncode == 0
         assert all(r["tracked"] for r in records(run_dir))
         client = MlflowClient(uri)
         exp = client.get_experiment_by_name("scenecl")

@@ -125,16 +125,16 @@ def test_installed_command_prints_its_version(venv, tmp_path):
     assert out.strip() == f"scenecl {__version__}"
 
 
-def test_installed_command_runs_the_smoke_preset(venv, tmp_path):
-    # every output in tmp_path; one scene and one strategy to be quick
+def test_installed_command_runs_the_smoke_preset(venv, tmp_path, smoke_root, smoke_cache):
+    # the run's outputs in tmp_path; one scene and one strategy to be quick, on the session's
+    # smoke data and caches (the network pre-trained for one scene, as other tests use it)
     overrides = [
-        f"data.root={tmp_path / 'data'}",
-        f"data.cache_dir={tmp_path / 'cache'}",
+        f"data.root={smoke_root}",
+        f"data.cache_dir={smoke_cache}",
         f"runs_dir={tmp_path / 'runs'}",
         f"results_dir={tmp_path / 'results'}",
         "adapt.strategies=[finetune]",
         "data.scenes=[scene0000]",
-        "synthetic.adaptation_scenes=1",
     ]
     _run([venv / "bin" / "scenecl", "run", "--config", "smoke", *overrides], timeout=600,
          cwd=tmp_path)  # fmt: skip

@@ -16,7 +16,7 @@ from scenecl.benchmark.data.splits import (
     pretrain_split,
 )
 from scenecl.benchmark.home import project_home, project_path
-from scenecl.benchmark.pretrain import pretrain_key
+from scenecl.benchmark.models.pretrained import pretrain_key
 
 REPO = Path(__file__).resolve().parents[1]
 

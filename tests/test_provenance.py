@@ -19,7 +19,7 @@ from scenecl.benchmark.models.pretrained import pretrain_dir
 from scenecl.benchmark.models.registry import build_model
 from scenecl.benchmark.report.sources import RunData
 from scenecl.benchmark.report.writer import _provenance
-from scenecl.benchmark.tracking import provenance
+from scenecl.benchmark.tracking import code_version, provenance
 
 
 def git(repo: Path, *args: str) -> str:
@@ -41,7 +41,7 @@ def commit(repo: Path, message: str, files: dict[str, str]) -> str:
 def record(repo: Path, folder: Path, code_hash: bool = False) -> dict:
     """A provenance record of the code as ``repo`` has it now, written into ``folder``; without
     ``code_hash`` one that predates the recorded hash."""
-    sha, changed = provenance.code_state(repo)
+    sha, changed = code_version.code_state(repo)
     prov = {"written": "2026-01-01T00:00:00Z",
             "git": {"commit": sha, "dirty": bool(changed), "dirty_files": changed},
             "jobs": {"run": 3, "total": 3}, "versions": {"python": "3.11.7", "torch": "2.3.1"},
@@ -52,7 +52,7 @@ def record(repo: Path, folder: Path, code_hash: bool = False) -> dict:
                         "device": "cpu", "gpu": None, "os": "Linux"}}  # fmt: skip
     if code_hash:
         prov["versions"]["python"] = platform.python_version()  # the AST's
-        prov["code_hash"] = provenance.code_hash(provenance.package_sources(repo))
+        prov["code_hash"] = code_version.code_hash(code_version.package_sources(repo))
     (folder / provenance.FILE).write_text(json.dumps(prov))
     return prov
 
@@ -117,15 +117,15 @@ def test_the_code_hash_ignores_comments_docstrings_and_formatting():
     code = b'"""A module."""\n\ndef f(x):\n    """Twice x."""\n    return 2 * x  # doubled\n'
     same = b'def f(x):\n    # the double\n\n    return 2*x\n'
     base = {"__init__.py": b"", "m.py": code, "configs/a.yaml": b"lr: 0.1  # the default\n"}
-    h = provenance.code_hash(base)
-    assert provenance.code_hash({**base, "m.py": same}) == h
-    assert provenance.code_hash({**base, "configs/a.yaml": b"{lr: 0.1}\n"}) == h
-    assert provenance.code_hash({**base, "tests/test_m.py": b"x = 1\n", "notes.md": b"#"}) == h
-    assert provenance.code_hash({**base, "m.py": code.replace(b"2 *", b"3 *")}) != h
-    assert provenance.code_hash({**base, "configs/a.yaml": b"lr: 0.2\n"}) != h
-    assert provenance.code_hash({**base, "sub/__init__.py": b"", "sub/n.py": b"y = 1\n"}) != h
+    h = code_version.code_hash(base)
+    assert code_version.code_hash({**base, "m.py": same}) == h
+    assert code_version.code_hash({**base, "configs/a.yaml": b"{lr: 0.1}\n"}) == h
+    assert code_version.code_hash({**base, "tests/test_m.py": b"x = 1\n", "notes.md": b"#"}) == h
+    assert code_version.code_hash({**base, "m.py": code.replace(b"2 *", b"3 *")}) != h
+    assert code_version.code_hash({**base, "configs/a.yaml": b"lr: 0.2\n"}) != h
+    assert code_version.code_hash({**base, "sub/__init__.py": b"", "sub/n.py": b"y = 1\n"}) != h
     # a folder that is not a sub-package (no __init__.py) is not the package's code
-    assert provenance.code_hash({**base, "scripts/n.py": b"y = 1\n"}) == h
+    assert code_version.code_hash({**base, "scripts/n.py": b"y = 1\n"}) == h
 
 
 def comment_only(repo: Path) -> None:
@@ -207,7 +207,7 @@ def test_what_cannot_be_checked_is_one_line(repo, tmp_path, capsys):
     outside.mkdir()
     (outside / provenance.FILE).write_text(json.dumps(prov))
     rc, _, err = check(capsys, outside)  # compared with the package's own checkout
-    assert rc == 2 and str(provenance.PACKAGE_ROOT) in one_line(err)
+    assert rc == 2 and str(code_version.PACKAGE_ROOT) in one_line(err)
 
 
 def test_collect_and_render(tmp_path):
@@ -215,9 +215,9 @@ def test_collect_and_render(tmp_path):
     prov = provenance.collect(cfg, jobs=(2, 5))
     assert set(prov) == {"written", "git", "code_hash", "jobs", "versions", "config_hash",
                          "pretrained", "machine", "executor", "seconds"}
-    assert prov["code_hash"] == provenance.code_hash(
-        provenance.commit_sources(provenance.PACKAGE_ROOT, "HEAD")) or prov["git"]["dirty"]
-    sha, dirty = provenance.git_commit()  # the same state as the MLflow runs' tags
+    assert prov["code_hash"] == code_version.code_hash(
+        code_version.commit_sources(code_version.PACKAGE_ROOT, "HEAD")) or prov["git"]["dirty"]
+    sha, dirty = code_version.git_commit()  # the same state as the MLflow runs' tags
     assert prov["git"]["commit"] == sha and re.fullmatch(r"[0-9a-f]{40}", sha)
     assert prov["git"]["dirty"] is dirty and len(prov["git"]["dirty_files"]) <= provenance.LISTED
     assert not any(f.startswith("results/") for f in prov["git"]["dirty_files"])

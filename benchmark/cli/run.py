@@ -5,10 +5,8 @@ from __future__ import annotations
 
 from scenecl.benchmark.config import Config, load_config
 from scenecl.benchmark.data.reader import open_reader
-from scenecl.benchmark.executors.ray import check_address, import_ray
 from scenecl.benchmark.home import HOME_ENV, project_home, project_path
 from scenecl.benchmark.path_names import check_name
-from scenecl.benchmark.runs.runner import Runner
 from scenecl.benchmark.tracking.tracker import check_reachable, tracking_uri
 from scenecl.mapping.backend import check_backend
 from scenecl.strategies.registry import resolve_all
@@ -17,6 +15,11 @@ from scenecl.strategies.spec import StrategySpec
 
 def cli(args) -> int:
     cfg, run_name, specs = check_run(args)
+    # the pipeline (torch, Avalanche, Open3D: seconds to import) once the arguments hold, so
+    # that a misspelt key or a bad name is said at once
+    from scenecl.benchmark.executors.ray import check_address, import_ray
+    from scenecl.benchmark.runs.runner import Runner
+
     if cfg.executor.kind == "ray":
         import_ray()  # installed?
         check_address(cfg.executor.address, cfg.executor.wait_timeout_s)

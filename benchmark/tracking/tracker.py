@@ -30,7 +30,7 @@ from scenecl.benchmark.errors import DiskFullError, UserError
 from scenecl.benchmark.files import DISK_FULL, file_lock
 from scenecl.benchmark.home import project_path
 from scenecl.benchmark.runtime.interrupts import deferred_interrupts
-from scenecl.benchmark.tracking.provenance import git_commit
+from scenecl.benchmark.tracking.code_version import git_commit
 
 RUN_NAME_TAG = "scenecl.run_name"
 JOB_TAG = "scenecl.job"

@@ -52,7 +52,7 @@ def bench_scene(cfg) -> ScanNetScene:
 def _tsdf_only(volume: SemanticVolume) -> o3d.t.geometry.VoxelBlockGrid:
     """An Open3D grid with the same settings as the volume's, for the baseline."""
     return o3d.t.geometry.VoxelBlockGrid(
-        ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1,), (1,)), volume.voxel_size,
+        ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1,), (1,)), volume.voxel_size,  # type: ignore[arg-type]
         BLOCK_RESOLUTION, volume.grid.hashmap().capacity(), volume.device,
     )
 

@@ -33,6 +33,7 @@ import os
 import statistics
 import time
 import warnings
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -63,7 +64,7 @@ log = logging.getLogger(__name__)
 WARMUP = 3  # iterations excluded from timing (oneDNN primitive creation, allocator growth)
 ITERATIONS = 16
 REPEATS = 5
-INFER_SIZES = [None, (240, 320)]  # None = the config's data.image_size
+INFER_SIZES: list[tuple[int, int] | None] = [None, (240, 320)]  # None: the config's data.image_size
 
 
 def random_frames(n: int, size: tuple[int, int], seed: int = 0):
@@ -229,11 +230,13 @@ def bound_ratios(best: dict[str, dict], runs: dict[str, list[float]]) -> dict:
 def timed_pairs(bounds: TrainLoops, repeat: int, runs: dict, best: dict) -> None:
     """One repeat of every pipeline next to its bare step, the bare step first in even
     repeats and second in odd ones (a drift within the pair then cancels over repeats)."""
-    bare = {"bare_step": bounds.bare_adapt,
-            "bare_step_replay": functools.partial(bounds.bare_adapt, bounds.replayed()),
-            "bare_step_pretrain": bounds.bare_pretrain}
-    pipelines = {"pretrain": bounds.pipeline_pretrain,
-                 **{s: functools.partial(bounds.pipeline_adapt, s) for s in ADAPT_STRATEGIES}}
+    bare: dict[str, Callable[[], float | dict]] = {
+        "bare_step": bounds.bare_adapt,
+        "bare_step_replay": functools.partial(bounds.bare_adapt, bounds.replayed()),
+        "bare_step_pretrain": bounds.bare_pretrain}
+    pipelines: dict[str, Callable[[], float | dict]] = {
+        "pretrain": bounds.pipeline_pretrain,
+        **{s: functools.partial(bounds.pipeline_adapt, s) for s in ADAPT_STRATEGIES}}
     for loop, pipeline in pipelines.items():
         pair = [(f"bare_for_{loop}", BARE_OF[loop], bare[BARE_OF[loop]]),
                 (f"pipeline_{loop}", f"pipeline_{loop}", pipeline)]
@@ -250,7 +253,7 @@ def run(args) -> int:
     cfg = load_config(getattr(args, "config", None), getattr(args, "overrides", None))
     threads = configure_threads()
     device = resolve_device(cfg.device)
-    size = tuple(cfg.data.image_size)
+    size = cfg.data.image_size
     batch = cfg.adapt.batch_size
     n = batch * (ITERATIONS + WARMUP)
     images, labels = random_frames(n, size)
@@ -291,7 +294,7 @@ def run(args) -> int:
         variants.append("predict_1_thread")
     results["inference"] = {}
     for s in INFER_SIZES:
-        s = tuple(s or size)
+        s = s or size
         imgs, _ = random_frames(16 * (WARMUP + 6), s, seed=1)
         row: dict[str, list[float]] = {v: [] for v in variants}
         for _ in range(REPEATS):  # interleaved variants
@@ -304,10 +307,10 @@ def run(args) -> int:
 
     t = results["train"]
     print(f"\nthe training loops against the network's bare step (best of {REPEATS}):")
-    for name, row in results["pipeline"].items():
-        stages = "  ".join(f"{k} {v:.1f}" for k, v in row["stages_ms"].items() if v >= 0.05)
-        print(f"  {name:9s} {row['img_s']:7.1f} img/s, bare {row['bare_img_s']:.1f}: ratio "
-              f"{row['ratio']:.2f} (median of the repeats' pairs)   ms/step: {stages}")
+    for name, p in results["pipeline"].items():
+        stages = "  ".join(f"{k} {v:.1f}" for k, v in p["stages_ms"].items() if v >= 0.05)
+        print(f"  {name:9s} {p['img_s']:7.1f} img/s, bare {p['bare_img_s']:.1f}: ratio "
+              f"{p['ratio']:.2f} (median of the repeats' pairs)   ms/step: {stages}")
     print(f"\ntraining at {size[0]}x{size[1]}, batch {batch} (best of {REPEATS}):")
     print(f"  plain PyTorch loop   {t['plain_img_s']:7.1f} img/s")
     print(f"  Avalanche Naive      {t['avalanche_img_s']:7.1f} img/s   "

@@ -29,7 +29,7 @@ def _gap_rows(cfg: Config, path: Path, device) -> list[tuple[str, dict]]:
     reader = open_reader(cfg)
     for scene in cfg.data.scenes:
         _, test_refs = adaptation_split(cfg, scene)
-        frames = load_frames(reader, test_refs, tuple(cfg.data.image_size),
+        frames = load_frames(reader, test_refs, cfg.data.image_size,
                              project_path(cfg.data.cache_dir), cfg.data.on_bad_frame,
                              desc=f"{scene} test frames")
         rows.append((scene, score_model(net, frames.images, frames.labels, EVAL_BATCH,

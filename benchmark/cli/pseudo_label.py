@@ -86,7 +86,7 @@ class LabelSource:
 
     def read(self, scene: RGBDSequence, name: str) -> np.ndarray:
         """NYU40 uint8 labels of one frame (ground truth at colour resolution, or the PNG)."""
-        if self.is_gt:
+        if self.pred_dir is None:  # ground truth
             return scene.label(name)
         path = self.pred_dir / f"{name}.png"
         if not path.is_file():

@@ -78,7 +78,7 @@ def merge_issues(*arrays: FrameArrays) -> dict[str, dict[str, int]]:
     return out
 
 
-def fingerprint(reader: SceneReader, refs: list[FrameRef], size: tuple[int, int]) -> str:
+def fingerprint(reader: SceneReader, refs: list[FrameRef], size: tuple[int, ...]) -> str:
     """Hash of the frames' files (path, size, modification time of each of
     :meth:`RGBDSequence.files <scenecl.benchmark.data.reader.RGBDSequence.files>`: colour,
     depth, labels and pose) at ``size``: regenerated or edited data gets another key. Paths
@@ -99,7 +99,7 @@ def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     h, w = size
     if img.shape[:2] == (h, w):
         return img
-    return np.asarray(Image.fromarray(img).resize((w, h), Image.BILINEAR))
+    return np.asarray(Image.fromarray(img).resize((w, h), Image.Resampling.BILINEAR))
 
 
 def _decode(reader: SceneReader, ref: FrameRef, size: tuple[int, int]):
@@ -128,7 +128,8 @@ def load_frames(
     the cache. Bad frames raise
     :class:`BadFrameError` naming the file, or are skipped (and logged) with
     ``on_bad_frame=skip``."""
-    size = tuple(size)
+    h, w = size
+    size = (h, w)  # also from a list
     folder = Path(cache_dir) / "frames" / fingerprint(reader, refs, size)
     if (folder / "refs.json").is_file():
         return _cached_frames(folder)

@@ -64,7 +64,7 @@ class ConfusionMatrix:
     """Pixel counts ``mat[target_id, pred_id]`` over ids 0..num_classes (row/column 0 kept)."""
 
     num_classes: int = NUM_CLASSES
-    mat: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
+    mat: np.ndarray = field(default=None, repr=False)  # type: ignore[arg-type]
 
     def __post_init__(self):
         n = self.num_classes + 1

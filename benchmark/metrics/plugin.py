@@ -15,11 +15,17 @@ experience and per stream, ``Acc_Exp`` / ``mIoU_Exp`` and ``Acc_Stream`` / ``mIo
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from avalanche.evaluation import GenericPluginMetric
 
 from scenecl.benchmark.data.datasets import predicted_nyu40, to_nyu40
 from scenecl.benchmark.metrics.confusion import ConfusionMatrix
 from scenecl.mapping.nyu40 import NUM_CLASSES
+
+if TYPE_CHECKING:
+    import torch
+
 
 SCORES = {"accuracy": "Acc", "miou": "mIoU", "mean_class_accuracy": "mAcc"}
 GRANULARITY = {  # name suffix: (reset_at, emit_at, mode)
@@ -70,6 +76,9 @@ class DeviceMeanLoss:
     float64). Avalanche's ``LossMetric`` turns every step's loss into a Python float, a host
     sync per step on a GPU; this one syncs once, when the result is read (the epoch's end)."""
 
+    _sum: torch.Tensor | None  # float64, on the loss's device; None before the first update
+    _patterns: int
+
     def __init__(self):
         self.reset()
 
@@ -79,7 +88,9 @@ class DeviceMeanLoss:
         self._patterns += patterns
 
     def result(self) -> float:
-        return float(self._sum) / self._patterns if self._patterns else 0.0
+        if self._sum is None or not self._patterns:
+            return 0.0
+        return float(self._sum) / self._patterns
 
     def reset(self) -> None:
         self._sum, self._patterns = None, 0

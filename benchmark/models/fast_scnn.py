@@ -141,6 +141,9 @@ class AuxHead(nn.Sequential):
 
 
 class FastSCNN(nn.Module):
+    mean: torch.Tensor  # buffers: the input normalisation
+    std: torch.Tensor
+
     def __init__(self, num_classes: int = NUM_CLASSES, aux: bool = False):
         super().__init__()
         self.num_classes = num_classes

@@ -32,7 +32,7 @@ def inference_copy(model: nn.Module) -> nn.Module:
     fold_batchnorm(net)
     for p in net.parameters():
         p.requires_grad_(False)
-    net.is_inference_copy = True
+    net.is_inference_copy = True  # type: ignore[assignment]  # a plain marker, not a tensor
     return net
 
 

@@ -53,7 +53,7 @@ def label_grid(
             if c == 0:
                 ax.set_ylabel(name, fontsize=9)
     if len(present):
-        handles = [Patch(facecolor=PALETTE[c] / 255, edgecolor="0.5", linewidth=0.3,
+        handles = [Patch(facecolor=tuple(PALETTE[c] / 255), edgecolor="0.5", linewidth=0.3,
                          label="undefined" if c == 0 else NAMES[c]) for c in present]
         fig.legend(handles=handles, loc="lower left", bbox_to_anchor=(0.3 / width, 0.0),
                    ncol=columns, fontsize=7, frameon=False, handlelength=1.2,

@@ -15,6 +15,7 @@ Precomputed arrays can be left in ``runs/<run>/figures_data/`` as ``.npz`` files
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -24,6 +25,9 @@ from scenecl.benchmark.pipeline.measurement import PRED, PSE
 from scenecl.benchmark.report.figures import _pyplot, label_grid
 from scenecl.benchmark.report.names import UPPER_BOUND, display_name
 from scenecl.benchmark.report.tables import METRICS, ResultTable
+
+if TYPE_CHECKING:
+    from matplotlib.artist import Artist
 
 QUALITATIVE_ORDER = ("1-Pred", "1-Pse", "2-Pred", "2-Pse", "3-Pred", "GT-Pse", "GT")
 HIGH_CONFIDENCE = 0.9
@@ -77,7 +81,8 @@ def bar_chart(table: ResultTable, metric: str, path: str | Path) -> Path:
         ax.grid(axis="y", alpha=0.3)
         ax.set_axisbelow(True)
     axes[0, 0].set_ylabel(f"{METRICS[metric]} (%)")
-    handles, labels = {}, {}
+    handles: dict[str, Artist] = {}
+    labels: dict[str, str] = {}
     for ax in axes[0]:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pandas as pd
 import yaml
@@ -24,6 +25,9 @@ from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.home import project_path
 from scenecl.benchmark.pipeline.measurement import TIMINGS, TIMINGS_FILE
 from scenecl.benchmark.tracking.tracker import check_reachable, client
+
+if TYPE_CHECKING:
+    from mlflow.entities import Run
 
 RUN_NAME_TAG = "scenecl.run_name"  # = benchmark.tracking.RUN_NAME_TAG (not imported: no mlflow)
 PARENT_FILTER = "tags.`scenecl.kind` = 'parent'"
@@ -136,7 +140,7 @@ def from_mlflow(uri: str, experiment: str, name: str | None, download_dir: Path)
         )
     filt = PARENT_FILTER + (f" and tags.`{RUN_NAME_TAG}` = '{name}'" if name else "")
     found = c.search_runs([exp.experiment_id], filt, order_by=["attributes.start_time DESC"])
-    latest: dict[str, object] = {}
+    latest: dict[str, Run] = {}
     for run in found:
         latest.setdefault(run.data.tags.get(RUN_NAME_TAG, run.info.run_name), run)
     out = []

@@ -504,7 +504,7 @@ def to_latex(table: ResultTable, caption: str | None = None, label: str | None =
             groups.append((b.name, idx[0], idx[-1]))
 
     top = [""] * ncol
-    skip = set()
+    skip: set[int] = set()
     for title, a, z in groups:
         top[a - 1] = rf"\multicolumn{{{z - a + 1}}}{{c}}{{{tex_escape(title)}}}"
         skip.update(range(a, z))  # columns merged into the multicolumn

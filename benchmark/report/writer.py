@@ -147,6 +147,7 @@ def _provenance(run: RunData) -> dict | None:
 
 def _log_to_mlflow(run: RunData, report: Report) -> None:
 
+    assert run.mlflow is not None  # a run read from MLflow
     uri, run_id = run.mlflow
     c = client(uri)
     for f in report.files:

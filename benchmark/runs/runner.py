@@ -123,7 +123,7 @@ class Runner:
         self.results_dir = project_path(cfg.results_dir) / run_name
         self.tracking_uri = tracking_uri
         self.jobs = plan(cfg, self.specs)
-        self.tracker: Tracker | None = None
+        self._tracker: Tracker | None = None
         self.nodes: list[dict] | None = None  # the machines an executor ran the jobs on
         self.seconds: dict[str, float] = {}  # wall time of each stage this process ran
         self.headline: str | None = None  # the run's last line (:mod:`~.report.headline`)
@@ -191,12 +191,19 @@ class Runner:
             return False
         return True
 
+    @property
+    def tracker(self) -> Tracker:
+        """The run's MLflow runs: open while :meth:`run` runs."""
+        if self._tracker is None:
+            raise RuntimeError("the tracker is open only while Runner.run runs")
+        return self._tracker
+
     # -- the run --------------------------------------------------------------------------
     def run(self) -> Path:
         """Run what is left of the plan, then write and log the results. Every step of the end
         is redone by a rerun, so a run interrupted there is completed."""
         with run_lock(self.run_dir.parent / f".{self.run_name}.lock", self.run_name):
-            self.tracker = Tracker(self.tracking_uri, self.run_name, self.cfg.tracking.experiment,
+            self._tracker = Tracker(self.tracking_uri, self.run_name, self.cfg.tracking.experiment,
                                    local_artifacts(self.tracking_uri, self.cfg.runs_dir),
                                    self.cfg.executor.wait_timeout_s)
             try:
@@ -312,7 +319,8 @@ class Runner:
         jobs that start from it: ``on_error``), or, when its worker died, is started again up
         to ``max_retries`` times. Ctrl-C, SIGTERM or a full disk stop every job at once, their
         runs KILLED; a rerun redoes them."""
-        waiting, running = list(todo), {}  # running: job → (MLflow run id, tags)
+        waiting = list(todo)
+        running: dict[Job, tuple[str, dict]] = {}  # job → (MLflow run id, tags)
         failed: dict[Job, str] = {}
         tries: Counter[Job] = Counter()
         with Progress(total=len(todo), desc=f"run {self.run_name}{executor.label}",

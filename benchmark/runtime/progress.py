@@ -53,7 +53,7 @@ class Progress(tqdm):
             self._count += 1
             yield item
 
-    def update(self, n: float = 1):
+    def update(self, n: float = 1):  # type: ignore[override]  # tqdm's stubs allow None, tqdm not
         if self.disable:
             self._count += n
         return super().update(n)

@@ -112,9 +112,9 @@ def catmull_rom(points: np.ndarray, samples_per_segment: int = 40) -> tuple[np.n
     for i in range(1, len(p) - 2):
         p0, p1, p2, p3 = p[i - 1], p[i], p[i + 1], p[i + 2]
         t0 = 0.0
-        t1 = t0 + max(np.linalg.norm(p1 - p0), 1e-6) ** 0.5
-        t2 = t1 + max(np.linalg.norm(p2 - p1), 1e-6) ** 0.5
-        t3 = t2 + max(np.linalg.norm(p3 - p2), 1e-6) ** 0.5
+        t1 = t0 + max(float(np.linalg.norm(p1 - p0)), 1e-6) ** 0.5
+        t2 = t1 + max(float(np.linalg.norm(p2 - p1)), 1e-6) ** 0.5
+        t3 = t2 + max(float(np.linalg.norm(p3 - p2)), 1e-6) ** 0.5
         tt = t1 + (t2 - t1) * t
         a1 = (t1 - tt) / (t1 - t0) * p0 + (tt - t0) / (t1 - t0) * p1
         a2 = (t2 - tt) / (t2 - t1) * p1 + (tt - t1) / (t2 - t1) * p2
@@ -150,13 +150,13 @@ def trajectory(room: Room, n_frames: int, rng: np.random.Generator, viewpoint: f
         clearance = max(0.2, float(_towards(0.45, v["clearance"], viewpoint)) - 0.03 * attempt)
         way = _waypoints(dist, rng, need, clearance)
         n_way = len(way)
-        heights = rng.uniform(*heights_range, n_way)
+        heights = rng.uniform(heights_range[0], heights_range[1], n_way)
         # per waypoint: look towards the room's interior, swept up to ±50° around it
         target = centre + rng.uniform(-0.3, 0.3, (n_way, 2)) * [W, D]
         to_target = target - way
         yaw = np.arctan2(to_target[:, 1], to_target[:, 0]) + rng.uniform(-sweep, sweep, n_way)
         yaw = np.unwrap(yaw)
-        pitch = np.deg2rad(rng.uniform(*pitch_range, n_way))
+        pitch = np.deg2rad(rng.uniform(pitch_range[0], pitch_range[1], n_way))
         curve, knot = catmull_rom(np.column_stack([way, heights]))
         seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
         arc = np.concatenate([[0.0], np.cumsum(seg)])

@@ -37,6 +37,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -70,6 +71,14 @@ FIRST_PRETRAIN_SCENE = 10
 KINDS = ("adaptation", "pretrain")
 _NAME = re.compile(r"^scene(\d{4})_(\d{2})$")
 
+
+def _name_numbers(name: str) -> tuple[int, int]:
+    """(scene, sequence) of a sequence name that :func:`_job_for` checked."""
+    m = _NAME.match(name)
+    assert m is not None, name
+    return int(m.group(1)), int(m.group(2))
+
+
 # random streams of a sequence
 _LAYOUT, _STYLE, _TRAJECTORY, _SENSOR, _INVALID, _CLUTTER, _POSE_ERROR, _LABEL_FILT = range(8)
 # the realism factors: in a sequence's fingerprint only when on
@@ -97,11 +106,11 @@ class SequenceJob:
 
     @property
     def scene_number(self) -> int:
-        return int(_NAME.match(self.name).group(1))
+        return _name_numbers(self.name)[0]
 
     @property
     def sequence(self) -> int:
-        return int(_NAME.match(self.name).group(2))
+        return _name_numbers(self.name)[1]
 
     def rng(self, stream: int, per_sequence: bool = True) -> np.random.Generator:
         key = [self.seed, self.scene_number, stream] + ([self.sequence] if per_sequence else [])
@@ -149,9 +158,10 @@ def adaptation_scene_ids(cfg: SyntheticConfig) -> list[str]:
 
 def plan(cfg: SyntheticConfig) -> list[SequenceJob]:
     """All sequences of the data set: adaptation scenes first, then the pre-training pool."""
-    common = dict(seed=cfg.seed, depth_size=tuple(cfg.depth_size), color_scale=cfg.color_scale,
-                  noise=cfg.noise, invalid_pose_fraction=cfg.invalid_pose_fraction,
-                  max_depth=cfg.max_depth, label_filt=label_filt(cfg))
+    common: dict[str, Any] = dict(
+        seed=cfg.seed, depth_size=tuple(cfg.depth_size), color_scale=cfg.color_scale,
+        noise=cfg.noise, invalid_pose_fraction=cfg.invalid_pose_fraction,
+        max_depth=cfg.max_depth, label_filt=label_filt(cfg))
     jobs = []
     for i, scene in enumerate(adaptation_scene_ids(cfg)):
         for s in range(sequences_of_scene(cfg, i)):
@@ -211,7 +221,7 @@ def _write_sequence(job: SequenceJob, root: Path, nthreads: int, on_frame) -> di
     filt = job.label_filt
     radius = filt.band_radius(grid.color_size[1])
     left_out = (unannotated_objects(len(room.objects), filt.unannotated, job.rng(_LABEL_FILT))
-                if filt.unannotated > 0 else [])
+                if filt.unannotated > 0 else np.zeros(0, np.int64))
     pixels = np.zeros(NUM_CLASSES + 1, np.int64)
     lut = nyu40_lookup()
     for i, pose in enumerate(poses):
@@ -275,11 +285,12 @@ def _job_for(name: str, cfg: SyntheticConfig, kind, depth_size, frames, noise) -
     if kind not in KINDS:
         raise UserError(f"kind {kind!r} must be one of {KINDS}")
     adaptation = kind == "adaptation"
+    h, w = depth_size or cfg.depth_size
     return SequenceJob(
         name=name, kind=kind, seed=cfg.seed, shift=target_shift(cfg) if adaptation else Shift(),
         revisit=cfg.revisit if adaptation else 0.0,
         frames=frames or (cfg.frames_per_sequence if adaptation else cfg.pretrain_frames_per_room),
-        depth_size=tuple(depth_size or cfg.depth_size), color_scale=cfg.color_scale,
+        depth_size=(h, w), color_scale=cfg.color_scale,
         noise=cfg.noise if noise is None else noise,
         invalid_pose_fraction=cfg.invalid_pose_fraction, max_depth=cfg.max_depth,
         pose_error=target_pose_error(cfg) if adaptation else PoseError(),

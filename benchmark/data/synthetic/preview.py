@@ -45,6 +45,7 @@ def write_preview(root: str | Path, pretrain: list[str], adaptation: list[str], 
             cells = axes[r, 3 * g: 3 * g + 3]
             cells[0].imshow(frame.color)
             cells[1].imshow(depth, cmap="turbo", vmin=0.3, vmax=5.0)
+            assert frame.label is not None  # the generator writes every frame's labels
             cells[2].imshow(colorize(frame.label))
             cells[0].set_title(f"{name} frame {frame.name}", fontsize=9)
             if r == 0:

@@ -99,7 +99,7 @@ def build_scene(room: Room, materials: list[Material], part_materials: list[list
     v = np.concatenate(verts).astype(np.float32)
     t = np.concatenate(tris).astype(np.uint32)
     rc = o3d.t.geometry.RaycastingScene()
-    rc.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(t))
+    rc.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(t))  # type: ignore[call-overload]
     n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     glass = [m.color for m in materials if m.pattern == "glass"]
@@ -230,7 +230,7 @@ def _cast(scene: RoomScene, origin: np.ndarray, dirs: np.ndarray, nthreads: int)
     rays = np.empty((dirs.shape[1], 6), np.float32)
     rays[:, :3] = origin
     rays[:, 3:] = dirs.T
-    out = scene.raycaster.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
+    out = scene.raycaster.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)  # type: ignore[call-overload]
     prim = out["primitive_ids"].numpy()
     ok = prim != _INVALID
     t = np.where(ok, out["t_hit"].numpy(), np.inf).astype(np.float32)
@@ -262,7 +262,7 @@ class ShadowMap:
         rays = np.empty((d.shape[1], 6), np.float32)
         rays[:, :3] = self.light
         rays[:, 3:] = d.T
-        t = raycaster.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)["t_hit"].numpy()
+        t = raycaster.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)["t_hit"].numpy()  # type: ignore[call-overload]
         self.distance = np.where(np.isfinite(t), t * np.sqrt(_dot(d, d)), 1e3).astype(np.float32)
 
     def visibility(self, x: np.ndarray, n: np.ndarray) -> np.ndarray:

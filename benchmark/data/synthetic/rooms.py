@@ -85,6 +85,9 @@ def _u(rng, lo, hi) -> float:
     return float(rng.uniform(lo, hi))
 
 
+PartSpec = tuple[Shape, str] | tuple[Shape, str, str]  # a Part's (shape, family[, group])
+
+
 def _obj(category, parts, **kw) -> SceneObject:
     return SceneObject(category, [Part(*p) if isinstance(p, tuple) else p for p in parts], **kw)
 
@@ -253,7 +256,7 @@ def nightstand_group(rng) -> list[SceneObject]:
 
 def desk_group(rng, office: bool) -> list[SceneObject]:
     w, d, h = _u(rng, 1.0, 1.6), _u(rng, 0.6, 0.75), _u(rng, 0.72, 0.76)
-    parts = [(box_on((w, d, 0.03), 0, 0, h - 0.03), "wood")]
+    parts: list[PartSpec] = [(box_on((w, d, 0.03), 0, 0, h - 0.03), "wood")]
     if rng.random() < 0.5:
         parts += _legs(w, d, h - 0.03, 0.04, 0.03, "metal")
     else:
@@ -335,7 +338,7 @@ def cabinet_group(rng, tall: bool, category="cabinet", items=True) -> list[Scene
     h = _u(rng, 1.6, 2.1) if tall else _u(rng, 0.7, 1.0)
     fam = "wood" if rng.random() < 0.5 else "cabinet_paint"
     doors = 1 if w < 0.7 else 2
-    parts = [(box_on((w, d, h), 0, 0, 0), fam)]
+    parts: list[PartSpec] = [(box_on((w, d, h), 0, 0, 0), fam)]
     dw = w / doors
     for i in range(doors):
         x = -w / 2 + dw * (i + 0.5)
@@ -353,7 +356,7 @@ def cabinet_group(rng, tall: bool, category="cabinet", items=True) -> list[Scene
 def dresser_group(rng) -> list[SceneObject]:
     w, d, h = _u(rng, 0.8, 1.4), _u(rng, 0.45, 0.55), _u(rng, 0.75, 1.1)
     rows = int(rng.integers(3, 5))
-    parts = [(box_on((w, d, h), 0, 0, 0), "wood")]
+    parts: list[PartSpec] = [(box_on((w, d, h), 0, 0, 0), "wood")]
     rh = (h - 0.08) / rows
     for r in range(rows):
         z = 0.06 + r * rh
@@ -411,7 +414,8 @@ def counter_group(rng, length: float, upper: bool) -> list[SceneObject]:
     units = max(2, round(length / 0.6))
     uw = length / units
     fam = "wood" if rng.random() < 0.4 else "cabinet_paint"
-    base, upper_parts = [], []
+    base: list[PartSpec] = []
+    upper_parts: list[PartSpec] = []
     for i in range(units):
         x = -length / 2 + uw * (i + 0.5)
         base.append((box_on((uw - 0.004, 0.56, 0.8), x, -0.03, 0.06), fam))
@@ -660,7 +664,7 @@ def _shell(planner: _Planner, rng) -> list[tuple[np.ndarray, np.ndarray]]:
     planner.reserve_floor((min(a[0], b[0]), min(a[1], b[1]), max(a[0], b[0]), max(a[1], b[1])),
                           top=0.0)
 
-    windows = []
+    windows: list[tuple[np.ndarray, np.ndarray]] = []
     n_windows = 1 if rng.random() < 0.65 else 2
     for _ in range(40):
         if len(windows) >= n_windows:

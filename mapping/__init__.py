@@ -16,6 +16,7 @@ No torch in here. Public API::
 from __future__ import annotations
 
 import importlib
+from typing import Any
 
 # Exports load on first use: ``scenecl.mapping.camera`` and ``.nyu40`` are plain numpy, and the
 # config (hence every CLI command) imports them without paying for Open3D.
@@ -32,7 +33,7 @@ _EXPORTS = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> Any:
     if name not in _EXPORTS:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)

@@ -182,7 +182,7 @@ class ClassCounts:
             np.subtract.at(counts, slots * NUM_CLASSES + labels - 1, weights.astype(np.uint16))
             self._add_halving(slots, labels, weights)
 
-    def _add_halving(self, slots, labels, weights) -> None:
+    def _add_halving(self, slots: np.ndarray, labels: np.ndarray, weights: np.ndarray) -> None:
         """Full-histogram update of the voxels of ``slots``, halving rows that would overflow."""
         rows, inverse = np.unique(slots, return_inverse=True)
         hist = np.bincount(
@@ -221,7 +221,8 @@ class ClassCounts:
 # A frame's tens of thousands of votes in one loop each, instead of a dozen numpy passes over
 # them. ``nogil``: a thread beside a fusion keeps running.
 @njit(cache=True, nogil=True, inline="always")
-def _find_block(keys, index, x, y, z):
+def _find_block(keys: np.ndarray, index: np.ndarray, x: int, y: int,
+                z: int) -> tuple[int, int]:
     """Number of block ``(x, y, z)`` (-1 if absent) and its place in ``index`` (where it is,
     or the empty place where it would go)."""
     mask = len(index) - 1
@@ -234,7 +235,9 @@ def _find_block(keys, index, x, y, z):
 
 
 @njit(cache=True, nogil=True)
-def _voxel_slots(vox, keys, index, table, blocks, used, create):
+def _voxel_slots(vox: np.ndarray, keys: np.ndarray, index: np.ndarray, table: np.ndarray,
+                 blocks: int, used: int, create: bool
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
     """Slots of ``(3, N)`` voxels (0 where the voxel has none); with ``create``, missing blocks
     are added and voxels without a slot get ``used``, ``used + 1``, ... in order. Returns the
     slots and the store's arrays (new ones where they grew), block count and ``used``."""
@@ -280,7 +283,8 @@ def _voxel_slots(vox, keys, index, table, blocks, used, create):
 
 
 @njit(cache=True, nogil=True)
-def _add_votes(slots, labels, weights, counts, frames, seen, passed):
+def _add_votes(slots: np.ndarray, labels: np.ndarray, weights: np.ndarray, counts: np.ndarray,
+               frames: np.ndarray, seen: np.ndarray, passed: np.ndarray) -> bool:
     """``weights[i]`` votes for NYU40 id ``labels[i]`` in row ``slots[i]`` of the flat uint16
     ``counts``, and one observing frame per voxel (``seen``: all False before and after).
     ``passed[i]``: that add took a count past 65535 (it wrapped); True if any did."""

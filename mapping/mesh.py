@@ -99,7 +99,7 @@ class SemanticMesh:
         rgb = self.label_colors() if colors == "labels" else self.confidence_colors()
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        if not o3d.io.write_triangle_mesh(str(path), self.to_open3d(rgb), write_ascii=False):
+        if not o3d.io.write_triangle_mesh(str(path), self.to_open3d(rgb), write_ascii=False):  # type: ignore[arg-type]
             raise OSError(f"could not write mesh {path}")
         return path
 

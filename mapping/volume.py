@@ -33,6 +33,7 @@ from numba import njit
 
 from scenecl.mapping import evidence
 from scenecl.mapping.camera import (
+    Size,
     as_intrinsic,
     is_valid_pose,
     pixel_correspondence,
@@ -116,7 +117,7 @@ class SemanticVolume:
         self.label_stride = int(label_stride)
         self.device = open3d_device(device)
         self._grid = o3d.t.geometry.VoxelBlockGrid(
-            ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1,), (1,)),
+            ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1,), (1,)),  # type: ignore[arg-type]
             self.voxel_size, BLOCK_RESOLUTION, int(block_count), self.device,
         )
         self.counts = evidence.ClassCounts(self.voxel_size, max(int(block_count) // 2, 64))
@@ -129,7 +130,7 @@ class SemanticVolume:
         get = mapping_cfg.get if isinstance(mapping_cfg, dict) else (
             lambda k, d=None: getattr(mapping_cfg, k, d)
         )
-        opts = {k: get(k) for k in OPTIONS if get(k) is not None}
+        opts: dict[str, Any] = {k: get(k) for k in OPTIONS if get(k) is not None}
         opts.update(overrides)
         return cls(**opts)
 
@@ -223,7 +224,8 @@ class SemanticVolume:
         if entries:
             self.counts.add(vox[:, :entries], lab[:entries], count[:entries])
 
-    def _vote_geometry(self, K, shape, K_label, label_shape) -> tuple:
+    def _vote_geometry(self, K: np.ndarray, shape: Size, K_label: np.ndarray,
+                       label_shape: Size) -> tuple:
         """Vote stride, the vote pixels' rays (x by column, y by row), the label pixel under
         each, and work arrays, for a depth and a label camera (kept: a sequence has one pair).
 
@@ -372,7 +374,7 @@ def _open3d_pose(extrinsic: np.ndarray) -> np.ndarray:
 
 # -- compiled kernels of the per-frame hot path (one loop each instead of a dozen numpy passes)
 @njit(cache=True, nogil=True)
-def _masked_depth(depth, lo, hi):
+def _masked_depth(depth: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, bool]:
     """``depth`` with readings outside ``[lo, hi]`` (and NaN) set to 0; whether any is left.
     (Branch-free: the loop vectorises.)"""
     src = depth.ravel()
@@ -387,7 +389,9 @@ def _masked_depth(depth, lo, hi):
 
 
 @njit(cache=True, nogil=True)
-def _frame_votes(depth, stride, ray_x, ray_y, to_label, labels, M, vox, lab, count, seen):
+def _frame_votes(depth: np.ndarray, stride: int, ray_x: np.ndarray, ray_y: np.ndarray,
+                 to_label: np.ndarray, labels: np.ndarray, M: np.ndarray, vox: np.ndarray,
+                 lab: np.ndarray, count: np.ndarray, seen: np.ndarray) -> int:
     """The class votes of a frame's vote pixels ``depth[::stride, ::stride]``, summed: each
     pixel votes for the NYU40 id under it (read in the flat ``labels`` at ``to_label``, -1 =
     outside) in its surface voxel ``round(M @ (z * ray, 1))`` (float32 operations in a fixed
@@ -453,7 +457,9 @@ def _frame_votes(depth, stride, ray_x, ray_y, to_label, labels, M, vox, lab, cou
 
 
 @njit(cache=True, nogil=True)
-def _touched_blocks(depth, fx, fy, cx, cy, pose, trunc, depth_max, block_size, dense_cells):
+def _touched_blocks(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+                    pose: np.ndarray, trunc: float, depth_max: float, block_size: float,
+                    dense_cells: int) -> np.ndarray:
     """The TSDF blocks a frame touches, as ``(N, 3)`` int32 block coordinates sorted by
     ``(z, y, x)``: for every ``TOUCH_STRIDE``-th pixel ``(u, v)`` in each direction with
     ``0 < d < depth_max``, the blocks of ``TOUCH_STEPS + 1`` evenly spaced points of the ray

@@ -52,15 +52,20 @@ from __future__ import annotations
 import functools
 import inspect
 import warnings
+from types import ModuleType
+from typing import Any
 
 import avalanche.training as av_training
 import avalanche.training.plugins as av_plugins
 import numpy as np
+from avalanche.benchmarks.utils import AvalancheDataset
 from avalanche.core import BasePlugin
 from avalanche.training.plugins import EWCPlugin, LwFPlugin
 from avalanche.training.templates import SupervisedTemplate
 from avalanche.training.utils import copy_params_dict
+from torch import nn
 
+from scenecl.benchmark.config import Config
 from scenecl.benchmark.errors import ConfigError, UserError
 from scenecl.strategies.avalanche_compat import (
     count_pretraining_as_experience,
@@ -79,7 +84,7 @@ _UNPRIMED = {"SynapticIntelligencePlugin", "MASPlugin", "RWalkPlugin", "LFLPlugi
              "ReplayPlugin", "GEMPlugin", "AGEMPlugin"}
 
 
-def _classes(module, base: type) -> dict[str, type]:
+def _classes(module: ModuleType, base: type) -> dict[str, type]:
     """``Name`` (without a ``Plugin`` suffix) → subclass of ``base`` exported by ``module``."""
     found = {}
     for attr in dir(module):
@@ -94,7 +99,7 @@ def available() -> list[str]:
     return sorted(_classes(av_plugins, BasePlugin) | _classes(av_training, SupervisedTemplate))
 
 
-def resolve(name: str) -> tuple[str, type]:
+def resolve(name: str) -> tuple[str, type[Any]]:
     """``"LwF"``, ``"LwFPlugin"`` or ``"avalanche:LwF"`` → ("plugin" | "strategy", class)."""
     name = name.removeprefix(PREFIX).removesuffix("Plugin")
     plugin = _classes(av_plugins, BasePlugin).get(name)
@@ -109,7 +114,7 @@ def resolve(name: str) -> tuple[str, type]:
     )
 
 
-def _construct(cls: type, name: str, kwargs: dict):
+def _construct(cls: type[Any], name: str, kwargs: dict) -> Any:
     try:
         return cls(**kwargs)
     except (TypeError, ValueError, AssertionError) as e:
@@ -119,13 +124,13 @@ def _construct(cls: type, name: str, kwargs: dict):
         ) from None
 
 
-def _given_args(cfg, short: str) -> dict:
+def _given_args(cfg: Config, short: str) -> dict:
     """``adapt.plugin_args.<Name>`` (or ``."avalanche:<Name>"``)."""
     given = cfg.adapt.plugin_args
     return given.get(short, given.get(PREFIX + short, {}))
 
 
-def _arguments(cls: type, cfg, short: str) -> dict:
+def _arguments(cls: type, cfg: Config, short: str) -> dict:
     """The given keyword arguments over the defaults that make a classification plugin sensible
     on dense B×C×H×W outputs."""
     defaults = {}
@@ -136,7 +141,8 @@ def _arguments(cls: type, cfg, short: str) -> dict:
 
 
 # -- priming ----------------------------------------------------------------------------------
-def prime_subset(dataset, max_frames: int = PRIME_FRAMES):
+def prime_subset(dataset: AvalancheDataset,
+                 max_frames: int = PRIME_FRAMES) -> AvalancheDataset:
     """At most ``max_frames`` evenly spaced frames of ``dataset``."""
     n = len(dataset)
     if n <= max_frames:
@@ -144,7 +150,8 @@ def prime_subset(dataset, max_frames: int = PRIME_FRAMES):
     return dataset.subset(np.unique(np.linspace(0, n - 1, max_frames).round().astype(int)))
 
 
-def prime_ewc(plugin: EWCPlugin, strategy: SupervisedTemplate, pretrain_data) -> None:
+def prime_ewc(plugin: EWCPlugin, strategy: SupervisedTemplate,
+              pretrain_data: AvalancheDataset) -> None:
     """Importances of the pre-trained weights on pre-training frames, stored as experience 0."""
     importances = plugin.compute_importances(
         strategy.model,
@@ -189,7 +196,7 @@ def prime(strategy: SupervisedTemplate, ctx: StrategyContext) -> list[str]:
 
 
 # -- factory ----------------------------------------------------------------------------------
-def make_avalanche(name: str, model, ctx: StrategyContext) -> SupervisedTemplate:
+def make_avalanche(name: str, model: nn.Module, ctx: StrategyContext) -> SupervisedTemplate:
     """The strategy for ``avalanche:<Name>`` (see the module docstring), primed with the
     pre-trained ``model`` as the previous task."""
     short = name.removeprefix(PREFIX)
@@ -211,12 +218,12 @@ def avalanche_spec(name: str) -> StrategySpec:
     kind, cls = resolve(name)
     short = name.removeprefix(PREFIX)
 
-    def validate(cfg) -> None:
+    def validate(cfg: Config) -> None:
         args = _arguments(cls, cfg, short)
         # a strategy class takes **kwargs on to its base: its own named parameters, up the MRO
         named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
         known = {n for c in cls.__mro__ if "__init__" in vars(c)
-                 for n, p in inspect.signature(c.__init__).parameters.items()
+                 for n, p in inspect.signature(vars(c)["__init__"]).parameters.items()
                  if p.kind in named} - {"self"}
         unknown = sorted(set(args) - known)
         if unknown:

@@ -7,15 +7,22 @@ An Avalanche upgrade that renames one of these breaks here, and
 from __future__ import annotations
 
 import copy
+from typing import TYPE_CHECKING
+
+from torch import nn
+
+if TYPE_CHECKING:
+    from avalanche.training.plugins import LwFPlugin
+    from avalanche.training.templates import SupervisedTemplate
 
 
-def plain_criterion(strategy):
+def plain_criterion(strategy: SupervisedTemplate) -> nn.Module:
     """The loss module given to the template. A template that overrides ``criterion()`` (URMA's
     training loss) still evaluates with it; Avalanche keeps it only as ``_criterion``."""
     return strategy._criterion
 
 
-def install_lwf_previous_model(plugin, model, num_classes: int) -> None:
+def install_lwf_previous_model(plugin: LwFPlugin, model: nn.Module, num_classes: int) -> None:
     """Make ``model`` LwF's previous model, with every class a previously active unit.
 
     LwF distils only from a second experience on, and has no public way to set the teacher; in
@@ -26,7 +33,7 @@ def install_lwf_previous_model(plugin, model, num_classes: int) -> None:
     lwf.expcount = max(lwf.expcount, 1)
 
 
-def count_pretraining_as_experience(strategy) -> None:
+def count_pretraining_as_experience(strategy: SupervisedTemplate) -> None:
     """EWC adds its penalty only when ``clock.train_exp_counter > 0``: pre-training counts as
     experience 0, whose importances were installed by hand."""
     if strategy.clock.train_exp_counter == 0:

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,7 +45,8 @@ def criterion() -> torch.nn.Module:
     return torch.nn.CrossEntropyLoss(ignore_index=IGNORE_INDEX)
 
 
-def sgd(params, adapt: AdaptConfig) -> torch.optim.SGD:
+def sgd(params: Iterable[torch.nn.Parameter] | Iterable[dict[str, Any]],
+        adapt: AdaptConfig) -> torch.optim.SGD:
     return torch.optim.SGD(
         params, lr=adapt.lr_start, momentum=adapt.momentum, weight_decay=adapt.weight_decay
     )
@@ -72,7 +74,7 @@ class OneCycleSchedule(SupervisedPlugin):
             lr = a.lr_max + (a.lr_end - a.lr_max) * min(1.0, frac)
         return lr / a.lr_max
 
-    def before_training_exp(self, strategy, **kwargs):
+    def before_training_exp(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         total = max(1, strategy.train_epochs * len(strategy.dataloader))
         opt = strategy.optimizer
         for g in opt.param_groups:
@@ -82,10 +84,11 @@ class OneCycleSchedule(SupervisedPlugin):
             opt, lambda step: self.lr_factor(step, total)
         )
 
-    def after_update(self, strategy, **kwargs):
+    def after_update(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
+        assert self.scheduler is not None, "an update outside a training experience"
         self.scheduler.step()
 
-    def after_training_exp(self, strategy, **kwargs):
+    def after_training_exp(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         self.scheduler = None
 
 
@@ -98,11 +101,11 @@ class Augmentation(SupervisedPlugin):
         self.seed = seed
         self.generator: torch.Generator | None = None
 
-    def before_training_exp(self, strategy, **kwargs):
+    def before_training_exp(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         # a CPU generator: the draws do not depend on the device
         self.generator = torch.Generator().manual_seed(self.seed)
 
-    def before_forward(self, strategy, **kwargs):
+    def before_forward(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         if not strategy.is_training:
             return
         x, y = strategy.mbatch[0], strategy.mbatch[1]
@@ -113,12 +116,12 @@ class RecipeTemplate(SupervisedTemplate):
     """Avalanche's SupervisedTemplate that trains on full batches by default: replay mixes an
     exact new:memory ratio only in full batches (``ReplayDataLoader``)."""
 
-    def train(self, experiences, eval_streams=None, **kwargs):
+    def train(self, experiences: Any, eval_streams: Any = None, **kwargs: Any) -> Any:
         kwargs.setdefault("drop_last", True)
         return super().train(experiences, eval_streams, **kwargs)
 
 
-def recipe_kwargs(model, ctx: StrategyContext) -> dict:
+def recipe_kwargs(model: torch.nn.Module, ctx: StrategyContext) -> dict:
     """The shared training recipe as keyword arguments of an Avalanche template (plugins
     apart: see :func:`recipe_plugins`)."""
     a = ctx.adapt
@@ -142,14 +145,14 @@ def recipe_plugins(ctx: StrategyContext) -> list:
 class CostMeter(SupervisedPlugin):
     """Cost accounting of a training run: gradient steps, samples seen, peak resident memory."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         super().__init__()
         self.steps = 0
         self.samples = 0
         self.peak_rss = 0
         self._process = psutil.Process()
 
-    def after_update(self, strategy, **kwargs):
+    def after_update(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         self.steps += 1
         self.samples += len(strategy.mb_x)
         self.peak_rss = max(self.peak_rss, self._process.memory_info().rss)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 from scenecl.benchmark.errors import ConfigError
 from scenecl.benchmark.imports import import_attr
@@ -14,8 +15,11 @@ from scenecl.strategies.spec import (
     StrategySpec,
 )
 
+if TYPE_CHECKING:
+    from scenecl.benchmark.config import Config
 
-def _check_replay(cfg) -> None:
+
+def _check_replay(cfg: Config) -> None:
     cfg.adapt.replay.memory_batch_size(cfg.adapt.batch_size)
 
 
@@ -65,7 +69,7 @@ def resolve(name: str, key: str = "adapt.strategies") -> StrategySpec:
     )
 
 
-def resolve_all(cfg) -> dict[str, StrategySpec]:
+def resolve_all(cfg: Config) -> dict[str, StrategySpec]:
     """Every strategy of a run, resolved and validated: call before the first job runs. None
     (``adapt.strategies: []``) is a run of the reference jobs: 1-Pred, 1-Pse, GT-Pse and the
     maps' diagnostics."""

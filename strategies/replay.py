@@ -12,13 +12,21 @@ full batches (``drop_last=True``: Avalanche's ``ReplayDataLoader`` mixes exactly
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 from avalanche.training.plugins import ReplayPlugin
 from avalanche.training.storage_policy import ExemplarsBuffer
+from torch import nn
 
 from scenecl.benchmark.config import ReplayConfig
-from scenecl.strategies.base import StrategyContext
+from scenecl.strategies.base import RecipeTemplate, StrategyContext
 from scenecl.strategies.finetune import make_finetune
+
+if TYPE_CHECKING:
+    from avalanche.benchmarks.scenarios.dataset_scenario import DatasetExperience
+    from avalanche.benchmarks.utils import AvalancheDataset
+    from avalanche.training.templates import SupervisedTemplate
 
 
 def memory_size(cfg: ReplayConfig, pool: int) -> int:
@@ -36,21 +44,21 @@ def draw_memory(pool: int, cfg: ReplayConfig, seed: int) -> np.ndarray:
 class FixedMemory(ExemplarsBuffer):
     """A replay memory filled once and never updated by training."""
 
-    def __init__(self, memory):
+    def __init__(self, memory: AvalancheDataset):
         super().__init__(max_size=len(memory))
         self.buffer = memory
 
-    def post_adapt(self, agent_state, exp) -> None:
+    def post_adapt(self, agent_state: Any, exp: DatasetExperience) -> None:
         pass  # fixed: the runner decides what the memory holds
 
-    def update(self, strategy, **kwargs) -> None:
+    def update(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         pass  # what ReplayPlugin calls after each experience (the base one warns, deprecated)
 
-    def resize(self, strategy, new_size: int) -> None:
+    def resize(self, strategy: SupervisedTemplate, new_size: int) -> None:
         raise NotImplementedError("the replay memory has a fixed size")
 
 
-def make_replay(model, ctx: StrategyContext):
+def make_replay(model: nn.Module, ctx: StrategyContext) -> RecipeTemplate:
     if ctx.memory is None:
         raise ValueError("replay needs ctx.memory (pre-training samples with ground truth)")
     a = ctx.adapt

@@ -8,10 +8,16 @@ benchmark reports both it and ``last``, so the advantage is visible.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 from avalanche.core import SupervisedPlugin
 from torch import nn
 
 from scenecl.benchmark.models.prediction import score_model
+
+if TYPE_CHECKING:
+    from avalanche.training.templates import SupervisedTemplate
 
 
 def cpu_state(model: nn.Module) -> dict:
@@ -25,7 +31,7 @@ class BestEpochSelection(SupervisedPlugin):
 
     ``epoch_scores``: per epoch of the current experience, ``{"epoch", "accuracy", "miou"}``."""
 
-    def __init__(self, images, labels, batch_size: int = 16):
+    def __init__(self, images: np.ndarray, labels: np.ndarray, batch_size: int = 16):
         super().__init__()
         self.images, self.labels = images, labels
         self.batch_size = batch_size
@@ -33,10 +39,10 @@ class BestEpochSelection(SupervisedPlugin):
         self.best_epoch: int | None = None
         self.best_state: dict | None = None
 
-    def before_training_exp(self, strategy, **kwargs):
+    def before_training_exp(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         self.epoch_scores, self.best_epoch, self.best_state = [], None, None
 
-    def after_training_epoch(self, strategy, **kwargs):
+    def after_training_epoch(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         m = score_model(strategy.model, self.images, self.labels, self.batch_size,
                         strategy.device).compute()
         epoch = len(self.epoch_scores) + 1

@@ -21,9 +21,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from scenecl.benchmark.imports import import_attr
+
+if TYPE_CHECKING:  # this module stays light: no torch, no Avalanche
+    from avalanche.training.templates import SupervisedTemplate
+    from torch import nn
+
+    from scenecl.benchmark.config import Config
+    from scenecl.strategies.base import StrategyContext
 
 AVALANCHE_PREFIX = "avalanche:"
 LAST = "last"
@@ -65,7 +72,7 @@ class StrategySpec:
     oracle: bool = False
     validate: Callable[[Any], None] | None = field(default=None, compare=False)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         bad = [s for s in self.selections if s not in SELECTIONS]
         if bad or not self.selections:
             raise ValueError(f"strategy {self.name}: selections {self.selections}; "
@@ -78,18 +85,18 @@ class StrategySpec:
             raise ValueError(f"strategy {self.name}: targets {self.targets!r} come from ground "
                              "truth: it needs map_rounds=False, oracle=True, primary=False")
 
-    def rounds(self, cfg) -> int:
+    def rounds(self, cfg: Config) -> int:
         """Map-labelling rounds of this strategy in a run with config ``cfg``."""
         return cfg.adapt.rounds_of(self.name) if self.map_rounds else 1
 
-    def build(self, model, ctx):
+    def build(self, model: nn.Module, ctx: StrategyContext) -> SupervisedTemplate:
         """The Avalanche template that adapts ``model`` (the factory, imported now)."""
         factory = self.factory
         if isinstance(factory, str):
             factory = import_attr(factory, f"strategy {self.name}")
         return factory(model, ctx)
 
-    def own_settings(self, cfg) -> dict:
+    def own_settings(self, cfg: Config) -> dict:
         """Its part of ``cfg.adapt``, nested as there (``{"adapt": {"replay": {...}}}``): its
         ``settings`` section, and its ``plugin_args`` entry (by its name or short name)."""
         own = {}
@@ -101,6 +108,6 @@ class StrategySpec:
             own["plugin_args"] = args
         return {"adapt": own} if own else {}
 
-    def check(self, cfg) -> None:
+    def check(self, cfg: Config) -> None:
         if self.validate is not None:
             self.validate(cfg)

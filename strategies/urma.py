@@ -28,6 +28,7 @@ is saved and evaluated is a plain network.
 from __future__ import annotations
 
 import copy
+from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
@@ -47,6 +48,9 @@ from scenecl.strategies.base import (
     recipe_plugins,
     sgd,
 )
+
+if TYPE_CHECKING:
+    from avalanche.training.templates import SupervisedTemplate
 
 
 # -- the loss -------------------------------------------------------------------------------
@@ -104,7 +108,7 @@ class PolySchedule(SupervisedPlugin):
         self.power = power
         self.scheduler: torch.optim.lr_scheduler.LambdaLR | None = None
 
-    def before_training_exp(self, strategy, **kwargs):
+    def before_training_exp(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         total = max(1, strategy.train_epochs * len(strategy.dataloader))
         for g in strategy.optimizer.param_groups:
             g.setdefault("lr_scale", 1.0)
@@ -113,10 +117,11 @@ class PolySchedule(SupervisedPlugin):
             strategy.optimizer, lambda step: (1.0 - min(step, total) / total) ** self.power
         )
 
-    def after_update(self, strategy, **kwargs):
+    def after_update(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
+        assert self.scheduler is not None, "an update outside a training experience"
         self.scheduler.step()
 
-    def after_training_exp(self, strategy, **kwargs):
+    def after_training_exp(self, strategy: SupervisedTemplate, **kwargs: Any) -> None:
         self.scheduler = None
 
 
@@ -127,7 +132,7 @@ class Urma(RecipeTemplate):
     against the ground truth in evaluation. ``epoch_losses``: the mean loss terms per epoch of
     the last experience."""
 
-    def __init__(self, *, aux_decoders: nn.ModuleList, urma: UrmaConfig, **kwargs):
+    def __init__(self, *, aux_decoders: nn.ModuleList, urma: UrmaConfig, **kwargs: Any):
         super().__init__(**kwargs)
         self.aux_decoders = aux_decoders.to(self.device)
         self.urma = urma
@@ -139,7 +144,7 @@ class Urma(RecipeTemplate):
         self._batches = 0
 
     # training step
-    def forward(self):
+    def forward(self) -> torch.Tensor:
         if not self.is_training:
             return self.model(self.mb_x)
         x = self.mb_x
@@ -152,10 +157,11 @@ class Urma(RecipeTemplate):
         self.mb_main_low = self.model.decode(features, None)
         return upsample_logits(self.mb_main_low, x.shape[-2:])
 
-    def criterion(self):
+    def criterion(self) -> torch.Tensor:
         if not self.is_training:  # evaluation experiences carry ground truth
             return plain_criterion(self)(self.mb_output, self.mb_y)
         u = self.urma
+        assert self.mb_main_low is not None  # set by the training forward
         terms = urma_loss_terms(self.mb_output, self.mb_main_low, self.mb_aux, u.confident_top)
         self.loss_terms = {k: v.detach() for k, v in terms.items()}
         loss = terms["ce"] + u.lambda_ent * terms["entropy"] + u.lambda_unc * terms["uncertainty"]
@@ -163,32 +169,33 @@ class Urma(RecipeTemplate):
         return loss
 
     # hooks
-    def _before_training_exp(self, **kwargs):
+    def _before_training_exp(self, **kwargs: Any) -> None:
         self.epoch_losses = []
         self.aux_decoders.to(self.device).train()
         super()._before_training_exp(**kwargs)
 
-    def _before_training_epoch(self, **kwargs):
+    def _before_training_epoch(self, **kwargs: Any) -> None:
         self._sums.clear()
         self._batches = 0
         super()._before_training_epoch(**kwargs)
 
-    def _after_training_iteration(self, **kwargs):
+    def _after_training_iteration(self, **kwargs: Any) -> None:
         for k, v in self.loss_terms.items():
             self._sums[k] = self._sums[k] + v if k in self._sums else v
         self._batches += 1
         super()._after_training_iteration(**kwargs)
 
-    def _after_training_epoch(self, **kwargs):
+    def _after_training_epoch(self, **kwargs: Any) -> None:
         n = max(1, self._batches)  # one host sync per epoch, not per step
         self.epoch_losses.append({k: float(v) / n for k, v in self._sums.items()})
         super()._after_training_epoch(**kwargs)
 
 
-def make_urma(model, ctx: StrategyContext) -> Urma:
+def make_urma(model: nn.Module, ctx: StrategyContext) -> Urma:
     """URMA with ``adapt.urma`` settings, the shared augmentation and the run's plugins."""
     u, a = ctx.adapt.urma, ctx.adapt
-    heads = nn.ModuleList(copy.deepcopy(model.classifier) for _ in range(u.aux_decoders))
+    heads = nn.ModuleList(copy.deepcopy(model.get_submodule("classifier"))
+                          for _ in range(u.aux_decoders))
     optimizer = sgd(
         [{"params": model.parameters(), "lr_scale": 1.0},
          {"params": heads.parameters(), "lr_scale": u.aux_lr_mult}],

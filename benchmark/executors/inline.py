@@ -38,7 +38,7 @@ class InlineExecutor:
     def __enter__(self) -> InlineExecutor:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.queue.clear()
 
     def prepare(self, seconds: dict[str, float]) -> list[Path]:

@@ -15,6 +15,7 @@ import multiprocessing
 import os
 import signal
 import threading
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -69,7 +70,7 @@ def job_in_worker(task: JobTask) -> JobResult:
 
 # -- in the driver -----------------------------------------------------------------------------
 @contextlib.contextmanager
-def _worker_environment():
+def _worker_environment() -> Iterator[None]:
     """The workers are spawned (when a job is submitted) with :data:`WORKER_ENV`; this process's
     own progress bar is made already."""
     before = {k: os.environ.get(k) for k in WORKER_ENV}
@@ -102,7 +103,7 @@ class LocalExecutor:
     def __enter__(self) -> LocalExecutor:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         if self.pool is not None:
             self.pool.shutdown()
         self._env.close()

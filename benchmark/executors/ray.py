@@ -19,6 +19,8 @@ import signal
 import socket
 import threading
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlparse
 
 from scenecl.benchmark.config import Config
@@ -31,6 +33,9 @@ from scenecl.benchmark.pipeline.job import Job, JobResult
 from scenecl.benchmark.pipeline.prepare import prepare_run
 from scenecl.benchmark.runtime.device import configure_threads, resolve_device
 from scenecl.benchmark.tracking.provenance import machine
+
+if TYPE_CHECKING:
+    from ray import ObjectRef
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +62,7 @@ def check_address(address: str | None, timeout: float) -> None:
             "--ray-address (executor.address); executor.wait_timeout_s sets the wait") from None
 
 
-def import_ray():
+def import_ray() -> ModuleType:
     try:
         import ray
     except ImportError:
@@ -125,7 +130,7 @@ def pinned(nodes: list[dict]) -> dict:
     return {n["NodeID"]: NodeAffinitySchedulingStrategy(n["NodeID"], soft=False) for n in nodes}
 
 
-def check_storage(ray, nodes: list[dict], roots: list[Path]) -> None:
+def check_storage(ray: ModuleType, nodes: list[dict], roots: list[Path]) -> None:
     """A task on each node writes a token under every root; the driver must read each back."""
     for root in roots:
         root.mkdir(parents=True, exist_ok=True)
@@ -216,7 +221,7 @@ class RayExecutor:
             raise
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         if self.owns_connection:
             self.ray.shutdown()
             self.owns_connection = False
@@ -282,7 +287,7 @@ class RayExecutor:
             self.ray.cancel(ref, force=True)
         self.running.clear()
 
-    def _get(self, ref, what: str):
+    def _get(self, ref: ObjectRef, what: str) -> Any:
         """A task's value; its JobError or UserError as itself; a task that died as a
         :class:`WorkerLostError`."""
         from ray.exceptions import RayError, RayTaskError

@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from scenecl.benchmark.data.frames import SceneFrames
 from scenecl.strategies.base import CostMeter, StrategyContext
 from scenecl.strategies.selection import BestEpochSelection, cpu_state
 from scenecl.strategies.spec import LAST, ORACLE_BEST_EPOCH, StrategySpec
+
+if TYPE_CHECKING:
+    from avalanche.benchmarks.scenarios.dataset_scenario import DatasetExperience
+    from avalanche.training.templates import SupervisedTemplate
+    from torch import nn
 
 
 @dataclass
@@ -19,8 +26,9 @@ class Adapted:
     epoch_scores: list[dict] = field(default_factory=list)  # oracle selection: per epoch
 
 
-def adapt(model, experience, spec: StrategySpec, ctx: StrategyContext,
-          oracle_frames: SceneFrames | None = None, instrument=None) -> Adapted:
+def adapt(model: nn.Module, experience: DatasetExperience, spec: StrategySpec,
+          ctx: StrategyContext, oracle_frames: SceneFrames | None = None,
+          instrument: Callable[[SupervisedTemplate], object] | None = None) -> Adapted:
     """Train ``model`` in place on ``experience`` with the strategy of ``spec``, on full batches.
 
     Every selection of the spec gets its weights: ``last``, and ``oracle-best-epoch`` (scored
@@ -42,6 +50,7 @@ def adapt(model, experience, spec: StrategySpec, ctx: StrategyContext,
     strategy.train(experience, drop_last=True)
     states = {LAST: cpu_state(model)}
     if selection is not None:
+        assert selection.best_state is not None  # every training epoch is scored
         states[ORACLE_BEST_EPOCH] = selection.best_state
     model.load_state_dict(states[spec.selections[0]])
     cost = {"grad_steps": meter.steps, "samples_seen": meter.samples,

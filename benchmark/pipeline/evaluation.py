@@ -12,6 +12,7 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +21,12 @@ from scenecl.benchmark.models.checkpoint import weights_hash
 from scenecl.benchmark.models.inference import as_inference
 from scenecl.benchmark.models.prediction import score_model
 from scenecl.benchmark.pipeline.measurement import LABELLED, PRED, PSE, Measurement
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
+
+    from scenecl.benchmark.pipeline.labelling import PseudoLabels
 
 SCORES_VERSION = "1"  # bump when prediction or scoring changes what the same network scores
 
@@ -37,9 +44,9 @@ class EvalStream:
     frames_key: str = ""
 
 
-def evaluate(model, streams: list[EvalStream], *, strategy: str, round: int, selection: str,
-             device=None, step: int = 0, cost: dict | None = None,
-             cache_dir: str | Path | None = None) -> list[Measurement]:
+def evaluate(model: nn.Module, streams: list[EvalStream], *, strategy: str, round: int,
+             selection: str, device: torch.device | None = None, step: int = 0,
+             cost: dict | None = None, cache_dir: str | Path | None = None) -> list[Measurement]:
     """Accuracy, mIoU, mean class accuracy of ``model`` (through one inference copy) on each
     stream; with ``cache_dir``, scores of the same network on the same frames are read from
     there (see the module's docstring)."""
@@ -49,7 +56,8 @@ def evaluate(model, streams: list[EvalStream], *, strategy: str, round: int, sel
     out = []
     for s in streams:
         path = (Path(cache_dir) / f"{_key(source, s)}.json"
-                if source is not None and s.frames_key else None)  # fmt: skip
+                if cache_dir is not None and source is not None and s.frames_key
+                else None)  # fmt: skip
         scores = _read_scores(path)
         if scores is None:
             if net is None:
@@ -63,7 +71,7 @@ def evaluate(model, streams: list[EvalStream], *, strategy: str, round: int, sel
     return out
 
 
-def _source(model, device) -> str:
+def _source(model: nn.Module, device: torch.device | None) -> str:
     """What besides the frames determines a network's predictions: weights, device kind,
     threads."""
     import torch
@@ -91,7 +99,7 @@ def _read_scores(path: Path | None) -> dict | None:
             for k, v in scores.items()}
 
 
-def pseudo_label_measurements(pl, *, strategy: str, round: int, scene: str,
+def pseudo_label_measurements(pl: PseudoLabels, *, strategy: str, round: int, scene: str,
                               cost: dict | None = None) -> list[Measurement]:
     """The scores of pseudo-labels against ground truth, on the test and adaptation frames,
     with their diagnostics (those of the split, and of the map); for a network's labelling

@@ -40,8 +40,8 @@ def segmentation_dataset(
     )
 
 
-def scene_experience(images, labels, scene: str, stream: str = "train",
-                     **info) -> DatasetExperience:
+def scene_experience(images: np.ndarray, labels: np.ndarray, scene: str, stream: str = "train",
+                     **info: object) -> DatasetExperience:
     """One scene's frames as an Avalanche experience, in a one-experience stream of its own
     (Avalanche's templates read ``origin_stream``); a scenario's stream resets it."""
     exp = DatasetExperience(dataset=segmentation_dataset(images, labels))

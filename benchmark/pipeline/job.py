@@ -21,6 +21,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import Dataset
 
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.cache import merge_issues
@@ -144,7 +147,7 @@ class JobEnv:
     """What a process lends its jobs: the device, the frames (memoised, read-only), and the
     Avalanche loggers of the job's MLflow run (none: no tracking)."""
 
-    device: object
+    device: torch.device
     frames: FrameStore
     loggers: list = field(default_factory=list)  # Avalanche loggers of the job's MLflow run
 
@@ -181,7 +184,8 @@ def scores_cache(cfg: Config) -> Path:
     return project_path(cfg.data.cache_dir) / "scores"
 
 
-def label_with(cfg: Config, frames: SceneFrames, model, device) -> PseudoLabels:
+def label_with(cfg: Config, frames: SceneFrames, model: nn.Module | None,
+               device: torch.device) -> PseudoLabels:
     """Pseudo-labels of the scene fused from ``model``'s predictions (``model=None``: from
     ground truth)."""
 
@@ -193,8 +197,8 @@ def label_with(cfg: Config, frames: SceneFrames, model, device) -> PseudoLabels:
                        weights_hash(model))
 
 
-def training_labels(cfg: Config, spec: StrategySpec, frames: SceneFrames, model,
-                    device) -> PseudoLabels | None:
+def training_labels(cfg: Config, spec: StrategySpec, frames: SceneFrames, model: nn.Module,
+                    device: torch.device) -> PseudoLabels | None:
     """The pseudo-labels a job trains on (:attr:`StrategySpec.targets`): fused from the network
     it starts from, or from ground truth (GT-Pse); None: it trains on ground truth itself."""
     if spec.targets == "ground_truth":
@@ -219,9 +223,9 @@ def run_job(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
     return result
 
 
-def _load(cfg: Config, path: Path, device):
+def _load(cfg: Config, path: Path, device: torch.device) -> nn.Module:
 
-    model, _ = model_from_checkpoint(path, device, cfg.model, tuple(cfg.data.image_size))
+    model, _ = model_from_checkpoint(path, device, cfg.model, cfg.data.image_size)
     return model
 
 
@@ -288,10 +292,11 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
         ms += evaluate(model, eval_streams(cfg, job, env), strategy=job.strategy,
                        round=job.round, selection=selection, device=env.device, step=step,
                        cost=cost, cache_dir=scores_cache(cfg))
-    save_checkpoint(outputs.checkpoint, model, cfg.model, tuple(cfg.data.image_size),
+    save_checkpoint(outputs.checkpoint, model, cfg.model, cfg.data.image_size,
                     config=cfg.to_dict(), epoch=job.round,
                     metrics={m.stream: m.scores["accuracy"] for m in ms})
     if job.round > 1:  # round 1: the reference job's. After the networks' rows: the runner
+        assert pl is not None  # later rounds (map_rounds) train on a map's labels
         ms += pseudo_label_measurements(  # reads a job's cost from its first network row
             pl, strategy=job.strategy, round=job.round - 1, scene=job.scene)
     kept = keep_scene_memory(cfg, job, spec, frames, targets, outputs.scene_memory)
@@ -305,8 +310,9 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
                                                          env.device))
 
 
-def _figures(job: Job, spec: StrategySpec, frames: SceneFrames, model, start: PseudoLabels,
-             final: PseudoLabels | None, device) -> dict:
+def _figures(job: Job, spec: StrategySpec, frames: SceneFrames, model: nn.Module,
+             start: PseudoLabels | None, final: PseudoLabels | None,
+             device: torch.device) -> dict:
     """The figures' data of an adaptation job: the map fused from the round-1 network's
     predictions (consistency), and the primary strategy's round-1 predictions (qualitative)."""
 
@@ -321,7 +327,8 @@ def _figures(job: Job, spec: StrategySpec, frames: SceneFrames, model, start: Ps
     return figures
 
 
-def _context(cfg: Config, job: Job, env: JobEnv, memory, pretrain_data):
+def _context(cfg: Config, job: Job, env: JobEnv, memory: Dataset | None,
+             pretrain_data: Dataset) -> StrategyContext:
 
     return StrategyContext(cfg=cfg, device=env.device, seed=job.seed_value,
                            evaluator=default_evaluator(env.loggers), memory=memory,
@@ -329,7 +336,7 @@ def _context(cfg: Config, job: Job, env: JobEnv, memory, pretrain_data):
 
 
 # -- replay memory ---------------------------------------------------------------------------
-def pretrain_memory(cfg: Config, env: JobEnv):
+def pretrain_memory(cfg: Config, env: JobEnv) -> tuple[Dataset, int]:
     """N_M pre-training frames with ground truth, the same in every job of a run: the replay
     memory, and the data that primes regularisers (LwF, EWC) with the pre-training task."""
 
@@ -339,7 +346,8 @@ def pretrain_memory(cfg: Config, env: JobEnv):
     return segmentation_dataset(images, labels), images.nbytes + labels.nbytes
 
 
-def replay_memory(cfg: Config, inputs: JobInputs, memory, nbytes: int):
+def replay_memory(cfg: Config, inputs: JobInputs, memory: Dataset,
+                  nbytes: int) -> tuple[Dataset, int]:
     """The pre-training ``memory`` (of ``nbytes``) plus, in the sequential protocol, up to
     ``replay.scene_memory_size`` pseudo-labelled samples kept by earlier scenes' jobs."""
     from avalanche.benchmarks.utils import concat_datasets

@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -103,7 +104,7 @@ def _score(pred: np.ndarray, gt: np.ndarray, what: str) -> dict:
     return cm.compute(what=what)
 
 
-def _share(part, whole) -> float | None:
+def _share(part: float | np.integer, whole: float | np.integer) -> float | None:
     return float(part) / float(whole) if whole else None
 
 
@@ -151,7 +152,8 @@ def _diagnostics(frames: SceneFrames, pseudo: dict, pred: dict | None, mapped: d
     return out
 
 
-def cache_key(frames: SceneFrames, source: str, mapping: MappingConfig, size) -> str:
+def cache_key(frames: SceneFrames, source: str, mapping: MappingConfig,
+              size: tuple[int, ...]) -> str:
     """Label source, the frames' files (their content: regenerated data in the same place is
     other data), mapping config and size."""
     blob = json.dumps([
@@ -199,17 +201,19 @@ def _cached_labels(path: Path, scene: str, source: str) -> PseudoLabels | None:
     return PseudoLabels(scene, source, **arrays, **meta)
 
 
-def _label_scene(frames: SceneFrames, predict, mapping: MappingConfig, path: Path, source: str,
-                 size) -> PseudoLabels:
+def _label_scene(frames: SceneFrames, predict: Callable[[np.ndarray], np.ndarray] | None,
+                 mapping: MappingConfig, path: Path, source: str,
+                 size: tuple[int, ...]) -> PseudoLabels:
     gt_mode = predict is None
-    fused = frames.adapt.labels if gt_mode else predict(frames.adapt.images)
-    test_pred = None if gt_mode else predict(frames.test.images)
+    fused = frames.adapt.labels if predict is None else predict(frames.adapt.images)
+    test_pred = None if predict is None else predict(frames.test.images)
     fallback = "ignore" if gt_mode else mapping.fallback
     adapt = np.zeros_like(frames.adapt.labels)
     test = np.zeros_like(frames.test.labels)
     confidence = np.zeros(adapt.shape, np.float16)
     voxel_confidence = []
-    summary = {"sequences": {}, "voxels": 0, "map_bytes": 0, "frames_integrated": 0}
+    summary: dict[str, Any] = {"sequences": {}, "voxels": 0, "map_bytes": 0,
+                               "frames_integrated": 0}
     mapped = {"adapt": np.zeros(2, np.int64), "test": np.zeros(2, np.int64)}  # mapped_pixels
     views = {"voxels": 0, "majority": 0.0, "multi_view": 0}  # sums over the maps' voxels
     for seq in sorted({r.scene_dir for r in frames.adapt.refs}):

@@ -67,7 +67,7 @@ class Measurement:
     cost: dict = field(default_factory=dict)
     step: int = 0
 
-    def row(self, **context) -> dict:
+    def row(self, **context: object) -> dict:
         """The metrics.csv row; ``context``: run, protocol, job (its id), seed, scene."""
         d = asdict(self)
         scores, cost = d.pop("scores"), d.pop("cost")

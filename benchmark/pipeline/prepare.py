@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from scenecl.benchmark.config import Config
@@ -31,7 +32,7 @@ def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> list[Pa
 
 
 @contextlib.contextmanager
-def timed(seconds: dict[str, float], stage: str):
+def timed(seconds: dict[str, float], stage: str) -> Iterator[None]:
     """Put the block's wall time in ``seconds[stage]`` (a stage of the run)."""
     start = time.perf_counter()
     try:

@@ -13,10 +13,13 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 from torch.utils.data import DataLoader
 
 from scenecl.benchmark.config import Config
@@ -41,10 +44,11 @@ from scenecl.benchmark.models.pretrained import for_seed, pretrain_key, pretrain
 from scenecl.benchmark.models.registry import build_model
 from scenecl.benchmark.runtime.device import configure_threads, resolve_device, seed_everything
 from scenecl.benchmark.runtime.progress import Progress
-from scenecl.benchmark.runtime.stage_clock import NO_CLOCK
+from scenecl.benchmark.runtime.stage_clock import NO_CLOCK, Clock
 from scenecl.benchmark.tracking import tracker as tracking
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 EVAL_BATCH = 16
 SHOW_LOSS_EVERY = 25  # steps between the progress bar's loss readings
@@ -81,7 +85,7 @@ class PretrainRun:
         self.run_id = run_id
         log.info("MLflow: %s run %s", self.uri, run_id)
 
-    def _call(self, what: str, fn, *args):
+    def _call(self, what: str, fn: Callable[..., T], *args: Any) -> T:
         return tracking.retried(self.uri, what, fn, *args)
 
     def _resume(self, run_id: str) -> bool:
@@ -140,28 +144,31 @@ def load_pool(cfg: Config) -> tuple[FrameArrays, FrameArrays]:
     """(train, test) frames of the pre-training pool at the training resolution."""
     train_refs, test_refs = pretrain_split(cfg)
     reader = open_reader(cfg)
-    args = (tuple(cfg.data.image_size), project_path(cfg.data.cache_dir), cfg.data.on_bad_frame)
+    args = (cfg.data.image_size, project_path(cfg.data.cache_dir), cfg.data.on_bad_frame)
     return (load_frames(reader, train_refs, *args, desc="pre-training frames"),
             load_frames(reader, test_refs, *args, desc="pre-training test frames"))
 
 
-def segmentation_loss(model, images, targets, aux: bool, aux_weight: float) -> torch.Tensor:
+def segmentation_loss(model: nn.Module, images: torch.Tensor, targets: torch.Tensor, aux: bool,
+                      aux_weight: float) -> torch.Tensor:
     if not aux:
         return F.cross_entropy(model(images), targets, ignore_index=IGNORE_INDEX)
-    logits, aux_logits = model.forward_with_aux(images)
+    logits, aux_logits = model.forward_with_aux(images)  # type: ignore[operator]  # aux head
     loss = F.cross_entropy(logits, targets, ignore_index=IGNORE_INDEX)
     for a in aux_logits:
         loss = loss + aux_weight * F.cross_entropy(a, targets, ignore_index=IGNORE_INDEX)
     return loss
 
 
-def source_test_scores(model, frames: FrameArrays, device) -> dict:
+def source_test_scores(model: nn.Module, frames: FrameArrays, device: torch.device) -> dict:
     return score_model(inference_copy(model), frames.images, frames.labels, EVAL_BATCH,
                        device).compute()
 
 
-def train_epoch(model, loader, optimizer, cfg: Config, gen, device, first_step: int,
-                total_steps: int, desc: str, clock=NO_CLOCK) -> tuple[float, float]:
+def train_epoch(model: nn.Module, loader: DataLoader, optimizer: torch.optim.Optimizer,
+                cfg: Config, gen: torch.Generator, device: torch.device, first_step: int,
+                total_steps: int, desc: str,
+                clock: Clock = NO_CLOCK) -> tuple[float, float]:
     """One pass over ``loader`` with per-step poly lr; returns (mean loss, last lr). ``clock``:
     a :class:`~scenecl.benchmark.runtime.stage_clock.StageClock` to time its stages."""
     pc = cfg.pretrain
@@ -194,14 +201,15 @@ def train_epoch(model, loader, optimizer, cfg: Config, gen, device, first_step: 
     return float(loss_sum) / max(1, steps), lr
 
 
-def pretrain_optimizer(model, cfg: Config) -> torch.optim.Optimizer:
+def pretrain_optimizer(model: nn.Module, cfg: Config) -> torch.optim.Optimizer:
     pc = cfg.pretrain
     # foreach: one fused update over all tensors (~1.5x faster step on CPU, CUDA's default)
     return torch.optim.Adam(model.parameters(), lr=pc.lr, weight_decay=pc.weight_decay,
                             foreach=True)
 
 
-def pretrain_loader(frames: FrameArrays, cfg: Config, gen, device) -> DataLoader:
+def pretrain_loader(frames: FrameArrays, cfg: Config, gen: torch.Generator,
+                    device: torch.device) -> DataLoader:
     pc = cfg.pretrain
     # drop the last partial batch (a batch of 1 breaks batch norm) unless it is the only one
     return DataLoader(
@@ -222,7 +230,7 @@ def train(cfg: Config, out: Path, tracking_uri: str | None = None) -> Path:
     if len(train_set) == 0 or len(test_set) == 0:
         raise UserError(f"pre-training pool under {project_path(cfg.data.root)} has "
                         f"{len(train_set)} train / {len(test_set)} test frames; need both")
-    size = tuple(cfg.data.image_size)
+    size = cfg.data.image_size
     key = pretrain_key(cfg)
 
     gen = seed_everything(pc.seed)

@@ -77,3 +77,4 @@ class _NoClock:
 
 
 NO_CLOCK = _NoClock()
+Clock = StageClock | _NoClock  # what a loop takes to time its stages

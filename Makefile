@@ -7,9 +7,10 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.scenecl-installed
 DOCS_STAMP := $(VENV)/.scenecl-docs-installed
-# mkdocstrings finds the package as a folder named scenecl and reads every file under it; the
-# repository root (the package) also holds .venv and the data, so it gets a folder of links to
-# the package's sources: __init__.py and the top-level sub-packages that setup.cfg lists
+# mkdocstrings and mypy find the package as a folder named scenecl and read every file under it;
+# the repository root (the package, whatever the clone's folder is named) also holds .venv, the
+# data and the tests, so it gets a folder of links to the package's sources: __init__.py and the
+# top-level sub-packages that setup.cfg lists
 DOCS_SRC := build/docs-src/scenecl
 SUBPACKAGES = $(shell sed -n 's/^ *scenecl\.\([a-z_]*\)$$/\1/p' setup.cfg)
 CONFIG ?= configs/synthetic.yaml
@@ -65,10 +66,12 @@ calibration: setup
 test: setup
 	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile --no-loadscope-reorder
 
-# the code's lint and its import layers (setup.cfg's [importlinter] contract)
-lint: setup
+# the code's lint, its import layers (setup.cfg's [importlinter] contract) and its types
+# (setup.cfg's [mypy]: the package through its links, not the tests)
+lint: setup docs-src
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports --no-cache
+	MYPYPATH=$(dir $(DOCS_SRC)) $(BIN)/mypy -p scenecl
 
 $(DOCS_STAMP): $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[docs]'

@@ -31,7 +31,7 @@ import numpy as np
 from PIL import Image
 
 from scenecl.benchmark.data.generated import read_stats
-from scenecl.benchmark.data.reader import SceneReader
+from scenecl.benchmark.data.reader import RGBDSequence, SceneReader
 from scenecl.benchmark.errors import BadFrameError, UserError
 from scenecl.benchmark.home import project_path
 from scenecl.mapping.nyu40 import NUM_CLASSES
@@ -547,10 +547,10 @@ class ScanNetReader(SceneReader):
         scenes (they carry the synthetic domain shift; generated data reads as ScanNet too)."""
         return [s for s in list_scenes(self.root) if not self._generated_for_adaptation(s)]
 
-    def sequences(self, scene: str) -> list[ScanNetScene]:
-        return scene_sequences(self.root, scene)
+    def sequences(self, scene: str) -> list[RGBDSequence]:
+        return list(scene_sequences(self.root, scene))
 
-    def sequence(self, id: str) -> ScanNetScene:
+    def sequence(self, id: str) -> RGBDSequence:
         return self._open(id)
 
     def _generated_for_adaptation(self, scene: str) -> bool:

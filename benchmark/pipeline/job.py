@@ -316,7 +316,7 @@ def _figures(job: Job, spec: StrategySpec, frames: SceneFrames, model: nn.Module
     """The figures' data of an adaptation job: the map fused from the round-1 network's
     predictions (consistency), and the primary strategy's round-1 predictions (qualitative)."""
 
-    figures = {}
+    figures: dict[str, dict[str, np.ndarray]] = {}
     idx = figure_frames(frames)
     round1 = start if job.round == 2 else final if job.round == 1 else None
     if round1 is not None:

@@ -153,9 +153,10 @@ def _diagnostics(frames: SceneFrames, pseudo: dict, pred: dict | None, mapped: d
 
 
 def cache_key(frames: SceneFrames, source: str, mapping: MappingConfig,
-              size: tuple[int, ...]) -> str:
+              size: tuple[int, int]) -> str:
     """Label source, the frames' files (their content: regenerated data in the same place is
     other data), mapping config and size."""
+    assert frames.reader is not None  # label_scene's check
     blob = json.dumps([
         source, frames.scene,
         fingerprint(frames.reader, frames.adapt.refs + frames.test.refs, tuple(size)),
@@ -178,7 +179,10 @@ def label_scene(
 
     ``source`` names the label source (the network's weights hash) in the cache key: the result
     is cached in ``cache_dir`` by (source, frames, mapping config, size)."""
-    size = frames.adapt.images.shape[1:3]
+    if frames.reader is None:
+        raise ValueError(f"scene {frames.scene}: frames made in memory have no reader to map")
+    h, w = frames.adapt.images.shape[1:3]
+    size = (h, w)
     path = Path(cache_dir) / f"{frames.scene}-{cache_key(frames, source, mapping, size)}.npz"
     cached = _cached_labels(path, frames.scene, source)
     if cached is not None:
@@ -203,7 +207,8 @@ def _cached_labels(path: Path, scene: str, source: str) -> PseudoLabels | None:
 
 def _label_scene(frames: SceneFrames, predict: Callable[[np.ndarray], np.ndarray] | None,
                  mapping: MappingConfig, path: Path, source: str,
-                 size: tuple[int, ...]) -> PseudoLabels:
+                 size: tuple[int, int]) -> PseudoLabels:
+    assert frames.reader is not None  # label_scene's check
     gt_mode = predict is None
     fused = frames.adapt.labels if predict is None else predict(frames.adapt.images)
     test_pred = None if predict is None else predict(frames.test.images)

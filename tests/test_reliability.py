@@ -311,10 +311,11 @@ def frames_writer(path):
     from scenecl.benchmark.data.cache import _decode_all
 
     with pytest.MonkeyPatch.context() as mp:  # decoded frames, written as a cache entry
-        mp.setattr("scenecl.benchmark.data.cache._decode", lambda ref, size: (
+        mp.setattr("scenecl.benchmark.data.cache._decode", lambda reader, ref, size: (
             np.ones((*size, 3), np.uint8), np.ones(size, np.uint8), np.eye(4)))
-        mp.setattr("scenecl.benchmark.data.cache._issues", lambda refs, ok, desc: ({}, []))
-        _decode_all([None] * 40, (120, 160), path, "error", "frames")
+        mp.setattr("scenecl.benchmark.data.cache._issues",
+                   lambda reader, refs, ok, desc: ({}, []))
+        _decode_all(None, [None] * 40, (120, 160), path, "error", "frames")
 
 
 @pytest.mark.parametrize("writer, name", [(checkpoint_writer, "model.pt"),

@@ -8,6 +8,7 @@ from pathlib import Path
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import load_config
 from scenecl.benchmark.data.cache import fingerprint
+from scenecl.benchmark.data.reader import open_reader
 from scenecl.benchmark.data.splits import (
     FrameRef,
     _checksum,
@@ -71,9 +72,10 @@ def test_caches_made_from_the_checkout_are_found_again(smoke_root, tmp_path, mon
     adapt, test = adaptation_split(cfg, "scene0000")
     assert all(Path(r.scene_dir).is_relative_to(home / "data" / "smoke") for r in adapt)
     as_before = [FrameRef(str(Path(r.scene_dir).relative_to(home)), r.name) for r in adapt]
-    key = fingerprint(adapt, (64, 96))
+    reader = open_reader(cfg)
+    key = fingerprint(reader, adapt, (64, 96))
     monkeypatch.chdir(home)  # where those relative paths were read from
-    assert fingerprint(as_before, (64, 96)) == key
+    assert fingerprint(reader, as_before, (64, 96)) == key
     monkeypatch.chdir(tmp_path)
 
     # a manifest as written when paths resolved against the current folder

@@ -1,6 +1,8 @@
 """``mapping.backend``: the built-in TSDF and a backend of one's own through the ``LabelMapper``
 protocol, and the one-line errors for a name that does not resolve, before any work."""
 
+import sys
+
 import numpy as np
 import pytest
 from test_bad_data import cli, make_scene, one_line_error
@@ -17,7 +19,10 @@ def nearest_frame(tmp_path, monkeypatch):
     """The docs' nearest-frame backend, importable as :data:`NEAREST`."""
     package(tmp_path, "mapping", docs_block("extending/mapping.md", "docs-mapper"))
     monkeypatch.syspath_prepend(str(tmp_path))
-    return NEAREST
+    yield NEAREST
+    # other tests make a package mylab of their own, in other folders
+    for name in [m for m in sys.modules if m == "mylab" or m.startswith("mylab.")]:
+        del sys.modules[name]
 
 
 def test_the_tsdf_is_the_default_and_a_label_mapper_with_evidence_and_mesh():

@@ -34,46 +34,32 @@ class RGBDSequence(Protocol):
     :class:`~scenecl.benchmark.data.scannet.ScanNetScene`).
 
     Frame problems raise :class:`~scenecl.benchmark.errors.BadFrameError` naming the file (they
-    stop the run, or skip the frame with ``data.on_bad_frame: skip``). Its attributes are read
-    only: plain attributes or properties both do. The last four methods have defaults: a class
-    that subclasses this protocol inherits them."""
+    stop the run, or skip the frame with ``data.on_bad_frame: skip``). The attributes may be
+    properties. The last four methods have defaults: a class that subclasses this protocol
+    inherits them."""
 
-    @property
-    def id(self) -> str:
-        """What names the sequence in the splits and the frame cache (the built-in readers: its
-        folder); :meth:`SceneReader.sequence` opens it again from this, in any process."""
-        ...
+    id: str
+    """What names the sequence in the splits and the frame cache (the built-in readers: its
+    folder); :meth:`SceneReader.sequence` opens it again from this, in any process."""
 
-    @property
-    def name(self) -> str:
-        """A short name for messages and per-sequence counts, e.g. ``scene0000_00``."""
-        ...
+    name: str
+    """A short name for messages and per-sequence counts, e.g. ``scene0000_00``."""
 
-    @property
-    def frames(self) -> list[str]:
-        """Every frame's name, in time order."""
-        ...
+    frames: list[str]
+    """Every frame's name, in time order."""
 
-    @property
-    def intrinsic_color(self) -> np.ndarray:
-        """3×3 float64 pinhole intrinsics of the colour images (and of the labels)."""
-        ...
+    intrinsic_color: np.ndarray
+    """3×3 float64 pinhole intrinsics of the colour images (and of the labels)."""
 
-    @property
-    def intrinsic_depth(self) -> np.ndarray:
-        """3×3 float64 pinhole intrinsics of the depth images."""
-        ...
+    intrinsic_depth: np.ndarray
+    """3×3 float64 pinhole intrinsics of the depth images."""
 
-    @property
-    def color_size(self) -> tuple[int, int]:
-        """(height, width) of the colour images and the labels."""
-        ...
+    color_size: tuple[int, int]
+    """(height, width) of the colour images and the labels."""
 
-    @property
-    def has_labels(self) -> bool:
-        """Whether the frames have ground-truth labels (without, :meth:`label` is not called and
-        the frames count as unlabelled)."""
-        ...
+    has_labels: bool
+    """Whether the frames have ground-truth labels (without, :meth:`label` is not called and
+    the frames count as unlabelled)."""
 
     def pose(self, name: str) -> np.ndarray | None:
         """4×4 float64 camera-to-world pose, or None where it is invalid (the frame is left

@@ -26,6 +26,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from PIL import Image
@@ -547,11 +548,13 @@ class ScanNetReader(SceneReader):
         scenes (they carry the synthetic domain shift; generated data reads as ScanNet too)."""
         return [s for s in list_scenes(self.root) if not self._generated_for_adaptation(s)]
 
+    # ScanNetScene has the protocol's attributes as properties, which mypy does not take for the
+    # protocol's plain (settable) ones
     def sequences(self, scene: str) -> list[RGBDSequence]:
-        return list(scene_sequences(self.root, scene))
+        return cast(list[RGBDSequence], scene_sequences(self.root, scene))
 
     def sequence(self, id: str) -> RGBDSequence:
-        return self._open(id)
+        return cast(RGBDSequence, self._open(id))
 
     def _generated_for_adaptation(self, scene: str) -> bool:
         stats = read_stats(self.root / "scans" / f"{scene}_00") or {}

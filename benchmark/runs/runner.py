@@ -328,6 +328,8 @@ class Runner:
             try:
                 while waiting or running:
                     self._start_ready(executor, waiting, running, failed, bar)
+                    if not running:  # the jobs left start from ones that failed
+                        continue
                     for job, outcome in executor.collect():
                         run_id, tags = running.pop(job)
                         if isinstance(outcome, WorkerLost):

@@ -12,7 +12,7 @@ DOCS_STAMP := $(VENV)/.scenecl-docs-installed
 # data and the tests, so it gets a folder of links to the package's sources: __init__.py and the
 # top-level sub-packages that setup.cfg lists
 DOCS_SRC := build/docs-src/scenecl
-SUBPACKAGES = $(shell sed -n 's/^ *scenecl\.\([a-z_]*\)$$/\1/p' setup.cfg)
+SUBPACKAGES = $(shell sed -n '/^packages =/,/^[a-z_]* =/s/^ *scenecl\.\([a-z_]*\)$$/\1/p' setup.cfg)
 CONFIG ?= configs/synthetic.yaml
 # Debian packages the stack needs at run time (open3d loads libusb-1.0).
 SYSTEM_LIBS := libusb-1.0-0

@@ -30,7 +30,7 @@ from scenecl.benchmark.executors.worker import WORKER_ENV, execute, worker_state
 from scenecl.benchmark.files import HOST
 from scenecl.benchmark.home import HOME_ENV, project_home, project_path
 from scenecl.benchmark.pipeline.job import Job, JobResult
-from scenecl.benchmark.pipeline.prepare import prepare_run
+from scenecl.benchmark.pipeline.prepare import prepare_run, timed
 from scenecl.benchmark.runtime.device import configure_threads, resolve_device
 from scenecl.benchmark.tracking.provenance import machine
 
@@ -255,7 +255,8 @@ class RayExecutor:
             **self._resources()).remote(self.cfg, self.project)
         self.running[ref] = None
         try:
-            return [Path(p) for p in self._get(ref, "prepare")]
+            with timed(seconds, "data and pre-training"):
+                return [Path(p) for p in self._get(ref, "prepare")]
         except WorkerLostError as e:
             raise JobFailedError(f"the data and pre-training task: {e.lost.error}; rerun the "
                                  "same command") from None

@@ -217,11 +217,12 @@ class Runner:
                 log.info("run %s: %d jobs, %d to do", self.run_name, len(self.jobs), len(todo))
                 self.tracker.log_config(self.results_dir / "config.yaml")
                 if todo:
-                    with timed(self.seconds, "jobs"), self._executor() as executor:
-                        # on Ray the data and pre-training are a task: their time is the jobs'
+                    with self._executor() as executor:
+                        # the data and the pre-training time themselves (on Ray: one task)
                         self.link_pretraining(executor.prepare(self.seconds))
                         self.nodes = executor.nodes()
-                        self.run_jobs(executor, todo)
+                        with timed(self.seconds, "jobs"):
+                            self.run_jobs(executor, todo)
                 else:
                     print(f"run {self.run_name}: all {len(self.jobs)} jobs finished earlier "
                           "(--force redoes)")

@@ -122,6 +122,15 @@ class LabelFiltConfig(Section):
 _OFF_UNLESS_SET = ("pose_error", "label_filt")
 
 
+def _without_defaults(section: BaseModel, dump: dict, keys: tuple[str, ...]) -> dict:
+    """``dump`` without the sub-sections ``keys`` that hold their defaults: sections added after
+    runs had been made, so those runs' config hashes stay what they were."""
+    for k in keys:
+        if getattr(section, k) == type(getattr(section, k))():
+            dump.pop(k)
+    return dump
+
+
 class SyntheticConfig(Section):
     """The embedded benchmark written in ScanNet's layout by ``scenecl generate``."""
 
@@ -153,11 +162,7 @@ class SyntheticConfig(Section):
 
     @model_serializer(mode="wrap")
     def _leave_out_what_is_off(self, handler):
-        d = handler(self)
-        for k in _OFF_UNLESS_SET:
-            if getattr(self, k) == type(getattr(self, k))():
-                d.pop(k)
-        return d
+        return _without_defaults(self, handler(self), _OFF_UNLESS_SET)
 
 
 class DataConfig(Section):
@@ -351,6 +356,34 @@ class UrmaConfig(Section):
     poly_power: float = Field(0.9, ge=0.0, description="lr = lr·(1 − step/steps)^power")
 
 
+class TentConfig(Section):
+    """TENT (Wang et al., ICLR 2021, strategies/tent.py): minimise the entropy of the predictions
+    of each arriving chunk, updating only the batch norms' affine parameters, with the chunk's
+    own batch statistics. Defaults: the paper's ImageNet setting (SGD, momentum 0.9, lr 2.5e-4,
+    one step per test batch)."""
+
+    lr: float = Field(2.5e-4, gt=0.0)
+    momentum: float = Field(0.9, ge=0.0, lt=1.0)
+    steps: int = Field(1, ge=1, description="updates per chunk (the paper: 1, episodic off)")
+
+
+class CottaConfig(Section):
+    """CoTTA (Wang et al., CVPR 2022, strategies/cotta.py): a student trained on the pseudo-labels
+    of an exponential-moving-average teacher, averaged over augmentations where the teacher is
+    unsure, and a stochastic restore of weights to the source network. Defaults: the paper's
+    CIFAR10-to-CIFAR10-C setting (Adam, lr 1e-3; EMA 0.999; restore 0.01; threshold 0.92;
+    32 augmentations)."""
+
+    lr: float = Field(1e-3, gt=0.0, description="Adam's learning rate")
+    ema: float = Field(0.999, ge=0.0, lt=1.0, description="the teacher's EMA factor alpha")
+    restore: float = Field(0.01, ge=0.0, le=1.0,
+                           description="probability that a weight returns to its source value")
+    threshold: float = Field(0.92, ge=0.0, le=1.0, description="the teacher's mean confidence on "
+                             "a frame below which its label is averaged over augmentations")
+    augmentations: int = Field(32, ge=1, description="augmented views averaged")
+    steps: int = Field(1, ge=1, description="updates per chunk (the paper: 1)")
+
+
 class AdaptConfig(Section):
     strategies: list[StrategyName] = ["finetune", "replay", "urma"]
     rounds: int | dict[str, int] = Field(
@@ -370,6 +403,8 @@ class AdaptConfig(Section):
     # the sections of the strategies that have one (StrategySpec.settings)
     replay: ReplayConfig = ReplayConfig()
     urma: UrmaConfig = UrmaConfig()
+    tent: TentConfig = TentConfig()
+    cotta: CottaConfig = CottaConfig()
     plugin_args: dict[str, dict[str, Any]] = {}
 
     _warmup_below_peak = _ordered("lr_start", "lr_max")
@@ -386,6 +421,30 @@ class AdaptConfig(Section):
     def rounds_of(self, strategy: str) -> int:
         return self.rounds if isinstance(self.rounds, int) else self.rounds.get(strategy, 1)
 
+    @model_serializer(mode="wrap")
+    def _leave_out_unused_sections(self, handler):
+        return _without_defaults(self, handler(self), ("tent", "cotta"))
+
+
+class OnlineConfig(Section):
+    """``protocol: online``: each scene's adaptation frames arrive in trajectory order, ``chunk``
+    at a time; the network predicts a chunk (scored: the prequential accuracy), the frames and
+    their predictions are fused in the scene's maps, then the strategy adapts for ``steps``
+    steps (map strategies: on the maps' pseudo-labels of the frames seen so far; test-time
+    adaptation: on the chunk). Not from the paper, which adapts offline: ``chunk``, ``steps``
+    and ``lr`` are this benchmark's choices, fixed before any online result."""
+
+    strategies: list[StrategyName] = Field(
+        ["frozen", "tent", "cotta", "finetune", "replay"], description="the strategies of an "
+        "online run (adapt.strategies are the offline protocols'): frozen (no adaptation), the "
+        "test-time adaptation baselines tent and cotta, and the map strategies")
+    chunk: int = Field(12, ge=1, description="frames per chunk (K)")
+    steps: int = Field(4, ge=1, description="SGD steps of a map strategy after each chunk")
+    lr: float = Field(0.01, gt=0.0, description="a map strategy's constant learning rate "
+                      "online (offline: the 1cycle, peak 0.05, end 1e-3)")
+    scenes: Literal["independent", "sequential"] = Field(
+        "independent", description="independent: each scene starts from the pre-trained "
+        "network; sequential: from the network the previous scene ended with")
 
 class TrackingConfig(Section):
     uri: str | None = Field(None, description="None = the project's store, <runs_dir>/mlflow.db")
@@ -428,7 +487,7 @@ class Config(Section):
     seeds: Annotated[list[Seed], AfterValidator(_no_duplicates)] = Field(
         [0], min_length=1, description="every job runs once per seed")
     device: str = "auto"
-    protocol: Literal["independent", "sequential"] = "independent"
+    protocol: Literal["independent", "sequential", "online"] = "independent"
     runs_dir: str = "runs"
     results_dir: str = "results"
     data: DataConfig = DataConfig()
@@ -437,8 +496,32 @@ class Config(Section):
     model: ModelConfig = ModelConfig()
     pretrain: PretrainConfig = PretrainConfig()
     adapt: AdaptConfig = AdaptConfig()
+    online: OnlineConfig = OnlineConfig()
     tracking: TrackingConfig = TrackingConfig()
     executor: ExecutorConfig = ExecutorConfig()
+
+    @model_serializer(mode="wrap")
+    def _leave_out_unused_sections(self, handler):
+        # online.* is no part of an offline run (a preset may hold both protocols' settings)
+        d = handler(self)
+        if self.protocol != "online":
+            d.pop("online")
+        return _without_defaults(self, d, ("online",) if "online" in d else ())
+
+    @property
+    def strategies(self) -> tuple[str, list[str]]:
+        """The key that names the run's strategies, and their names: ``online.strategies`` in
+        the online protocol, else ``adapt.strategies``."""
+        if self.protocol == "online":
+            return "online.strategies", list(self.online.strategies)
+        return "adapt.strategies", list(self.adapt.strategies)
+
+    @property
+    def chained(self) -> bool:
+        """Whether scene k starts from the network scene k−1 ended with: the sequential
+        protocol, or the online one with ``online.scenes: sequential``."""
+        return self.protocol == "sequential" or (
+            self.protocol == "online" and self.online.scenes == "sequential")
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")
@@ -527,7 +610,8 @@ def _format_error(err: ValidationError, source: str) -> str:
         else:
             got = e.get("input")
             shown = "" if isinstance(got, dict) else f" (got {got!r})"
-            problems.append(f"{key}: {e['msg'].removeprefix('Value error, ')}{shown}")
+            msg = e["msg"].removeprefix("Value error, ")
+            problems.append(f"{key}: {msg}{shown}" if parts else msg)  # a check of several keys
     return f"invalid config {source}: " + "; ".join(problems)
 
 

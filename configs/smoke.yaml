@@ -39,5 +39,9 @@ adapt:
   urma:
     epochs: 2
 
+online:                  # protocol=online: sequences of 11 adaptation frames, 3 chunks each
+  chunk: 4
+  steps: 2
+
 executor:
   workers: 1             # jobs of a few seconds: one after another here (a worker starts in ~5 s)

@@ -35,7 +35,8 @@ BUILTIN: dict[str, StrategySpec] = {
         # URMA labels itself (per-frame self-training): map rounds do not apply. The paper
         # reports its best epoch on the test frames (an oracle); its last epoch is reported too.
         StrategySpec("urma", "scenecl.strategies.urma:make_urma", label="URMA", settings="urma",
-                     map_rounds=False, selections=(ORACLE_BEST_EPOCH, LAST)),
+                     map_rounds=False, selections=(ORACLE_BEST_EPOCH, LAST),
+                     protocols=("independent", "sequential")),
         # Supervised upper bounds, one round of the fine-tuning recipe: on ground truth (GT-FT,
         # the scene's headroom) and on pseudo-labels fused from it (GT-Pse-FT, the headroom
         # left by the mapping alone, with perfect per-frame labels).
@@ -43,6 +44,15 @@ BUILTIN: dict[str, StrategySpec] = {
                      targets="ground_truth", oracle=True),
         StrategySpec("supervised_gt_pse", FINETUNE, label="GT-Pse-FT", map_rounds=False,
                      targets="gt_pseudo", oracle=True),
+        # The online protocol's baselines: no adaptation (1-Pred's prequential curve), and
+        # test-time adaptation on the arriving frames, without labels or a map.
+        StrategySpec("frozen", None, label="Frozen", map_rounds=False, targets="unlabelled",
+                     protocols=("online",)),
+        StrategySpec("tent", "scenecl.strategies.tent:make_tent", label="TENT", settings="tent",
+                     map_rounds=False, targets="unlabelled", protocols=("online",)),
+        StrategySpec("cotta", "scenecl.strategies.cotta:make_cotta", label="CoTTA",
+                     settings="cotta", map_rounds=False, targets="unlabelled",
+                     protocols=("online",)),
     )
 }
 
@@ -73,11 +83,11 @@ def resolve_all(cfg: Config) -> dict[str, StrategySpec]:
     """Every strategy of a run, resolved and validated: call before the first job runs. None
     (``adapt.strategies: []``) is a run of the reference jobs: 1-Pred, 1-Pse, GT-Pse and the
     maps' diagnostics."""
-    names = list(cfg.adapt.strategies)
+    key, names = cfg.strategies
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
-        raise ConfigError(f"adapt.strategies: {', '.join(dupes)} listed more than once")
-    specs = {n: resolve(n) for n in names}
+        raise ConfigError(f"{key}: {', '.join(dupes)} listed more than once")
+    specs = {n: resolve(n, key) for n in names}
     if isinstance(cfg.adapt.rounds, dict):  # may name strategies this run leaves out
         for n, k in cfg.adapt.rounds.items():
             spec = specs[n] if n in specs else resolve(n, key="adapt.rounds")
@@ -88,7 +98,7 @@ def resolve_all(cfg: Config) -> dict[str, StrategySpec]:
              if k not in names and AVALANCHE_PREFIX + k not in names]
     if stray:
         raise ConfigError(f"adapt.plugin_args: {', '.join(stray)} names no strategy in "
-                          f"adapt.strategies ({', '.join(names)})")
+                          f"{key} ({', '.join(names)})")
     for spec in specs.values():
-        spec.check(cfg)
+        spec.check(cfg, key)
     return specs

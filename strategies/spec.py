@@ -23,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal, get_args
 
+from scenecl.benchmark.errors import ConfigError
 from scenecl.benchmark.imports import import_attr
 
 if TYPE_CHECKING:  # this module stays light: no torch, no Avalanche
@@ -37,8 +38,10 @@ LAST = "last"
 ORACLE_BEST_EPOCH = "oracle-best-epoch"  # best epoch on the scene's test frames (the paper's URMA)
 SELECTIONS = (LAST, ORACLE_BEST_EPOCH)
 # what a job trains on: pseudo-labels fused from the network it starts from, the adaptation
-# frames' ground truth, or pseudo-labels fused from ground truth (GT-Pse)
-Targets = Literal["pseudo", "ground_truth", "gt_pseudo"]
+# frames' ground truth, pseudo-labels fused from ground truth (GT-Pse), or no labels at all
+# (test-time adaptation: the arriving frames themselves)
+Targets = Literal["pseudo", "ground_truth", "gt_pseudo", "unlabelled"]
+PROTOCOLS = ("independent", "sequential", "online")
 
 
 @dataclass(frozen=True)
@@ -58,10 +61,12 @@ class StrategySpec:
     ``oracle``: sees ground truth of the scene: an upper bound, marked in the report and kept
     out of its comparisons of methods.
     ``validate``: checks the config before any job runs (raises :class:`ConfigError`).
+    ``protocols``: the protocols it runs in (test-time adaptation: online only).
+    ``factory=None``: no adaptation at all (``frozen``).
     """
 
     name: str
-    factory: str | Callable
+    factory: str | Callable | None
     label: str
     settings: str | None = None
     map_rounds: bool = True
@@ -71,6 +76,7 @@ class StrategySpec:
     targets: Targets = "pseudo"
     oracle: bool = False
     validate: Callable[[Any], None] | None = field(default=None, compare=False)
+    protocols: tuple[str, ...] = PROTOCOLS
 
     def __post_init__(self) -> None:
         bad = [s for s in self.selections if s not in SELECTIONS]
@@ -80,18 +86,23 @@ class StrategySpec:
         if self.targets not in get_args(Targets):
             raise ValueError(f"strategy {self.name}: targets {self.targets!r}; "
                              f"one of {get_args(Targets)}")
-        fixed = self.targets != "pseudo"  # labels no network of the strategy made
+        fixed = self.targets in ("ground_truth", "gt_pseudo")  # labels no network made
         if fixed and (self.map_rounds or not self.oracle or self.primary):
             raise ValueError(f"strategy {self.name}: targets {self.targets!r} come from ground "
                              "truth: it needs map_rounds=False, oracle=True, primary=False")
 
     def rounds(self, cfg: Config) -> int:
-        """Map-labelling rounds of this strategy in a run with config ``cfg``."""
-        return cfg.adapt.rounds_of(self.name) if self.map_rounds else 1
+        """Map-labelling rounds of this strategy in a run with config ``cfg`` (online: one, the
+        map grows with the stream)."""
+        if not self.map_rounds or cfg.protocol == "online":
+            return 1
+        return cfg.adapt.rounds_of(self.name)
 
     def build(self, model: nn.Module, ctx: StrategyContext) -> SupervisedTemplate:
         """The Avalanche template that adapts ``model`` (the factory, imported now)."""
         factory = self.factory
+        if factory is None:
+            raise ValueError(f"strategy {self.name} does not adapt: it has no template")
         if isinstance(factory, str):
             factory = import_attr(factory, f"strategy {self.name}")
         return factory(model, ctx)
@@ -108,6 +119,13 @@ class StrategySpec:
             own["plugin_args"] = args
         return {"adapt": own} if own else {}
 
-    def check(self, cfg: Config) -> None:
+    @property
+    def adapts(self) -> bool:
+        return self.factory is not None
+
+    def check(self, cfg: Config, key: str = "adapt.strategies") -> None:
+        if cfg.protocol not in self.protocols:
+            raise ConfigError(f"{key}: {self.name} runs in protocol "
+                              f"{' or '.join(self.protocols)}, not {cfg.protocol}")
         if self.validate is not None:
             self.validate(cfg)

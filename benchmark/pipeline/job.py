@@ -39,6 +39,7 @@ from scenecl.benchmark.pipeline.evaluation import EvalStream, evaluate, pseudo_l
 from scenecl.benchmark.pipeline.experience import scene_experience, segmentation_dataset
 from scenecl.benchmark.pipeline.labelling import GROUND_TRUTH_SOURCE, PseudoLabels, label_scene
 from scenecl.benchmark.pipeline.measurement import GROUND_TRUTH, PRETRAINED, Measurement
+from scenecl.benchmark.pipeline.online import run_stream
 from scenecl.benchmark.runtime.device import seed_everything
 from scenecl.strategies.base import StrategyContext
 from scenecl.strategies.registry import resolve
@@ -90,7 +91,7 @@ def plan(cfg: Config, specs: dict[str, StrategySpec]) -> Plan:
     scenes = cfg.data.scenes
     for seed in cfg.seeds:
         jobs += [Job(PRETRAINED, scene, 0, seed) for scene in scenes]
-        if cfg.protocol == "independent":
+        if not cfg.chained:
             pairs = [(scene, s) for scene in scenes for s in specs]
         else:
             pairs = [(scene, s) for s in specs for scene in scenes]
@@ -106,7 +107,7 @@ def dependency(cfg: Config, specs: dict[str, StrategySpec], job: Job) -> Job | N
     if job.round > 1:
         return Job(job.strategy, job.scene, job.round - 1, job.seed)
     k = cfg.data.scenes.index(job.scene)
-    if cfg.protocol == "sequential" and k > 0:
+    if cfg.chained and k > 0:
         before = cfg.data.scenes[k - 1]
         return Job(job.strategy, before, specs[job.strategy].rounds(cfg), job.seed)
     return None
@@ -168,8 +169,7 @@ def figure_key(kind: str, strategy: str, round: int) -> str:
 def eval_streams(cfg: Config, job: Job, env: JobEnv) -> list[EvalStream]:
     """The scene's test frames (every scene's, after a sequential adaptation step: a row of the
     accuracy matrix) and the pre-training test split."""
-    sequential = cfg.protocol == "sequential" and not job.is_reference
-    scenes = cfg.data.scenes if sequential else [job.scene]
+    scenes = cfg.data.scenes if cfg.chained and not job.is_reference else [job.scene]
     streams = []
     for s in scenes:
         test = env.frames.scene(s).test
@@ -212,8 +212,12 @@ def run_job(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
 
     t0 = time.perf_counter()
     seed_everything(job.seed_value)
-    result = reference_job(cfg, job, inputs, env) if job.is_reference else \
-        adapt_scene(cfg, job, inputs, outputs, env)
+    if job.is_reference:
+        result = reference_job(cfg, job, inputs, env)
+    elif cfg.protocol == "online":
+        result = online_job(cfg, job, inputs, outputs, env)
+    else:
+        result = adapt_scene(cfg, job, inputs, outputs, env)
     frames = env.frames.scene(job.scene)
     result.data_issues = merge_issues(frames.adapt, frames.test)
     wall = round(time.perf_counter() - t0, 2)
@@ -286,7 +290,7 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
                     ctx, oracle_frames=frames)
     cost = {**adapted.cost, "memory_bytes": memory_bytes if spec.needs_memory else 0,
             "train_frames": len(frames.adapt), "test_frames": len(frames.test)}
-    step = cfg.data.scenes.index(job.scene) if cfg.protocol == "sequential" else 0
+    step = cfg.data.scenes.index(job.scene) if cfg.chained else 0
     for selection in spec.selections[::-1]:  # the saved (first) selection is evaluated last
         model.load_state_dict(adapted.states[selection])
         ms += evaluate(model, eval_streams(cfg, job, env), strategy=job.strategy,
@@ -308,6 +312,37 @@ def adapt_scene(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
     return JobResult(ms, labelled_by=pl.source if pl else None, checkpoint=outputs.checkpoint,
                      scene_memory=kept, figures=_figures(job, spec, frames, model, pl, final,
                                                          env.device))
+
+
+def online_job(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
+               env: JobEnv) -> JobResult:
+    """One scene's online stream (:mod:`scenecl.benchmark.pipeline.online`), then the final
+    network's scores on the test frames and on generalization."""
+
+    spec = resolve(job.strategy)
+    model = _load(cfg, inputs.start, env.device)
+    frames = env.frames.scene(job.scene)
+    pretrain_data, pretrain_bytes = pretrain_memory(cfg, env)
+    memory, memory_bytes = replay_memory(cfg, inputs, pretrain_data, pretrain_bytes)
+    ctx = _context(cfg, job, env, memory if spec.needs_memory else None, pretrain_data)
+    ctx.source_state = _load(cfg, inputs.pretrained, env.device).state_dict()
+    step = cfg.data.scenes.index(job.scene) if cfg.chained else 0
+    stream = run_stream(cfg, spec, model, frames, ctx, job.seed_value, step,
+                        keep_labels=_keeps_memory(cfg, job, spec))
+    cost = {**stream.cost, "memory_bytes": memory_bytes if spec.needs_memory else 0,
+            "train_frames": len(frames.adapt), "test_frames": len(frames.test)}
+    final = stream.model
+    ms = evaluate(final, eval_streams(cfg, job, env), strategy=job.strategy, round=job.round,
+                  selection=LAST, device=env.device, step=step, cost=cost,
+                  cache_dir=scores_cache(cfg))
+    ms += [Measurement(**{**asdict(m), "cost": cost}) for m in stream.measurements]
+    save_checkpoint(outputs.checkpoint, final, cfg.model, cfg.data.image_size,
+                    config=cfg.to_dict(), epoch=job.round,
+                    metrics={m.stream: m.scores["accuracy"] for m in ms})
+    kept = None
+    if stream.labels is not None:
+        kept = keep_scene_memory(cfg, job, spec, frames, stream.labels, outputs.scene_memory)
+    return JobResult(ms, labelled_by=None, checkpoint=outputs.checkpoint, scene_memory=kept)
 
 
 def _figures(job: Job, spec: StrategySpec, frames: SceneFrames, model: nn.Module,
@@ -366,15 +401,20 @@ def replay_memory(cfg: Config, inputs: JobInputs, memory: Dataset,
     return concat_datasets(parts), nbytes
 
 
+def _keeps_memory(cfg: Config, job: Job, spec: StrategySpec) -> bool:
+    """Whether the job keeps samples of its scene for the scenes adapted after it."""
+    return (cfg.chained and spec.needs_memory and cfg.adapt.replay.scene_memory_size > 0
+            and job.round == spec.rounds(cfg))
+
+
 def keep_scene_memory(cfg: Config, job: Job, spec: StrategySpec, frames: SceneFrames,
                       labels: np.ndarray, path: Path) -> Path | None:
     """Sequential replay: keep a seeded random subset of this scene's samples with the
     ``labels`` it trained on (any prefix is a random subset) for the scenes adapted later."""
 
-    slots = cfg.adapt.replay.scene_memory_size
-    if (cfg.protocol != "sequential" or not spec.needs_memory or not slots
-            or job.round != spec.rounds(cfg)):
+    if not _keeps_memory(cfg, job, spec):
         return None
+    slots = cfg.adapt.replay.scene_memory_size
     rng = np.random.default_rng(job.seed_value)
     idx = rng.permutation(len(frames.adapt))[:slots]
     save_npz_atomic(path, compressed=False, images=frames.adapt.images[idx],

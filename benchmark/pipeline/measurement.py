@@ -43,7 +43,10 @@ COLUMNS = [
 # A job's cost that depends on the machine, not on the method: timings.csv, one row per job, so
 # that metrics.csv regenerates byte for byte
 TIMINGS = ("wall_s", "peak_rss_mb")
+# the online protocol's too: per frame, the ms to predict, to fuse in the map and to adapt
+ONLINE_TIMINGS = ("predict_ms", "integrate_ms", "adapt_ms")
 TIMING_COLUMNS = ["job", *TIMINGS]
+ONLINE_TIMING_COLUMNS = [*TIMING_COLUMNS, *ONLINE_TIMINGS]
 TIMINGS_FILE = "timings.csv"
 
 
@@ -77,7 +80,8 @@ class Measurement:
     def from_row(cls, row: dict) -> Measurement:
         scores = {k: row[k] for k in SCORES if k in row}
         fields = {"strategy", "round", "kind", "selection", "stream", "eval_scene", "step"}
-        cost = {k: v for k, v in row.items() if (k in COLUMNS or k in TIMINGS)
+        cost = {k: v for k, v in row.items()
+                if (k in COLUMNS or k in TIMINGS or k in ONLINE_TIMINGS)
                 and k not in fields and k not in scores
                 and k not in ("run", "protocol", "job", "seed", "scene")}
         return cls(**{k: row[k] for k in fields}, scores=scores, cost=cost)

@@ -12,6 +12,7 @@ from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.prepare import ensure_dataset
 from scenecl.benchmark.data.splits import adaptation_split
 from scenecl.benchmark.models.pretrained import network_seeds
+from scenecl.benchmark.pipeline.online import check_chunk
 from scenecl.benchmark.pipeline.pretraining import ensure_pretrained
 from scenecl.benchmark.tracking.tracker import tracking_uri
 
@@ -24,7 +25,8 @@ def prepare_run(cfg: Config, seconds: dict[str, float] | None = None) -> list[Pa
     with timed(seconds, "data"):
         ensure_dataset(cfg)
         for scene in cfg.data.scenes:
-            adaptation_split(cfg, scene)
+            adapt, _ = adaptation_split(cfg, scene)
+            check_chunk(cfg, scene, adapt)  # online: before any pre-training or job
     with timed(seconds, "pre-training"):
         # logged in the config's store, as the pre-training has always been
         uri = tracking_uri(cfg)

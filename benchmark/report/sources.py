@@ -23,7 +23,7 @@ import yaml
 
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.home import project_path
-from scenecl.benchmark.pipeline.measurement import TIMINGS, TIMINGS_FILE
+from scenecl.benchmark.pipeline.measurement import ONLINE_TIMINGS, TIMINGS, TIMINGS_FILE
 from scenecl.benchmark.tracking.tracker import check_reachable, client
 
 if TYPE_CHECKING:
@@ -72,8 +72,9 @@ def read_metrics(metrics: Path, timings: Path | None) -> pd.DataFrame:
     if missing:
         raise UserError(f"{timings} has no column {missing[0]!r}: it is not one that "
                         "`scenecl run` wrote. Regenerate it with `scenecl run`")
-    return df.drop(columns=[c for c in TIMINGS if c in df.columns]).merge(
-        t[["job", *TIMINGS]].drop_duplicates("job"), on="job", how="left")
+    kept = [*TIMINGS, *(c for c in ONLINE_TIMINGS if c in t.columns)]
+    return df.drop(columns=[c for c in kept if c in df.columns]).merge(
+        t[["job", *kept]].drop_duplicates("job"), on="job", how="left")
 
 
 def _read_yaml(path: Path) -> dict:

@@ -46,6 +46,7 @@ from scenecl.benchmark.models.pretrained import pretrained_path
 from scenecl.benchmark.pipeline.job import Job, JobInputs, JobOutputs, JobResult, plan
 from scenecl.benchmark.pipeline.measurement import (
     COLUMNS,
+    ONLINE_TIMING_COLUMNS,
     PRED,
     TIMING_COLUMNS,
     TIMINGS_FILE,
@@ -297,7 +298,7 @@ class Runner:
         prev = self.jobs.after[job]
         memory = []
         spec = self.specs.get(job.strategy)
-        if spec is not None and spec.needs_memory and self.cfg.protocol == "sequential":
+        if spec is not None and spec.needs_memory and self.cfg.chained:
             k = self.cfg.data.scenes.index(job.scene)
             last = spec.rounds(self.cfg)
             memory = [self.memory_path(Job(job.strategy, s, last, job.seed))
@@ -544,9 +545,10 @@ class Runner:
                 timings.append(rec["rows"][0])
         path = self.results_dir / "metrics.csv"
         write_csv(path, COLUMNS, rows)
-        write_csv(self.results_dir / TIMINGS_FILE, TIMING_COLUMNS, timings)
+        write_csv(self.results_dir / TIMINGS_FILE, ONLINE_TIMING_COLUMNS
+                  if self.cfg.protocol == "online" else TIMING_COLUMNS, timings)
         log.info("wrote %d rows to %s", len(rows), path)
-        if self.cfg.protocol == "sequential":
+        if self.cfg.chained:
             write_sequential(self.cfg, self.specs, rows, self.results_dir / "sequential.csv")
         print(f"results: {path}")
         return path

@@ -67,11 +67,11 @@ def pytest_collection_modifyitems(items):
     items.sort(key=rank)  # stable: tests keep their order within a file
 
 
-def smoke_config(root, cache, out):
+def smoke_config(root, cache, out, *overrides):
     """The smoke config on the shared dataset and caches, with its outputs under ``out``."""
     return load_config("configs/smoke.yaml", [f"data.root={root}", f"data.cache_dir={cache}",
                                               f"runs_dir={out / 'runs'}",
-                                              f"results_dir={out / 'results'}"])
+                                              f"results_dir={out / 'results'}", *overrides])
 
 
 @pytest.fixture
@@ -101,3 +101,20 @@ def smoke_grid(smoke_root, smoke_cache, tmp_path_factory):
             finally:
                 torch.set_num_threads(threads)
     return cfg, metrics
+
+
+@pytest.fixture(scope="session")
+def smoke_online(smoke_root, smoke_cache, tmp_path_factory):
+    """The smoke preset's online protocol (``protocol=online``: every online strategy on both
+    scenes), run once per session: its config and ``metrics.csv``. Tests do not change it."""
+    from scenecl.benchmark.runs.runner import Runner
+    from scenecl.benchmark.tracking.tracker import default_tracking_uri
+
+    out = shared_dir(tmp_path_factory, "smoke-online")
+    cfg = smoke_config(smoke_root, smoke_cache, out, "protocol=online")
+    metrics = Path(cfg.results_dir) / "smoke" / "metrics.csv"
+    with file_lock(out):
+        if not metrics.is_file():
+            Runner(cfg, "smoke", default_tracking_uri(cfg.runs_dir)).run()
+    return cfg, metrics
+

@@ -132,7 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--pred", help="folder of uint8 NYU40 PNGs named like the frames")
     src.add_argument("--checkpoint", help="network checkpoint to run on the scene")
-    p.add_argument("--scene", required=True, help="ScanNet scene folder <root>/scans/<scene>")
+    p.add_argument("--scene", required=True, help="ScanNet scene folder <root>/scans/<scene>; "
+                   "with --split, a benchmark scene id (scene0000)")
+    p.add_argument("--split", choices=["adapt", "test"], help="with --checkpoint: the config's "
+                   "adaptation or test frames of the scene, at its training resolution, as a run "
+                   "scores them (the online protocol's stream is the adapt split)")
     p.add_argument("--ignore-undefined", action="store_true", help="skip pixels predicted 0")
     p.add_argument("--json", action="store_true", help="write the scores as JSON to stdout")
     _config_args(p)

@@ -19,15 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
-from scenecl.benchmark.config import load_config
+from scenecl.benchmark.config import Config, load_config
 from scenecl.benchmark.data.cache import resize_image
+from scenecl.benchmark.data.frames import FrameStore
 from scenecl.benchmark.data.predictions import read_prediction
 from scenecl.benchmark.data.scannet import ScanNetScene
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.metrics.confusion import ConfusionMatrix
 from scenecl.benchmark.models.checkpoint import model_from_checkpoint
 from scenecl.benchmark.models.inference import inference_copy
-from scenecl.benchmark.models.prediction import predict
+from scenecl.benchmark.models.prediction import predict, score_model
 from scenecl.benchmark.runtime.device import configure_threads, resolve_device
 from scenecl.benchmark.runtime.progress import Progress
 from scenecl.mapping.camera import resize_labels
@@ -131,7 +132,31 @@ def _nothing_labelled(scene: ScanNetScene, what: str, n: int) -> str:
             f"has no labelled pixel ({because})")
 
 
+def score_split(ckpt_path: str | Path, cfg: Config, scene: str,
+                split: str) -> tuple[ConfusionMatrix, int]:
+    """(confusion matrix, frames) of a checkpoint's network on a benchmark scene's ``adapt`` or
+    ``test`` frames, at the config's training resolution: the frames and the scoring of a run."""
+    if scene not in cfg.data.scenes:
+        raise UserError(f"--scene {scene}: not a scene of the config (data.scenes: "
+                        f"{', '.join(cfg.data.scenes)})")
+    configure_threads()
+    model, _ = model_from_checkpoint(ckpt_path, resolve_device(cfg.device))
+    frames = getattr(FrameStore(cfg).scene(scene), split)
+    return score_model(model, frames.images, frames.labels), len(frames)
+
+
 def cli(args) -> int:
+    if args.split:
+        if not args.checkpoint:
+            raise UserError("--split scores a network: give --checkpoint, not --pred")
+        cfg = load_config(args.config, args.overrides)
+        cm, n = score_split(args.checkpoint, cfg, args.scene, args.split)
+        scores = cm.compute(ignore_undefined=args.ignore_undefined,
+                            what=f"{args.checkpoint} on the {args.split} frames of {args.scene}")
+        scores["frames"] = n
+        _print(args, scores, f"{args.checkpoint} on the {args.split} frames of {args.scene} "
+               f"({n} frames)")
+        return 0
     scene = _labelled_scene(args.scene)
     if args.pred:
         cm, n = score_prediction_dir(args.pred, scene)
@@ -150,8 +175,9 @@ def cli(args) -> int:
     scores = cm.compute(ignore_undefined=args.ignore_undefined, what=what)
     scores["frames"] = n
     scores["data_issues"] = issues
-    if args.json:
-        print(json.dumps(scores, indent=1))
-    else:
-        print(format_table(scores, f"{source} on {args.scene} ({n} frames)"))
+    _print(args, scores, f"{source} on {args.scene} ({n} frames)")
     return 0
+
+
+def _print(args, scores: dict, title: str) -> None:
+    print(json.dumps(scores, indent=1) if args.json else format_table(scores, title))

@@ -17,7 +17,7 @@ CONFIG ?= configs/synthetic.yaml
 # Debian packages the stack needs at run time (open3d loads libusb-1.0).
 SYSTEM_LIBS := libusb-1.0-0
 
-.PHONY: setup system-libs demo run full sweep calibration test lint docs docs-build docs-src clean
+.PHONY: setup system-libs demo run full online sweep calibration test lint docs docs-build docs-src clean
 
 setup: system-libs $(STAMP)
 
@@ -53,6 +53,12 @@ run: setup
 # the held-out reference benchmark: 24 scenes x 3 seeds, hours on 2 cores, resumable
 full: setup
 	$(BIN)/scenecl run --config configs/synthetic-full.yaml
+
+# the online protocol (adaptation while deployed) on the default scenes x 3 seeds:
+# results/synthetic-online/
+online: setup
+	$(BIN)/scenecl run --config $(CONFIG) protocol=online 'seeds=[0,1,2]' \
+	  name=$(notdir $(basename $(CONFIG)))-online
 
 sweep: setup
 	$(BIN)/scenecl sweep --config $(CONFIG)

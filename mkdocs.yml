@@ -12,6 +12,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - The benchmark: benchmark.md
+  - The online protocol: online.md
   - Results and tracking: results.md
   - Extending:
       - Adding a baseline: extending/baseline.md

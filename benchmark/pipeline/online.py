@@ -26,11 +26,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from avalanche.benchmarks.scenarios.online import split_online_stream
+from avalanche.benchmarks.scenarios.online import OnlineCLExperience, split_online_stream
 from torch import nn
 
 from scenecl.benchmark.config import Config
 from scenecl.benchmark.data.frames import SceneFrames
+from scenecl.benchmark.data.reader import RGBDSequence
 from scenecl.benchmark.data.splits import FrameRef
 from scenecl.benchmark.errors import ConfigError
 from scenecl.benchmark.metrics.confusion import ConfusionMatrix
@@ -84,7 +85,7 @@ class StreamMaps:
 
     def __post_init__(self) -> None:
         self.size = tuple(self.frames.adapt.images.shape[1:3])
-        self.sequences = {}
+        self.sequences: dict[str, RGBDSequence] = {}
         assert self.frames.reader is not None  # benchmark scenes have readers
         for r in self.frames.adapt.refs:
             if r.scene_dir not in self.sequences:
@@ -149,15 +150,15 @@ class Learner:
         if spec.adapts:
             ctx.plugins = [*ctx.plugins, self.meter]
             self.template = spec.build(model, ctx)
-        self.tta = isinstance(self.template, TestTimeTemplate)
+        self.tta = self.template if isinstance(self.template, TestTimeTemplate) else None
         self.maps = StreamMaps(frames, cfg) if spec.targets in ("pseudo", "gt_pseudo") else None
         self.predicted = np.zeros_like(frames.adapt.labels)
         self.net: nn.Module | None = None
 
     def predict(self, chunk: slice) -> np.ndarray:
         images = self.frames.adapt.images[chunk]
-        if self.tta:
-            pred = self.template.predict_frames(images)
+        if self.tta is not None:
+            pred = self.tta.predict_frames(images)
         else:
             if self.net is None:  # one inference copy until the network changes
                 self.net = inference_copy(self.model)
@@ -181,12 +182,12 @@ class Learner:
             np.zeros_like(self.predicted)
         return self.maps.labels(frames, fallback, seen)
 
-    def adapt(self, chunk_experience, seen: int) -> None:
+    def adapt(self, chunk_experience: OnlineCLExperience, seen: int) -> None:
         if self.template is None:
             return
         self.net = None
-        if self.tta:
-            self.template.train(chunk_experience)
+        if self.tta is not None:
+            self.tta.train(chunk_experience)
             return
         a = self.cfg.adapt
         draw = np.sort(self.rng.choice(seen, self.cfg.online.steps * a.batch_size))
@@ -212,7 +213,8 @@ def run_stream(cfg: Config, spec: StrategySpec, model: nn.Module, frames: SceneF
                keep_labels: bool = False) -> OnlineResult:
     """The online stream of one scene (see the module docstring): the prequential
     measurements, the network it ends with and the cost per frame."""
-    with warnings.catch_warnings(action="ignore", category=UserWarning):  # "no loggers"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "no loggers"
         ctx.evaluator = default_evaluator()  # per-chunk training metrics stay out of MLflow
     if not spec.adapts or spec.targets == "unlabelled":
         learner_cfg = cfg

@@ -214,3 +214,33 @@ def test_test_time_adaptation_is_online_only(smoke_cfg):
     with pytest.raises(ConfigError, match="adapt.strategies: tent runs in protocol online, not "
                                           "independent"):
         resolve_all(cfg)
+
+
+def test_sequential_online_scenes_chain_and_replay_keeps_their_samples(smoke_root, smoke_cache,
+                                                                       tmp_path):
+    from conftest import smoke_config
+
+    from scenecl.benchmark.pipeline.job import Job, dependency
+    from scenecl.benchmark.runs.runner import Runner
+    from scenecl.benchmark.tracking.tracker import default_tracking_uri
+    from scenecl.strategies.registry import resolve_all
+
+    cfg = smoke_config(smoke_root, smoke_cache, tmp_path, "protocol=online",
+                       "online.scenes=sequential", "online.strategies=[replay]",
+                       "adapt.replay.scene_memory_size=4")
+    specs = resolve_all(cfg)
+    a, b = cfg.data.scenes
+    assert dependency(cfg, specs, Job("replay", b, 1, 0)) == Job("replay", a, 1, 0)
+    runner = Runner(cfg, "smoke", default_tracking_uri(cfg.runs_dir), specs)
+    assert runner.inputs(Job("replay", b, 1, 0)).scene_memory == [
+        runner.memory_path(Job("replay", a, 1, 0))]
+    metrics = runner.run()
+    table = rows(metrics)
+    # after each scene's stream, every scene's test frames are scored: a row of the matrix
+    for scene, step in ((a, 0), (b, 1)):
+        tests = of(table, strategy="replay", scene=scene, stream="test")
+        assert sorted(r["eval_scene"] for r in tests) == sorted(cfg.data.scenes)
+        assert {r["step"] for r in tests} == {str(step)}
+    with np.load(runner.memory_path(Job("replay", a, 1, 0))) as kept:
+        assert len(kept["images"]) == 4 and kept["labels"].max() > 0
+    assert of(rows(metrics.parent / "sequential.csv"), strategy="replay", kind="bwt")

@@ -4,8 +4,9 @@ order, ``online.chunk`` at a time, and for each chunk
 1. the current network predicts it, and those predictions are scored: the *prequential* score,
    the accuracy the robot had while it adapted (stream ``online``, one row per chunk, ``step``
    = the frames seen so far; stream ``prequential``: the whole stream at once);
-2. its frames and their predictions are fused in the maps of their sequences (for a strategy
-   that trains on map pseudo-labels; test-time adaptation needs no map);
+2. its frames and their predictions are fused in the maps of their sequences, which are then
+   finished again, ready to render (for a strategy that trains on map pseudo-labels;
+   test-time adaptation needs no map);
 3. the strategy adapts: a map strategy for ``online.steps`` steps on the pseudo-labels rendered
    from the maps for a seeded draw of the frames seen so far (the replay memory works as
    offline); a test-time-adaptation template (:mod:`scenecl.strategies.test_time`) on the
@@ -47,7 +48,9 @@ from scenecl.strategies.spec import LAST, StrategySpec
 from scenecl.strategies.test_time import TestTimeTemplate
 
 ONLINE, PREQUENTIAL = "online", "prequential"  # metrics.csv streams: per chunk, whole stream
-STAGES = ONLINE_TIMINGS  # the cost per frame (ms) of each step, machine-dependent
+# the cost per frame (ms) of each step, machine-dependent; adapt includes rendering the
+# pseudo-labels of the frames drawn
+STAGES = ONLINE_TIMINGS
 
 
 def check_chunk(cfg: Config, scene: str, adapt: list[FrameRef]) -> None:
@@ -74,13 +77,12 @@ def online_recipe(cfg: Config) -> Config:
 @dataclass
 class StreamMaps:
     """The maps of a scene's sequences, growing as the frames arrive, and the pseudo-labels
-    rendered from them. A sequence's map is finished (meshed, its ray caster built) again only
-    when it has new frames; labels of frames whose sequence has ended are kept."""
+    rendered from them. After each chunk the maps it added to are finished again (the TSDF
+    meshed, its ray caster rebuilt); the labels of frames whose sequence has ended are kept."""
 
     frames: SceneFrames
     cfg: Config
     mappers: dict[str, LabelMapper] = field(default_factory=dict)
-    dirty: set[str] = field(default_factory=set)
     done: dict[int, np.ndarray] = field(default_factory=dict)  # frame → labels, map final
 
     def __post_init__(self) -> None:
@@ -92,8 +94,10 @@ class StreamMaps:
                 self.sequences[r.scene_dir] = self.frames.reader.sequence(r.scene_dir)
 
     def integrate(self, frames: range, labels: np.ndarray) -> None:
-        """Fuse the adaptation frames ``frames`` with their ``labels`` (NYU40 ids)."""
+        """Fuse the adaptation frames ``frames`` with their ``labels`` (NYU40 ids), then finish
+        the maps they went into, ready to render."""
         a = self.frames.adapt
+        dirty = set()
         for i, lab in zip(frames, labels, strict=True):
             seq = a.refs[i].scene_dir
             s = self.sequences[seq]
@@ -103,15 +107,14 @@ class StreamMaps:
             k_label = scale_intrinsics(s.intrinsic_color, s.color_size, self.size)
             mapper.integrate(s.depth(a.refs[i].name), s.intrinsic_depth, a.poses[i], lab,
                              k_label)
-            self.dirty.add(seq)
+            dirty.add(seq)
+        for seq in sorted(dirty):
+            self.mappers[seq].finish()
 
     def labels(self, frames: np.ndarray, fallback: np.ndarray, seen: int) -> np.ndarray:
         """Pseudo-labels of the adaptation ``frames`` (indices), rendered from the maps after
         ``seen`` frames; undefined pixels take ``fallback[i]`` (``mapping.fallback``)."""
         a = self.frames.adapt
-        for seq in self.dirty:
-            self.mappers[seq].finish()
-        self.dirty.clear()
         current = a.refs[seen - 1].scene_dir  # the sequence still being mapped
         out = np.empty((len(frames), *self.size), np.uint8)
         for j, i in enumerate(frames):

@@ -5,6 +5,7 @@ TARGETS = {
     "mapping": "scenecl.benchmark.bench.mapping",
     "train": "scenecl.benchmark.bench.train",
     "executor": "scenecl.benchmark.bench.executor",
+    "online": "scenecl.benchmark.bench.online",
 }
 
 

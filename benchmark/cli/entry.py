@@ -72,7 +72,8 @@ ABOUT = {
                 "scenecl report --tracking-uri http://127.0.0.1:5000 --experiment scenecl"]),
     "bench": ("Reproducible speed benchmarks: each measured side by side with its baseline, "
               "as ratios.", ["scenecl bench mapping --config smoke", "scenecl bench train "
-                             "--config smoke --json bench.json"]),
+                             "--config smoke --json bench.json",
+                             "scenecl bench online --config smoke"]),
 }
 
 
@@ -182,12 +183,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "setting by setting")
 
     p = add("bench", help="reproducible speed benchmarks, ratios against a baseline")
-    p.add_argument("target", choices=["mapping", "train", "executor"],
+    p.add_argument("target", choices=["mapping", "train", "executor", "online"],
                    help="what to time: mapping (fusion and pseudo-label rendering, against "
                    "Open3D's TSDF integration and a bare ray cast), train (training and "
                    "inference throughput, against a plain PyTorch loop and a bare step), "
-                   "executor (the job grid one job at a time, in local workers and on Ray)")
-    p.add_argument("--repeats", type=int, help="executor: interleaved runs of each side (2)")
+                   "executor (the job grid one job at a time, in local workers and on Ray), "
+                   "online (per frame, predict + integrate + adapt of each online strategy, "
+                   "against predict alone)")
+    p.add_argument("--repeats", type=int, help="executor, online: interleaved runs of each "
+                   "side (2)")
     p.add_argument("--json", help="also write the figures to this JSON file")
     _config_args(p)
     return parser

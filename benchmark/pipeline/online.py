@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from avalanche.benchmarks.scenarios.online import OnlineCLExperience, split_online_stream
 from torch import nn
 
@@ -229,6 +230,11 @@ def run_stream(cfg: Config, spec: StrategySpec, model: nn.Module, frames: SceneF
     unlabelled = np.zeros_like(a.labels)  # what test-time adaptation trains on: no labels
     stream = split_online_stream([scene_experience(a.images, unlabelled, frames.scene)],
                                  cfg.online.chunk, shuffle=False)
+    def clock() -> float:  # after the device's queued work: each stage gets its own time
+        if ctx.device.type == "cuda":
+            torch.cuda.synchronize(ctx.device)
+        return time.perf_counter()
+
     whole = ConfusionMatrix()
     ms: list[Measurement] = []
     ms_each = dict.fromkeys(STAGES, 0.0)
@@ -236,13 +242,13 @@ def run_stream(cfg: Config, spec: StrategySpec, model: nn.Module, frames: SceneF
     for chunk_exp in stream:
         chunk = range(seen, seen + len(chunk_exp.dataset))
         seen = chunk.stop
-        t0 = time.perf_counter()
+        t0 = clock()
         pred = learner.predict(slice(chunk.start, chunk.stop))
-        t1 = time.perf_counter()
+        t1 = clock()
         learner.see(chunk)
-        t2 = time.perf_counter()
+        t2 = clock()
         learner.adapt(chunk_exp, seen)
-        t3 = time.perf_counter()
+        t3 = clock()
         for k, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2), strict=True):
             ms_each[k] += dt * 1e3
         cm = ConfusionMatrix().update(pred, a.labels[chunk.start:chunk.stop])

@@ -25,6 +25,7 @@ PRETRAINED = "pretrained"
 GROUND_TRUTH = "ground_truth"
 PRED, PSE = "pred", "pse"
 LABELLED = "adapt"  # the stream of the frames a labelling labels (the adaptation frames)
+ONLINE, PREQUENTIAL = "online", "prequential"  # the online protocol's: per chunk, whole stream
 
 # The pseudo-label diagnostics (shares in [0, 1], of a labelling's pse rows; empty where they do
 # not apply; see labelling.PseudoLabels.diagnostics), the scores metrics.csv keeps, and those

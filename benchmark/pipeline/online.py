@@ -41,14 +41,19 @@ from scenecl.benchmark.metrics.plugin import default_evaluator
 from scenecl.benchmark.models.inference import inference_copy
 from scenecl.benchmark.models.prediction import predict
 from scenecl.benchmark.pipeline.experience import scene_experience
-from scenecl.benchmark.pipeline.measurement import ONLINE_TIMINGS, PRED, Measurement
+from scenecl.benchmark.pipeline.measurement import (
+    ONLINE,
+    ONLINE_TIMINGS,
+    PRED,
+    PREQUENTIAL,
+    Measurement,
+)
 from scenecl.mapping import apply_fallback, scale_intrinsics
 from scenecl.mapping.backend import LabelMapper, build_mapper
 from scenecl.strategies.base import CostMeter, StrategyContext
 from scenecl.strategies.spec import LAST, StrategySpec
 from scenecl.strategies.test_time import TestTimeTemplate
 
-ONLINE, PREQUENTIAL = "online", "prequential"  # metrics.csv streams: per chunk, whole stream
 # the cost per frame (ms) of each step, machine-dependent; adapt includes rendering the
 # pseudo-labels of the frames drawn
 STAGES = ONLINE_TIMINGS

@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 
 from scenecl.benchmark.pipeline.measurement import LABELLED, PSE
+from scenecl.benchmark.report.names import Namer, display_name
 from scenecl.benchmark.report.tables import (
     check_metrics,
     markdown_table,
@@ -24,24 +25,24 @@ def _made(df: pd.DataFrame) -> pd.Series:
     return (df["kind"] != PSE) & (df["stream"] != LABELLED)
 
 
-def job_costs(df: pd.DataFrame) -> pd.DataFrame:
+def job_costs(df: pd.DataFrame, columns=COST_COLUMNS) -> pd.DataFrame:
     """One line per job: its strategy and round (those of the network it made), and its cost
-    columns (every row of a job carries the same)."""
+    ``columns`` (every row of a job carries the same)."""
     if "job" not in df.columns:
         return pd.DataFrame()
     d = df.copy()
-    for c in COST_COLUMNS:
+    for c in columns:
         d[c] = pd.to_numeric(d[c], errors="coerce") if c in d.columns else np.nan
-    costs = d.groupby("job", dropna=False)[list(COST_COLUMNS)].max()
+    costs = d.groupby("job", dropna=False)[list(columns)].max()
     keys = ["strategy", "round", "scene", "seed"]
     made = d[_made(d)].drop_duplicates("job").set_index("job")[keys]
     return made.join(costs, how="inner").reset_index().sort_values(keys, kind="stable")
 
 
-def cost_table(df: pd.DataFrame) -> pd.DataFrame:
+def cost_table(df: pd.DataFrame, name: Namer = display_name) -> pd.DataFrame:
     """Per strategy and round: number of jobs, mean and total of time/steps/samples, peak RSS
-    (max) and buffer bytes (mean)."""
-    df = check_metrics(df)
+    (max) and buffer bytes (mean); ``name`` makes the methods' names (:mod:`.names`)."""
+    df = check_metrics(df, name=name)
     jobs = job_costs(df)
     if jobs.empty:
         return jobs

@@ -133,14 +133,16 @@ def _measure(table: ResultTable, claim: Claim) -> tuple[float, float, float, int
 
 def findings(table: ResultTable) -> list[Finding]:
     published = paper.paper_table()
-    out = []
-    for claim in CLAIMS:
-        measured, lo, hi, n = _measure(table, claim)
-        ref = _paper_value(published, claim)
-        unit = "% (mean over scenes)" if claim.b is None else "pp (A − B, mean over scenes)"
-        out.append(Finding(claim.finding, round(ref, 2), measured, lo, hi, unit, n,
-                           verdict(claim, ref, lo, hi)))
-    return out
+    return [tested(table, claim, _paper_value(published, claim)) for claim in CLAIMS]
+
+
+def tested(table: ResultTable, claim: Claim, paper_value: float = np.nan) -> Finding:
+    """``claim`` tested on ``table``; ``paper_value``: the paper's (NaN for a claim it did not
+    test, such as the online protocol's)."""
+    measured, lo, hi, n = _measure(table, claim)
+    unit = "% (mean over scenes)" if claim.b is None else "pp (A − B, mean over scenes)"
+    return Finding(claim.finding, round(paper_value, 2), measured, lo, hi, unit, n,
+                   verdict(claim, paper_value, lo, hi))
 
 
 def to_frame(rows: list[Finding]) -> pd.DataFrame:
@@ -148,7 +150,9 @@ def to_frame(rows: list[Finding]) -> pd.DataFrame:
     return frame.round({"measured": 2, "lo": 2, "hi": 2})
 
 
-def to_markdown(rows: list[Finding], table: ResultTable) -> str:
+def rows_markdown(rows: list[Finding], with_paper: bool = True) -> str:
+    """The findings as a Markdown table (``with_paper``: with the paper's values)."""
+
     def num(v: float, sign: bool) -> str:
         return "–" if not np.isfinite(v) else (f"{v:+.1f}" if sign else f"{v:.1f}")
 
@@ -156,8 +160,15 @@ def to_markdown(rows: list[Finding], table: ResultTable) -> str:
     for r in rows:
         sign = r.unit.startswith("pp")
         interval = "–" if not np.isfinite(r.lo) else f"[{num(r.lo, sign)}, {num(r.hi, sign)}]"
-        body.append([r.finding, num(r.paper, sign), num(r.measured, sign), interval, r.unit,
-                     str(r.n), f"**{r.verdict}**" if r.verdict != INCONCLUSIVE else r.verdict])
+        body.append([r.finding, *([num(r.paper, sign)] if with_paper else []),
+                     num(r.measured, sign), interval, r.unit, str(r.n),
+                     f"**{r.verdict}**" if r.verdict != INCONCLUSIVE else r.verdict])
+    header = ["Finding", *(["Paper"] if with_paper else []), "Measured", "95% CI", "Unit", "n",
+              "Verdict"]
+    return markdown_table(header, body, "l" + "r" * (len(header) - 4) + "lrl")
+
+
+def to_markdown(rows: list[Finding], table: ResultTable) -> str:
     seeds = table.seeds
     intro = (
         f"The findings of the paper's Table I tested on this run. Unit: the scene (n scenes; "
@@ -169,8 +180,8 @@ def to_markdown(rows: list[Finding], table: ResultTable) -> str:
         f"the GT-Pse level when it lies within ±{LEVEL_TOLERANCE:g} points of the paper's; "
         "otherwise inconclusive. A finding whose methods this run did not measure has n = 0.\n\n"
     )
-    header = ["Finding", "Paper", "Measured", "95% CI", "Unit", "n", "Verdict"]
-    return intro + markdown_table(header, body, "lrrrlrl")
+    return intro + rows_markdown(rows)
 
 
-__all__ = ["CLAIMS", "Claim", "Finding", "findings", "to_frame", "to_markdown", "verdict"]
+__all__ = ["CLAIMS", "Claim", "Finding", "findings", "rows_markdown", "tested", "to_frame",
+           "to_markdown", "verdict"]

@@ -7,10 +7,16 @@ by their label alone (URMA); a checkpoint selection other than the strategy's fi
 (``URMA (last)``); ``GT-Pse``: ground truth fused and rendered back (the upper bound); a
 strategy that trains on ground truth (an oracle spec) is marked: ``GT-FT (oracle)``.
 
+An online run (``protocol: online``) has no rounds: a strategy is named by its label alone
+(Frozen, TENT, FT), the primary strategy, whose label names the paper's rounds (2-Pred), by its
+strategy (Replay); the reference keeps its names (1-Pred, 1-Pse, GT-Pse).
+
 This module, the report's, is the only place that makes these names.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import pandas as pd
 
@@ -52,9 +58,27 @@ def display_name(strategy: str, round: int, kind: str, selection: str = "last") 
     return name if selection == spec.selections[0] else f"{name} ({selection})"
 
 
+def online_name(strategy: str, round: int, kind: str, selection: str = "last") -> str:
+    """The online report's row of a measurement (see the module docstring)."""
+    if strategy in (PRETRAINED, GROUND_TRUTH) or round == 0 or kind == PSE:
+        return display_name(strategy, round, kind, selection)
+    spec = _spec(strategy)
+    name = spec.name.capitalize() if spec.primary else spec.label
+    name += ORACLE if spec.oracle else ""
+    return name if selection == spec.selections[0] else f"{name} ({selection})"
+
+
+Namer = Callable[[str, int, str, str], str]  # display_name or online_name
+
+
 def is_oracle(strategy: str) -> bool:
     """The strategy sees ground truth of the scene (its spec's ``oracle``)."""
     return strategy not in (PRETRAINED, GROUND_TRUTH) and _spec(strategy).oracle
+
+
+def adapts(strategy: str) -> bool:
+    """The strategy changes the network (``frozen`` and the reference jobs do not)."""
+    return strategy not in (PRETRAINED, GROUND_TRUTH) and _spec(strategy).adapts
 
 
 def oracle_labels(strategy: str) -> str:
@@ -69,10 +93,10 @@ def primary_selection(strategy: str) -> str:
     return _spec(strategy).selections[0]
 
 
-def with_display_names(df: pd.DataFrame) -> pd.DataFrame:
+def with_display_names(df: pd.DataFrame, name: Namer = display_name) -> pd.DataFrame:
     """``df`` with a ``method`` column of display names (rows need strategy, round, kind and
-    selection)."""
-    names = {key: display_name(*key) for key in
+    selection); ``name``: :func:`display_name`, or :func:`online_name` for an online run."""
+    names = {key: name(*key) for key in
              df[["strategy", "round", "kind", "selection"]].drop_duplicates().itertuples(
                  index=False, name=None)}  # fmt: skip
     keys = zip(df["strategy"], df["round"], df["kind"], df["selection"], strict=True)

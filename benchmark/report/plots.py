@@ -41,11 +41,12 @@ def _save(fig, path: str | Path) -> Path:
     return path
 
 
-def method_colors(methods: list[str]) -> dict[str, tuple]:
-    """A stable colour per method (tab20), GT-Pse in grey."""
+def method_colors(methods: list[str], palette: str = "tab20") -> dict[str, tuple]:
+    """A stable colour per method (``palette``: tab20 for bars, tab10 for lines), GT-Pse in
+    grey."""
     plt = _pyplot()
-    cmap = plt.get_cmap("tab20")
-    colors = {m: cmap(i % 20) for i, m in enumerate(m for m in methods if m != UPPER_BOUND)}
+    cmap = plt.get_cmap(palette)
+    colors = {m: cmap(i % cmap.N) for i, m in enumerate(m for m in methods if m != UPPER_BOUND)}
     colors[UPPER_BOUND] = (0.75, 0.75, 0.75, 1.0)
     return colors
 
@@ -125,6 +126,39 @@ def sequential_heatmap(
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label=label)
     if title:
         fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def curves(lines: dict[str, pd.DataFrame], path: str | Path, xlabel: str, ylabel: str,
+           title: str | None = None, caption: str | None = None,
+           limits: tuple[float, float] = (0.0, 100.0)) -> Path:
+    """One line per method (``lines``: method → columns ``x``, ``mean``, ``lo``, ``hi``), in a
+    band from ``lo`` to ``hi`` where they are finite, drawn within the metric's ``limits`` (an
+    interval over few units reaches past them); ``caption`` under the axes."""
+    import textwrap
+
+    from matplotlib.ticker import MaxNLocator
+
+    plt = _pyplot()
+    colors = method_colors(list(lines), "tab10")
+    fig, ax = plt.subplots(figsize=(7.5, 4.4), layout="constrained")
+    for m, d in lines.items():
+        x, lo, hi = (d[c].to_numpy(float) for c in ("x", "lo", "hi"))
+        ax.plot(x, d["mean"], marker="o", markersize=3, linewidth=1.5, color=colors[m], label=m)
+        band = np.isfinite(lo) & np.isfinite(hi)
+        if band.any():
+            ax.fill_between(x[band], np.clip(lo[band], *limits), np.clip(hi[band], *limits),
+                            color=colors[m], alpha=0.15, linewidth=0)
+    ax.set_ylim(*limits)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel(xlabel, fontsize=9)
+    ax.set_ylabel(ylabel, fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.legend(loc="outside right upper", fontsize=8, frameon=False)
+    if title:
+        ax.set_title(title, fontsize=10)
+    if caption:  # a figure label, so that the layout makes room for it
+        fig.supxlabel(textwrap.fill(caption, 120), fontsize=7, ha="left", x=0.01)
     return _save(fig, path)
 
 

@@ -28,6 +28,8 @@ from scenecl.benchmark.home import project_path
 from scenecl.benchmark.pipeline.measurement import PRETRAINED, PSE
 from scenecl.benchmark.report.names import (
     UPPER_BOUND,
+    Namer,
+    display_name,
     from_legacy,
     is_oracle,
     oracle_labels,
@@ -119,8 +121,10 @@ def _no_rows(source: str) -> str:
             "command with --force to redo its jobs")
 
 
-def check_metrics(df: pd.DataFrame, source: str = "metrics.csv") -> pd.DataFrame:
-    """Validate and normalise a metrics table (types, string scene names)."""
+def check_metrics(df: pd.DataFrame, source: str = "metrics.csv",
+                  name: Namer = display_name) -> pd.DataFrame:
+    """Validate and normalise a metrics table (types, string scene names), with ``method``
+    columns made by ``name`` (:mod:`.names`)."""
     df = from_legacy(df)
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
     if missing:
@@ -151,7 +155,7 @@ def check_metrics(df: pd.DataFrame, source: str = "metrics.csv") -> pd.DataFrame
     if df["seed"].isna().any():
         raise UserError(f"{source}: column seed must be an integer in every row")
     df["seed"] = df["seed"].astype(int)
-    return with_display_names(df)
+    return with_display_names(df, name)
 
 
 @dataclass
@@ -263,11 +267,13 @@ def build_table(
     scenes: list[str] | None = None,
     title: str = "results",
     source: str = "metrics.csv",
+    name: Namer = display_name,
 ) -> ResultTable:
     """The table of ``metrics.csv`` rows (fractions) in ``blocks``; ``scenes`` fixes the row
     order (default: order of appearance). In the sequential protocol, a scene's Adaptation
-    cell is its score right after it was trained on (rows with ``eval_scene == scene``)."""
-    df = check_metrics(df, source)
+    cell is its score right after it was trained on (rows with ``eval_scene == scene``).
+    ``name`` makes the methods' names (:mod:`.names`)."""
+    df = check_metrics(df, source, name)
     notes: list[str] = []
     parts = []
     for b in blocks:
@@ -347,15 +353,15 @@ def frame_counts(df: pd.DataFrame) -> dict[str, tuple[float, float]]:
 # -- formatting --------------------------------------------------------------------------------
 
 
-def format_number(v: float) -> str:
-    return "–" if v is None or not np.isfinite(v) else f"{v:.{DIGITS}f}"
+def format_number(v: float, digits: int = DIGITS) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
-def format_cell(cell) -> str:
+def format_cell(cell, digits: int = DIGITS) -> str:
     if cell is None or not np.isfinite(cell[0]):
         return "–"
     mean, std, _ = cell
-    return format_number(mean) + (f" ± {std:.{DIGITS}f}" if np.isfinite(std) else "")
+    return format_number(mean, digits) + (f" ± {std:.{digits}f}" if np.isfinite(std) else "")
 
 
 def _frames_text(table: ResultTable, row: str) -> tuple[str, str]:
@@ -462,17 +468,17 @@ def tex_escape(text: str) -> str:
     return "".join(_TEX_SPECIAL.get(ch, ch) for ch in str(text))
 
 
-def _tex_cell(cell) -> str:
+def tex_cell(cell, digits: int = DIGITS) -> str:
     if cell is None or not np.isfinite(cell[0]):
         return "--"
     mean, std, mark = cell
-    text = format_number(mean)
+    text = format_number(mean, digits)
     if mark == "bold":
         text = rf"\textbf{{{text}}}"
     elif mark == "underline":
         text = rf"\underline{{{text}}}"
     if np.isfinite(std):
-        text += rf"{{\scriptsize$\pm${std:.{DIGITS}f}}}"
+        text += rf"{{\scriptsize$\pm${std:.{digits}f}}}"
     return text
 
 
@@ -541,7 +547,7 @@ def to_latex(table: ResultTable, caption: str | None = None, label: str | None =
                 elif kind == "spacer":
                     cells.append("")
                 else:
-                    cells.append(_tex_cell(table.cell(metric, s[1], s[2], row)))
+                    cells.append(tex_cell(table.cell(metric, s[1], s[2], row)))
             end = r" \\"
             if row == table.rows[-2]:
                 end += rf" \cmidrule{{2-{ncol}}}"

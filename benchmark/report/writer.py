@@ -19,6 +19,12 @@ Outputs, in ``<results-dir>/<run>/`` unless ``--out`` says otherwise:
   the code's history);
 - ``bars_accuracy.png`` / ``bars_miou.png`` and the figures of ``figures_data/*.npz``
   (``plots``).
+
+An online run (``protocol: online``) has its own table, findings and curves instead of the
+paper's (``online``): ``table.md`` / ``table.tex`` / ``table.csv`` one row per strategy
+(prequential, test and generalization scores, compute per frame), ``online_accuracy.png``
+(accuracy over the frames seen), ``findings.md`` / ``findings.csv`` and ``stats.md`` /
+``stats.csv`` of its claims; no pseudo-label table, ``paper.md`` or bars.
 """
 
 from __future__ import annotations
@@ -33,12 +39,14 @@ from scenecl.benchmark.report import (
     cost,
     diagnostics,
     findings,
+    online,
     paper,
     plots,
     sequential,
     stats,
     tables,
 )
+from scenecl.benchmark.report.names import display_name, online_name
 from scenecl.benchmark.report.sources import RunData
 from scenecl.benchmark.tracking import provenance
 from scenecl.benchmark.tracking.tracker import client
@@ -68,32 +76,13 @@ def _write_report(run: RunData, out: Path) -> Report:
         (out / name).write_text(text)
         files.append(out / name)
 
-    run.metrics = tables.check_metrics(run.metrics, run.source)  # display names, kinds
-    table = tables.build_table(run.metrics, scenes=run.scenes, title=run.name, source=run.source)
-    markdown = f"## Run {run.name}\n\n" + tables.to_markdown(table)
-    if (run.metrics["stream"] == tables.PSEUDO_LABELS.stream).any():
-        pl = tables.build_table(
-            run.metrics, blocks=(tables.PSEUDO_LABELS,), scenes=run.scenes, title=run.name,
-            source=run.source,
-        )  # fmt: skip
-        markdown += f"\n## {tables.PSEUDO_LABELS.name}\n\n" + tables.to_markdown(pl)
-    write("table.md", markdown)
-    write("table.tex", tables.to_latex(table))
-    tables.to_csv(table, out / "table.csv")
-    files.append(out / "table.csv")
+    is_online = online.is_online(run)
+    if is_online:
+        table, markdown = _online_tables(run, out, write, files)
+    else:
+        table, markdown = _paper_tables(run, out, write, files)
 
-    comparisons = stats.compare_all(table)
-    write("stats.md", f"## Paired comparisons, run {run.name}\n\n" + stats.to_markdown(comparisons))
-    stats.to_frame(comparisons).to_csv(out / "stats.csv", index=False)
-    files.append(out / "stats.csv")
-
-    tested = findings.findings(table)
-    write("findings.md", f"## Findings of the paper, run {run.name}\n\n"
-          + findings.to_markdown(tested, table))  # fmt: skip
-    findings.to_frame(tested).to_csv(out / "findings.csv", index=False)
-    files.append(out / "findings.csv")
-
-    costs = cost.cost_table(run.metrics)
+    costs = cost.cost_table(run.metrics, online_name if is_online else display_name)
     write("cost.md", f"## Cost, run {run.name}\n\n" + cost.to_markdown(costs))
     if not costs.empty:
         cost.to_csv(costs, out / "cost.csv")
@@ -118,7 +107,7 @@ def _write_report(run: RunData, out: Path) -> Report:
             matrices, out / "sequential_accuracy.png", "accuracy (%)",
             title=f"{run.name}: accuracy after each sequential step"))  # fmt: skip
 
-    if run.data_source == "scannet":
+    if run.data_source == "scannet" and not is_online:
         write("paper.md", f"## Run {run.name} next to Frey et al. 2022 (Table tab:verify)\n\n"
               + paper.comparison_markdown(table) + "\n## The published table\n\n"
               + tables.to_markdown(paper.paper_table()))  # fmt: skip
@@ -126,11 +115,73 @@ def _write_report(run: RunData, out: Path) -> Report:
     if (prov := _provenance(run)) is not None:
         write("provenance.md", provenance.to_markdown(prov, f"Provenance, run {run.name}"))
 
-    for metric in tables.METRICS:
-        files.append(plots.bar_chart(table, metric, out / f"bars_{metric}.png"))
+    if not is_online:
+        for metric in tables.METRICS:
+            files.append(plots.bar_chart(table, metric, out / f"bars_{metric}.png"))
     if run.figures_data is not None:
         files += plots.figures_from_data(run.figures_data, out)
     return Report(out=out, table=table, markdown=markdown, files=files)
+
+
+def _paper_tables(run: RunData, out: Path, write, files: list[Path]
+                  ) -> tuple[tables.ResultTable, str]:
+    """The paper's table, its paired statistics and findings."""
+    run.metrics = tables.check_metrics(run.metrics, run.source)  # display names, kinds
+    table = tables.build_table(run.metrics, scenes=run.scenes, title=run.name, source=run.source)
+    markdown = f"## Run {run.name}\n\n" + tables.to_markdown(table)
+    if (run.metrics["stream"] == tables.PSEUDO_LABELS.stream).any():
+        pl = tables.build_table(
+            run.metrics, blocks=(tables.PSEUDO_LABELS,), scenes=run.scenes, title=run.name,
+            source=run.source,
+        )  # fmt: skip
+        markdown += f"\n## {tables.PSEUDO_LABELS.name}\n\n" + tables.to_markdown(pl)
+    write("table.md", markdown)
+    write("table.tex", tables.to_latex(table))
+    tables.to_csv(table, out / "table.csv")
+    files.append(out / "table.csv")
+
+    comparisons = stats.compare_all(table)
+    write("stats.md", f"## Paired comparisons, run {run.name}\n\n" + stats.to_markdown(comparisons))
+    stats.to_frame(comparisons).to_csv(out / "stats.csv", index=False)
+    files.append(out / "stats.csv")
+
+    tested = findings.findings(table)
+    write("findings.md", f"## Findings of the paper, run {run.name}\n\n"
+          + findings.to_markdown(tested, table))  # fmt: skip
+    findings.to_frame(tested).to_csv(out / "findings.csv", index=False)
+    files.append(out / "findings.csv")
+    return table, markdown
+
+
+def _online_tables(run: RunData, out: Path, write, files: list[Path]
+                   ) -> tuple[tables.ResultTable, str]:
+    """An online run's table, its curves, and the paired statistics and findings of its
+    claims (:mod:`.online`)."""
+    run.metrics = tables.check_metrics(run.metrics, run.source, online_name)
+    table = online.build(run.metrics, scenes=run.scenes, title=run.name, source=run.source)
+    markdown = f"## Run {run.name}, online protocol\n\n" + online.to_markdown(table)
+    write("table.md", markdown)
+    write("table.tex", online.to_latex(table))
+    online.to_csv(table, out / "table.csv")
+    files.append(out / "table.csv")
+
+    curves = online.stream_curves(run.metrics, table.rows)
+    if curves is not None and curves.lines:
+        files.append(plots.curves(
+            curves.lines, out / "online_accuracy.png", "frames seen", "accuracy of the chunk (%)",
+            title=f"{run.name}: accuracy while adapting online", caption=curves.caption()))
+
+    comparisons = stats.compare_all(table.scores, online.comparisons(table))
+    write("stats.md", f"## Paired comparisons, run {run.name}\n\n" + stats.to_markdown(comparisons))
+    stats.to_frame(comparisons).to_csv(out / "stats.csv", index=False)
+    files.append(out / "stats.csv")
+
+    tested = online.findings(table)
+    write("findings.md", f"## Online findings, run {run.name}\n\n"
+          + online.findings_markdown(tested, table))  # fmt: skip
+    findings.to_frame(tested).to_csv(out / "findings.csv", index=False)
+    files.append(out / "findings.csv")
+    return table.scores, markdown
 
 
 def _provenance(run: RunData) -> dict | None:

@@ -482,6 +482,13 @@ class ExecutorConfig(Section):
 EXECUTION_SECTIONS = ("executor",)
 
 
+def identity(config: dict[str, Any]) -> dict[str, Any]:
+    """Of a config's dump (a saved config.yaml too), what the run computes: all but how it is
+    executed and, offline, ``online.*`` (a preset may hold both protocols' settings)."""
+    unused = () if config.get("protocol") == "online" else ("online",)
+    return {k: v for k, v in config.items() if k not in EXECUTION_SECTIONS and k not in unused}
+
+
 class Config(Section):
     name: Name = "synthetic"
     seeds: Annotated[list[Seed], AfterValidator(_no_duplicates)] = Field(
@@ -502,11 +509,7 @@ class Config(Section):
 
     @model_serializer(mode="wrap")
     def _leave_out_unused_sections(self, handler):
-        # online.* is no part of an offline run (a preset may hold both protocols' settings)
-        d = handler(self)
-        if self.protocol != "online":
-            d.pop("online")
-        return _without_defaults(self, d, ("online",) if "online" in d else ())
+        return _without_defaults(self, handler(self), ("online",))
 
     @property
     def strategies(self) -> tuple[str, list[str]]:
@@ -527,8 +530,8 @@ class Config(Section):
         return self.model_dump(mode="json")
 
     def identity(self) -> dict[str, Any]:
-        """What the run computes: the config without how it is executed."""
-        return {k: v for k, v in self.to_dict().items() if k not in EXECUTION_SECTIONS}
+        """What the run computes: :func:`identity` of its dump."""
+        return identity(self.to_dict())
 
     def hash(self, *sections: str) -> str:
         """Short content hash of the named sections (all but the execution ones when none):
@@ -653,7 +656,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             raise ConfigError(f"config {path} must be a mapping of keys to values")
     if overrides:
         raw = _merge(raw, parse_overrides(overrides))
-        source += " (with overrides " + " ".join(overrides) + ")"
+        shown = (o if o.isprintable() else repr(o) for o in overrides)  # the message: one line
+        source += " (with overrides " + " ".join(shown) + ")"
     try:
         return Config.model_validate(raw)
     except ValidationError as e:

@@ -161,7 +161,7 @@ def test_a_config_error_is_one_line_on_the_command_line(capsys):
     assert main(["run", "--config", "smoke", "protocol=sideways", "adapt.epoch=3"]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("scenecl run: error: invalid config smoke")
-    assert "protocol: Input should be 'independent' or 'sequential'" in line
+    assert "protocol: Input should be 'independent', 'sequential' or 'online'" in line
     assert "unknown key 'adapt.epoch'" in line
 
 

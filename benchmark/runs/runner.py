@@ -25,7 +25,7 @@ from pathlib import Path
 
 import yaml
 
-from scenecl.benchmark.config import EXECUTION_SECTIONS, Config, save_config
+from scenecl.benchmark.config import Config, identity, save_config
 from scenecl.benchmark.errors import DiskFullError, JobFailedError, UserError
 from scenecl.benchmark.executors import Executor, JobTask, WorkerLost
 from scenecl.benchmark.executors.base import JobError
@@ -133,9 +133,7 @@ class Runner:
     def _check_same_config(self) -> None:
         path = self.run_dir / "config.yaml"
         if path.is_file():
-            old = yaml.safe_load(path.read_text())
-            old = {k: v for k, v in old.items() if k not in EXECUTION_SECTIONS}
-            if old != self.cfg.identity():
+            if identity(yaml.safe_load(path.read_text())) != self.cfg.identity():
                 raise UserError(
                     f"run {self.run_name!r} in {self.run_dir} was made with another config "
                     f"({path}). Its results are kept: pick another --run-name, or pass --force "

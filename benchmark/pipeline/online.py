@@ -251,9 +251,9 @@ def run_stream(cfg: Config, spec: StrategySpec, model: nn.Module, frames: SceneF
         pred = learner.predict(slice(chunk.start, chunk.stop))
         t1 = clock()
         learner.see(chunk)
-        t2 = clock()
+        t2 = clock() if learner.maps is not None else t1  # no map: no time, not 0.01 of noise
         learner.adapt(chunk_exp, seen)
-        t3 = clock()
+        t3 = clock() if learner.template is not None else t2
         for k, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2), strict=True):
             ms_each[k] += dt * 1e3
         cm = ConfusionMatrix().update(pred, a.labels[chunk.start:chunk.stop])

@@ -8,7 +8,10 @@ import torch
 from scenecl.benchmark.pipeline.adaptation import adapt
 from scenecl.strategies.registry import BUILTIN, resolve
 
-STRATEGIES = [*BUILTIN, "avalanche:LwF", "avalanche:EWC"]
+# the offline ones here; the online protocol's test-time adaptation in the test after these
+STRATEGIES = [*(n for n, s in BUILTIN.items() if "independent" in s.protocols),
+              "avalanche:LwF", "avalanche:EWC"]
+TEST_TIME = [n for n, s in BUILTIN.items() if s.targets == "unlabelled" and s.adapts]
 
 
 def trained_weights_moved(name: str, **adapt_settings) -> bool:
@@ -32,3 +35,27 @@ def test_the_check_catches_an_optimizer_that_does_not_step(monkeypatch):
         m.setattr(torch.optim.SGD, "step", lambda self, closure=None: None)
         for name in STRATEGIES:
             assert not trained_weights_moved(name), name
+
+
+def tta_weights_moved(name: str) -> bool:
+    """Adapt a tiny network on one unlabelled chunk with test-time strategy ``name``."""
+    cfg = tiny.tiny_config()
+    cfg.protocol, cfg.online.chunk = "online", 4
+    model = tiny.model()
+    before = [p.detach().clone() for p in model.parameters()]
+    template = resolve(name).build(model, tiny.context(cfg))
+    images, _ = tiny.frames(4)
+    template.predict_frames(images)
+    template.train(tiny.experience(4))
+    return any(not torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("name", TEST_TIME)
+def test_test_time_adaptation_updates_the_network_only_by_its_optimizer(name, monkeypatch):
+    assert TEST_TIME == ["tent", "cotta"]
+    assert tta_weights_moved(name)
+    with monkeypatch.context() as m:  # SGD (TENT) and Adam (CoTTA) that do not step
+        m.setattr(torch.optim.SGD, "step", lambda self, closure=None: None)
+        m.setattr(torch.optim.Adam, "step", lambda self, closure=None: None)
+        assert not tta_weights_moved(name)
+

@@ -162,7 +162,8 @@ def _evaluate(capsys, **kw):
 
     from scenecl.benchmark.cli.evaluate import cli
 
-    args = argparse.Namespace(pred=None, checkpoint=None, ignore_undefined=False, json=True,
+    args = argparse.Namespace(pred=None, checkpoint=None, split=None, ignore_undefined=False,
+                              json=True,
                               config=None, overrides=[])
     vars(args).update(kw)
     assert cli(args) == 0

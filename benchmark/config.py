@@ -431,8 +431,9 @@ class OnlineConfig(Section):
     at a time; the network predicts a chunk (scored: the prequential accuracy), the frames and
     their predictions are fused in the scene's maps, then the strategy adapts for ``steps``
     steps (map strategies: on the maps' pseudo-labels of the frames seen so far; test-time
-    adaptation: on the chunk). Not from the paper, which adapts offline: ``chunk``, ``steps``
-    and ``lr`` are this benchmark's choices, fixed before any online result."""
+    adaptation: on the chunk). Not from the paper, which adapts offline: ``chunk`` and ``steps``
+    are this benchmark's choices, fixed before any online result; ``lr`` follows the offline
+    recipe (docs/online.md says why it is not the first choice, 0.01)."""
 
     strategies: list[StrategyName] = Field(
         ["frozen", "tent", "cotta", "finetune", "replay"], description="the strategies of an "
@@ -440,8 +441,10 @@ class OnlineConfig(Section):
         "test-time adaptation baselines tent and cotta, and the map strategies")
     chunk: int = Field(12, ge=1, description="frames per chunk (K)")
     steps: int = Field(4, ge=1, description="SGD steps of a map strategy after each chunk")
-    lr: float = Field(0.01, gt=0.0, description="a map strategy's constant learning rate "
-                      "online (offline: the 1cycle, peak 0.05, end 1e-3)")
+    lr: float | None = Field(
+        None, gt=0.0, description="a map strategy's constant learning rate online; None = "
+        "adapt.lr_end, the rate the offline 1cycle ends at (an online network is scored at "
+        "every step, as the offline one is at its last)")
     scenes: Literal["independent", "sequential"] = Field(
         "independent", description="independent: each scene starts from the pre-trained "
         "network; sequential: from the network the previous scene ended with")

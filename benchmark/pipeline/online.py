@@ -73,8 +73,8 @@ def check_chunk(cfg: Config, scene: str, adapt: list[FrameRef]) -> None:
 
 def online_recipe(cfg: Config) -> Config:
     """The config a map strategy trains with online: one pass over each draw, at the constant
-    learning rate ``online.lr`` (the 1cycle's three points all at it)."""
-    lr = cfg.online.lr
+    learning rate ``online.lr`` (the 1cycle's three points all at it; None: ``adapt.lr_end``)."""
+    lr = cfg.online.lr if cfg.online.lr is not None else cfg.adapt.lr_end
     adapt = cfg.adapt.model_copy(update={"lr_start": lr, "lr_max": lr, "lr_end": lr,
                                          "epochs": 1})
     return cfg.model_copy(update={"adapt": adapt})

@@ -235,6 +235,7 @@ def run_stream(cfg: Config, spec: StrategySpec, model: nn.Module, frames: SceneF
     unlabelled = np.zeros_like(a.labels)  # what test-time adaptation trains on: no labels
     stream = split_online_stream([scene_experience(a.images, unlabelled, frames.scene)],
                                  cfg.online.chunk, shuffle=False)
+
     def clock() -> float:  # after the device's queued work: each stage gets its own time
         if ctx.device.type == "cuda":
             torch.cuda.synchronize(ctx.device)

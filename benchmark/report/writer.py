@@ -68,19 +68,32 @@ def write_report(run: RunData, out: str | Path) -> Report:
         return _write_report(run, Path(out))
 
 
+@dataclass
+class _Folder:
+    """The report's folder and the files written into it, in order."""
+
+    path: Path
+    files: list[Path] = field(default_factory=list)
+
+    def write(self, name: str, text: str) -> None:
+        (self.path / name).write_text(text)
+        self.files.append(self.path / name)
+
+    def csv(self, name: str, frame) -> None:
+        frame.to_csv(self.path / name, index=False)
+        self.files.append(self.path / name)
+
+
 def _write_report(run: RunData, out: Path) -> Report:
     out.mkdir(parents=True, exist_ok=True)
-    files: list[Path] = []
-
-    def write(name: str, text: str) -> None:
-        (out / name).write_text(text)
-        files.append(out / name)
+    folder = _Folder(out)
+    write, files = folder.write, folder.files
 
     is_online = online.is_online(run)
     if is_online:
-        table, markdown = _online_tables(run, out, write, files)
+        table, markdown = _online_tables(run, folder)
     else:
-        table, markdown = _paper_tables(run, out, write, files)
+        table, markdown = _paper_tables(run, folder)
 
     costs = cost.cost_table(run.metrics, online_name if is_online else display_name)
     write("cost.md", f"## Cost, run {run.name}\n\n" + cost.to_markdown(costs))
@@ -123,8 +136,7 @@ def _write_report(run: RunData, out: Path) -> Report:
     return Report(out=out, table=table, markdown=markdown, files=files)
 
 
-def _paper_tables(run: RunData, out: Path, write, files: list[Path]
-                  ) -> tuple[tables.ResultTable, str]:
+def _paper_tables(run: RunData, folder: _Folder) -> tuple[tables.ResultTable, str]:
     """The paper's table, its paired statistics and findings."""
     run.metrics = tables.check_metrics(run.metrics, run.source)  # display names, kinds
     table = tables.build_table(run.metrics, scenes=run.scenes, title=run.name, source=run.source)
@@ -135,53 +147,51 @@ def _paper_tables(run: RunData, out: Path, write, files: list[Path]
             source=run.source,
         )  # fmt: skip
         markdown += f"\n## {tables.PSEUDO_LABELS.name}\n\n" + tables.to_markdown(pl)
-    write("table.md", markdown)
-    write("table.tex", tables.to_latex(table))
-    tables.to_csv(table, out / "table.csv")
-    files.append(out / "table.csv")
-
-    comparisons = stats.compare_all(table)
-    write("stats.md", f"## Paired comparisons, run {run.name}\n\n" + stats.to_markdown(comparisons))
-    stats.to_frame(comparisons).to_csv(out / "stats.csv", index=False)
-    files.append(out / "stats.csv")
+    folder.write("table.md", markdown)
+    folder.write("table.tex", tables.to_latex(table))
+    tables.to_csv(table, folder.path / "table.csv")
+    folder.files.append(folder.path / "table.csv")
 
     tested = findings.findings(table)
-    write("findings.md", f"## Findings of the paper, run {run.name}\n\n"
-          + findings.to_markdown(tested, table))  # fmt: skip
-    findings.to_frame(tested).to_csv(out / "findings.csv", index=False)
-    files.append(out / "findings.csv")
+    _claims(run, folder, stats.compare_all(table), tested,
+            f"## Findings of the paper, run {run.name}\n\n"
+            + findings.to_markdown(tested, table))  # fmt: skip
     return table, markdown
 
 
-def _online_tables(run: RunData, out: Path, write, files: list[Path]
-                   ) -> tuple[tables.ResultTable, str]:
+def _online_tables(run: RunData, folder: _Folder) -> tuple[tables.ResultTable, str]:
     """An online run's table, its curves, and the paired statistics and findings of its
     claims (:mod:`.online`)."""
     run.metrics = tables.check_metrics(run.metrics, run.source, online_name)
     table = online.build(run.metrics, scenes=run.scenes, title=run.name, source=run.source)
     markdown = f"## Run {run.name}, online protocol\n\n" + online.to_markdown(table)
-    write("table.md", markdown)
-    write("table.tex", online.to_latex(table))
-    online.to_csv(table, out / "table.csv")
-    files.append(out / "table.csv")
+    folder.write("table.md", markdown)
+    folder.write("table.tex", online.to_latex(table))
+    online.to_csv(table, folder.path / "table.csv")
+    folder.files.append(folder.path / "table.csv")
 
     curves = online.stream_curves(run.metrics, table.rows)
     if curves is not None and curves.lines:
-        files.append(plots.curves(
-            curves.lines, out / "online_accuracy.png", "frames seen", "accuracy of the chunk (%)",
-            title=f"{run.name}: accuracy while adapting online", caption=curves.caption()))
-
-    comparisons = stats.compare_all(table.scores, online.comparisons(table))
-    write("stats.md", f"## Paired comparisons, run {run.name}\n\n" + stats.to_markdown(comparisons))
-    stats.to_frame(comparisons).to_csv(out / "stats.csv", index=False)
-    files.append(out / "stats.csv")
+        folder.files.append(plots.curves(
+            curves.lines, folder.path / "online_accuracy.png", "frames seen",
+            "accuracy of the chunk (%)", title=f"{run.name}: accuracy while adapting online",
+            caption=curves.caption()))
 
     tested = online.findings(table)
-    write("findings.md", f"## Online findings, run {run.name}\n\n"
-          + online.findings_markdown(tested, table))  # fmt: skip
-    findings.to_frame(tested).to_csv(out / "findings.csv", index=False)
-    files.append(out / "findings.csv")
+    _claims(run, folder, stats.compare_all(table.scores, online.comparisons(table)), tested,
+            f"## Online findings, run {run.name}\n\n"
+            + online.findings_markdown(tested, table))  # fmt: skip
     return table.scores, markdown
+
+
+def _claims(run: RunData, folder: _Folder, comparisons: list[stats.Comparison],
+            tested: list[findings.Finding], findings_md: str) -> None:
+    """``stats.md``/``.csv`` (the paired comparisons) and ``findings.md``/``.csv``."""
+    folder.write("stats.md", f"## Paired comparisons, run {run.name}\n\n"
+                 + stats.to_markdown(comparisons))  # fmt: skip
+    folder.csv("stats.csv", stats.to_frame(comparisons))
+    folder.write("findings.md", findings_md)
+    folder.csv("findings.csv", findings.to_frame(tested))
 
 
 def _provenance(run: RunData) -> dict | None:

@@ -35,7 +35,8 @@ class StrategyContext:
     plugins: list = field(default_factory=list)  # extra plugins (loggers, cost meters, selection)
     memory: Any = None  # AvalancheDataset of replay samples (pre-training frames + GT)
     pretrain_data: Any = None  # AvalancheDataset of pre-training frames, for priming regularisers
-    source_state: dict | None = None  # the pre-trained network's weights (CoTTA's restore)
+    # the pre-trained network's weights (CoTTA's restore); None: the network starts from them
+    source_state: dict | None = None
 
     @property
     def adapt(self) -> AdaptConfig:

@@ -61,7 +61,7 @@ def resolve(name: str, key: str = "adapt.strategies") -> StrategySpec:
     """The spec of a name in ``adapt.strategies`` (see the module docstring)."""
     if name in BUILTIN:
         return BUILTIN[name]
-    if name.startswith(AVALANCHE_PREFIX):
+    if name.startswith(AVALANCHE_PREFIX):  # avalanche.training: seconds to import, on demand
         from scenecl.strategies.avalanche_baselines import avalanche_spec
 
         return avalanche_spec(name)

@@ -325,7 +325,9 @@ def online_job(cfg: Config, job: Job, inputs: JobInputs, outputs: JobOutputs,
     pretrain_data, pretrain_bytes = pretrain_memory(cfg, env)
     memory, memory_bytes = replay_memory(cfg, inputs, pretrain_data, pretrain_bytes)
     ctx = _context(cfg, job, env, memory if spec.needs_memory else None, pretrain_data)
-    ctx.source_state = _load(cfg, inputs.pretrained, env.device).state_dict()
+    # CoTTA restores towards the pre-trained weights: the start's, unless scenes are chained
+    if inputs.start != inputs.pretrained:
+        ctx.source_state = _load(cfg, inputs.pretrained, env.device).state_dict()
     step = cfg.data.scenes.index(job.scene) if cfg.chained else 0
     stream = run_stream(cfg, spec, model, frames, ctx, job.seed_value, step,
                         keep_labels=_keeps_memory(cfg, job, spec))

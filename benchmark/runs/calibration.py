@@ -32,16 +32,15 @@ import numpy as np
 import pandas as pd
 
 from scenecl.benchmark.config import Config, load_config
+from scenecl.benchmark.data.synthetic.shift import FACTORS, FULL
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.home import project_path
 from scenecl.benchmark.report.sources import read_csv
 from scenecl.benchmark.report.stats import t_interval
 from scenecl.benchmark.report.tables import check_metrics, markdown_table
-from scenecl.benchmark.runs.sweep import FACTORS
 
 log = logging.getLogger(__name__)
 
-FULL = {f: (0.3 if f == "materials" else 1.0) for f in FACTORS}  # each factor's full strength
 STRENGTHS = (0.35, 0.5, 0.65, 0.8)
 SCANNET = {"source accuracy": 60.7, "domain gap": 60.7 - 51.5, "GT-Pse": 93.0}
 SOURCE_RANGE = (55.0, 70.0)

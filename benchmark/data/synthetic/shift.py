@@ -27,7 +27,9 @@ between views and a majority over views can correct them:
   sweeps, and camera heights of 0.6–1.95 m with steeper pitch (:mod:`.camera`).
 
 The strengths do not change which random numbers are drawn, so two settings render the same
-rooms along the same paths and differ only by the factors (paired comparisons in the sweep).
+rooms (clutter apart) from the same seeds. They also share the camera paths unless they differ in
+a factor of :data:`PATH_FACTORS`: ``viewpoint`` moves the camera, and ``clutter`` changes the
+free floor that the path is planned on.
 
 **The default** (``synthetic.shift``'s defaults) is 0.5 of every factor's full strength
 (materials 0.5 × 0.3; "full" is materials 0.3, every other factor 1), frozen by ``scenecl
@@ -44,7 +46,7 @@ under study, which a calibration must not use.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 CLUTTER_ITEMS = 6  # extra floor objects at clutter = 1
 
@@ -71,3 +73,9 @@ class Shift:
     def describe(self) -> str:
         on = [f"{k}={v:g}" for k, v in self.__dict__.items() if v]
         return ", ".join(on) or "none"
+
+
+FACTORS = tuple(f.name for f in fields(Shift))
+FULL = {f: (0.3 if f == "materials" else 1.0) for f in FACTORS}  # each factor's full strength
+DEFAULT_LEVEL = 0.5  # the frozen default: this share of every factor's full strength
+PATH_FACTORS = frozenset({"viewpoint", "clutter"})  # the factors that change the camera paths

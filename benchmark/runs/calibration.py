@@ -73,6 +73,15 @@ def _scene_means(df: pd.DataFrame, method: str, stream: str, column: str) -> pd.
     return 100.0 * pd.to_numeric(rows[column], errors="coerce").groupby(rows["scene"]).mean()
 
 
+def domain_gap(df: pd.DataFrame) -> pd.Series:
+    """Per scene, the domain gap in points: the pre-trained network's source accuracy (the
+    pre-training test split) − its accuracy on the scene's test frames, each a mean over the
+    scene's seeds."""
+    source = _scene_means(df, "1-Pred", "pretrain_test", "accuracy")
+    target = _scene_means(df, "1-Pred", "test", "accuracy")
+    return (source - target).dropna()
+
+
 def properties(df: pd.DataFrame) -> dict[str, float]:
     """The data's and the pre-trained network's properties from a run's checked metrics, as means
     over scenes (%): source accuracy, 1-Pred on the test frames, the gap, GT-Pse and its
@@ -80,8 +89,7 @@ def properties(df: pd.DataFrame) -> dict[str, float]:
     among them, so none can steer the choice."""
     source = _scene_means(df, "1-Pred", "pretrain_test", "accuracy")
     target = _scene_means(df, "1-Pred", "test", "accuracy")
-    gap = (source - target).dropna()
-
+    gap = domain_gap(df)
     lo, hi = t_interval(gap.to_numpy())
     out = {
         "source accuracy": source.mean(), "1-Pred test": target.mean(),

@@ -60,7 +60,8 @@ ABOUT = {
              "--run-name synthetic-3seeds", "scenecl run --config smoke --executor ray"]),
     "sweep": ("Run the benchmark under several domain shifts (one run per setting) and write "
               "the sweep's report in results/<base>-shift-sweep/.",
-              ["scenecl sweep --config smoke --settings materials default --seeds 0"]),
+              ["scenecl sweep --config smoke --settings default consistent-1.0 --seeds 0",
+               "scenecl sweep --config synthetic --groups appearance"]),
     "calibrate": ("Choose the synthetic benchmark's shift strength on the dev scenes from "
                   "properties of the data and the pre-trained network only (no adaptation "
                   "runs): one run per candidate strength, then results/calibration/.",
@@ -156,8 +157,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("sweep", help="the benchmark under several domain shifts: when 3D fusion helps")
     _config_args(p, required=True)
-    p.add_argument("--settings", nargs="+", metavar="SETTING",
-                   help="which settings (default: all): materials, view, both, default")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--settings", nargs="+", metavar="SETTING",
+                       help="which settings (default: all ten): default and <group>-<level>, "
+                       "e.g. consistent-0.25, appearance-1.0")
+    which.add_argument("--groups", nargs="+", metavar="GROUP",
+                       help="the default and these groups' settings: consistent, appearance, "
+                       "viewpoint")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2],
                    help="seeds: each pre-trains and adapts its own networks")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default: sqlite in the run dir)")

@@ -7,17 +7,33 @@ from scenecl.benchmark.config import load_config
 from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.home import project_path
 from scenecl.benchmark.runs.runner import Runner
-from scenecl.benchmark.runs.sweep import SETTINGS, setting_config, share_pool, write_sweep_report
+from scenecl.benchmark.runs.sweep import (
+    DEFAULT,
+    GROUPS,
+    SETTINGS,
+    setting_config,
+    share_pool,
+    write_sweep_report,
+)
 from scenecl.benchmark.tracking.tracker import check_reachable, tracking_uri
 from scenecl.strategies.registry import resolve_all
 
 
+def chosen_settings(settings: list[str] | None, groups: list[str] | None) -> list[str]:
+    """The settings to run, in the sweep's order: those named, or the default and those of the
+    named groups, or all."""
+    for option, names, known in (("--settings", settings, SETTINGS), ("--groups", groups, GROUPS)):
+        unknown = [s for s in names or () if s not in known]
+        if unknown:
+            raise UserError(f"{option}: unknown {', '.join(unknown)}; known: {', '.join(known)}")
+    if groups:
+        return [s for s, (group, _) in SETTINGS.items() if s == DEFAULT or group in groups]
+    return [s for s in SETTINGS if s in settings] if settings else list(SETTINGS)
+
+
 def cli(args) -> int:
 
-    settings = args.settings or list(SETTINGS)
-    unknown = [s for s in settings if s not in SETTINGS]
-    if unknown:
-        raise UserError(f"--settings: unknown {', '.join(unknown)}; known: {', '.join(SETTINGS)}")
+    settings = chosen_settings(args.settings, args.groups)
     cfgs = {s: setting_config(args.config, args.overrides, s, args.seeds) for s in settings}
     base = load_config(args.config, args.overrides)
     uri = tracking_uri(base, args.tracking_uri)

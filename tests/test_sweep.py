@@ -63,22 +63,28 @@ def test_a_setting_is_its_group_at_its_level_the_others_at_the_default():
     default = setting_config("smoke", [], "default", [0])
     assert default.data.root == ".cache/smoke-data" and default.name == "shift-default"
     assert default.synthetic.shift == ShiftConfig()
+    # the control: the default's shift with no revisit, in a data root of its own
+    control = setting_config("smoke", [], "revisit-0", [0])
+    assert control.synthetic.shift == ShiftConfig() and control.synthetic.revisit == 0.0
+    assert default.synthetic.revisit > 0
+    assert control.data.root == ".cache/smoke-data-shift-revisit-0"
 
 
 def test_groups_pick_the_default_and_their_settings():
     assert chosen_settings(None, ["appearance"]) == [
         "default", "appearance-0.25", "appearance-0.75", "appearance-1.0"]
     assert chosen_settings(["viewpoint-1.0", "default"], None) == ["default", "viewpoint-1.0"]
-    assert chosen_settings(None, None) == list(SETTINGS)
+    assert chosen_settings(None, None) == [*SETTINGS, "revisit-0"]  # the control last
+    assert chosen_settings(["revisit-0"], None) == ["revisit-0"]
     with pytest.raises(UserError, match="--groups: unknown view; known: consistent"):
         chosen_settings(None, ["view"])
     with pytest.raises(UserError, match="--settings: unknown materials"):
         chosen_settings(["materials"], None)
 
 
-def _poses(shift: Shift) -> np.ndarray:
+def _poses(shift: Shift, revisit: float = 0.3) -> np.ndarray:
     """A sequence's camera path as the generator draws it (room, clutter, trajectory)."""
-    job = generate.SequenceJob("scene0000_00", "adaptation", 0, shift, 0.3, 40, (48, 64), 1,
+    job = generate.SequenceJob("scene0000_00", "adaptation", 0, shift, revisit, 40, (48, 64), 1,
                                0.0, 0.0, 8.0)
     room = build_room(job.rng(generate._LAYOUT, per_sequence=False),
                       clutter=int(round(shift.clutter * CLUTTER_ITEMS)),
@@ -92,6 +98,10 @@ def test_only_the_path_factors_move_the_camera_so_only_appearance_pairs_frame_by
     for factor in PATH_FACTORS:
         moved = _poses(Shift(**(ShiftConfig().model_dump() | {factor: 1.0})))
         assert not np.allclose(moved, _poses(default)), factor
+    # no revisit: every frame walks outwards, along a longer path (the control pairs scene by
+    # scene)
+    control = _poses(default, revisit=0.0)
+    assert control.shape == _poses(default).shape and not np.allclose(control, _poses(default))
     assert pairing("appearance") == "frame by frame"
     assert pairing("consistent") == pairing("viewpoint") == "scene by scene"
 
@@ -199,7 +209,7 @@ def test_differences_to_the_default_are_paired_by_scene():
 def test_report_states_unit_n_and_pairing_and_writes_the_figures(tmp_path):
     runs = {}
     for name, gains in (("default", DEFAULT_GAINS), ("appearance-1.0", OTHER_GAINS),
-                        ("viewpoint-0.25", OTHER_GAINS)):
+                        ("viewpoint-0.25", OTHER_GAINS), ("revisit-0", OTHER_GAINS)):
         (tmp_path / name).mkdir()
         _metrics(gains).to_csv(tmp_path / name / "metrics.csv", index=False)
         runs[name] = tmp_path / name
@@ -209,10 +219,11 @@ def test_report_states_unit_n_and_pairing_and_writes_the_figures(tmp_path):
     assert "unit: scene, n = 3/4 scenes (seeds averaged within a scene" in md
     assert "unit: scene, n = 3 scenes (seeds averaged within a scene)" in md
     assert "paired with the default frame by frame: appearance" in md
-    assert "scene by scene: consistent, viewpoint" in md
+    assert "scene by scene: consistent, viewpoint, revisit-0" in md
+    assert "| revisit-0 | control: revisit | 0.0 |" in md
     assert "| appearance-1.0 | 2-Pred − 1-Pred, test frames | +2.00 [" in md
     diffs = pd.read_csv(tmp_path / "sweep" / "sweep_differences.csv")
-    assert len(diffs) == 2 * len(GAINS) and diffs["p_holm"].ge(diffs["p"]).all()
+    assert len(diffs) == 3 * len(GAINS) and diffs["p_holm"].ge(diffs["p"]).all()
     summary = pd.read_csv(tmp_path / "sweep" / "sweep.csv")
     assert np.isfinite(summary[GAP]).all()
     assert "not run" in to_markdown(summary, pd.DataFrame())

@@ -159,8 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p, required=True)
     which = p.add_mutually_exclusive_group()
     which.add_argument("--settings", nargs="+", metavar="SETTING",
-                       help="which settings (default: all ten): default and <group>-<level>, "
-                       "e.g. consistent-0.25, appearance-1.0")
+                       help="which settings (default: all ten and the control revisit-0): "
+                       "default, <group>-<level> (e.g. consistent-0.25, appearance-1.0), "
+                       "revisit-0")
     which.add_argument("--groups", nargs="+", metavar="GROUP",
                        help="the default and these groups' settings: consistent, appearance, "
                        "viewpoint")

@@ -8,6 +8,7 @@ from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.home import project_path
 from scenecl.benchmark.runs.runner import Runner
 from scenecl.benchmark.runs.sweep import (
+    CONTROLS,
     DEFAULT,
     GROUPS,
     SETTINGS,
@@ -21,14 +22,15 @@ from scenecl.strategies.registry import resolve_all
 
 def chosen_settings(settings: list[str] | None, groups: list[str] | None) -> list[str]:
     """The settings to run, in the sweep's order: those named, or the default and those of the
-    named groups, or all."""
-    for option, names, known in (("--settings", settings, SETTINGS), ("--groups", groups, GROUPS)):
+    named groups, or all (the controls last)."""
+    every = [*SETTINGS, *CONTROLS]
+    for option, names, known in (("--settings", settings, every), ("--groups", groups, GROUPS)):
         unknown = [s for s in names or () if s not in known]
         if unknown:
             raise UserError(f"{option}: unknown {', '.join(unknown)}; known: {', '.join(known)}")
     if groups:
         return [s for s, (group, _) in SETTINGS.items() if s == DEFAULT or group in groups]
-    return [s for s in SETTINGS if s in settings] if settings else list(SETTINGS)
+    return [s for s in every if s in settings] if settings else every
 
 
 def cli(args) -> int:

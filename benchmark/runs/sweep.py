@@ -7,7 +7,10 @@ errors that differ between views) and ``viewpoint`` (close-ups, partial views, l
 cameras). One group at a time is set to each of :data:`LEVELS` of its full strength (a factor's
 value is the level × its full strength, materials 0.3 and the others 1), the other groups held at
 the frozen default's 0.5, so every setting keeps a real domain gap. Level 0.5 of every group is
-the default itself, one run: ten settings, ``default`` and ``<group>-<level>``.
+the default itself, one run: ten settings, ``default`` and ``<group>-<level>``. A control
+(:data:`CONTROLS`), ``revisit-0``, is the default with no revisit: each sequence walks outwards
+to its end instead of back over its mapped views for its last quarter (other paths: paired scene
+by scene), so the test frames look at views the map has seen less often.
 
 Each setting is an ordinary run (``shift-<setting>``, its own data root; the default shares the
 base config's) of the base config with fine-tuning and replay for one round, with every seed.
@@ -67,6 +70,9 @@ SETTINGS: dict[str, tuple[str | None, float]] = {DEFAULT: (None, DEFAULT_LEVEL)}
     f"{group}-{level}": (group, level)
     for group in GROUPS for level in LEVELS if level != DEFAULT_LEVEL
 }  # fmt: skip
+# controls: the default's shift with a realism factor of the data at another value (setting →
+# (config key, value)); ``revisit`` changes the paths, so they pair scene by scene
+CONTROLS: dict[str, tuple[str, float]] = {"revisit-0": ("synthetic.revisit", 0.0)}
 STRATEGIES = "[finetune,replay]"
 
 
@@ -79,7 +85,7 @@ def pairing(group: str) -> str:
 def setting_factors(setting: str) -> dict[str, float]:
     """The setting's factor strengths: its group's at its level, the others at the default's,
     each × the factor's full strength."""
-    group, level = SETTINGS[setting]
+    group, level = SETTINGS.get(setting, (None, DEFAULT_LEVEL))  # a control: the default's
     swept = GROUPS[group] if group else ()
     return {f: round((level if f in swept else DEFAULT_LEVEL) * FULL[f], 6) for f in FACTORS}
 
@@ -92,7 +98,10 @@ def setting_config(path, overrides: list[str], setting: str, seeds: list[int]) -
     base = load_config(path, overrides)
     factors = setting_factors(setting)
     shift = [f"synthetic.shift.{k}={v}" for k, v in factors.items()]
-    own = factors != base.synthetic.shift.model_dump()
+    if setting in CONTROLS:
+        key, value = CONTROLS[setting]
+        shift.append(f"{key}={value}")
+    own = factors != base.synthetic.shift.model_dump() or setting in CONTROLS
     root = f"{base.data.root}-shift-{setting}" if own else base.data.root
     sweep = [f"adapt.strategies={STRATEGIES}", "adapt.rounds=1", f"seeds={list(seeds)}",
              f"results_dir={Path(base.results_dir) / sweep_name(base)}"]
@@ -161,6 +170,10 @@ def _mean_ci(d: pd.Series, label: str) -> dict:
 
 
 def _setting_columns(setting: str) -> dict:
+    if setting in CONTROLS:
+        key, value = CONTROLS[setting]
+        return {"setting": setting, "group": f"control: {key.rpartition('.')[2]}",
+                "level": value}
     group, level = SETTINGS.get(setting, (None, np.nan))
     return {"setting": setting, "group": group or "all", "level": level}  # the default: all
 
@@ -226,6 +239,7 @@ def _pairing_text() -> str:
     by_pairing: dict[str, list[str]] = {}
     for group in GROUPS:
         by_pairing.setdefault(pairing(group), []).append(group)
+    by_pairing.setdefault("scene by scene", []).extend(CONTROLS)
     return "; ".join(f"paired with the default {p}: {', '.join(gs)}"
                      for p, gs in by_pairing.items())
 
@@ -256,7 +270,9 @@ def to_markdown(summary: pd.DataFrame, diffs: pd.DataFrame) -> str:
         f"{DEFAULT_LEVEL:g}; level {DEFAULT_LEVEL:g} of every group is the `default` run. Groups: "
         f"{factors}. The settings share the rooms (but for their clutter), the seeds and the "
         "pre-trained networks; they share the camera paths unless they change viewpoint or "
-        "clutter.\n\n")
+        "clutter. Controls: the default's shift with a realism factor of the data changed ("
+        + ", ".join(f"`{c}`: {k} = {v:g}" for c, (k, v) in CONTROLS.items())
+        + "; with no revisit the test frames look at views the map has not seen as often).\n\n")
     diag_header = ["Setting", "Group", "Level", "1-Pred test acc.", "Domain gap [95% CI]",
                    "corrected", "broken", "majority share", "≥3-frame voxels",
                    "mapped test pixels"]
@@ -281,7 +297,8 @@ def to_markdown(summary: pd.DataFrame, diffs: pd.DataFrame) -> str:
         + markdown_table(gain_header, gains, "lll" + "r" * len(GAINS))
     )
     figures = (f"\nFigures: `sweep_gains.png` (the gains) and `sweep_gap.png` (the domain gap) "
-               f"against the level, one line per group; {unit}.\n")
+               "against the level, one line per group, the controls beside the default's "
+               f"point; {unit}.\n")
     if diffs.empty:
         return md + "\nNo difference to the default: the `default` setting was not run.\n" + figures
     n = _counts_text(diffs["difference n"])
@@ -326,6 +343,11 @@ def _strength_panel(ax, by_setting: pd.DataFrame, label: str) -> None:
     if (d := _point(by_setting, DEFAULT, label)) is not None:
         ax.errorbar([DEFAULT_LEVEL], [d[0]], yerr=[[d[1]], [d[2]]], fmt="s", color="black",
                     capsize=3, label=f"default (every group at {DEFAULT_LEVEL:g})")
+    for k, control in enumerate(CONTROLS):  # the default's shift: beside the default's point
+        if (c := _point(by_setting, control, label)) is not None:
+            ax.errorbar([DEFAULT_LEVEL + 0.04 * (k + 1)], [c[0]], yerr=[[c[1]], [c[2]]],
+                        fmt="D", mfc="white", color="dimgrey", capsize=3,
+                        label=f"{control} (control at the default's shift)")
     ax.axhline(0, color="grey", lw=0.8)
     ax.set_title(label, fontsize=10)
     ax.set_xticks(LEVELS)

@@ -70,6 +70,7 @@ ABOUT = {
     "report": ("Write tables, statistics and figures of a run from its metrics.csv or from "
                "MLflow; or, with --check, say whether a results folder may be stale.",
                ["scenecl report --run synthetic", "scenecl report --check results/synthetic",
+                "scenecl report --run synthetic-epochs24 --versus synthetic",
                 "scenecl report --tracking-uri http://127.0.0.1:5000 --experiment scenecl"]),
     "bench": ("Reproducible speed benchmarks: each measured side by side with its baseline, "
               "as ratios.", ["scenecl bench mapping --config smoke", "scenecl bench train "
@@ -182,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracking-uri", help="read runs from this MLflow server")
     p.add_argument("--experiment", help="MLflow experiment name (with --tracking-uri)")
     p.add_argument("--out", help="output folder (default: <results-dir>/<run>)")
+    p.add_argument("--versus", metavar="BASE", help="also compare the run's findings with run "
+                   "BASE of the same scenes, paired by scene: versus.md / versus.csv")
     p.add_argument("--results-dir", help="where runs' metrics.csv live (default: results/ in "
                    "the project home, as `scenecl run` writes them)")
     p.add_argument("--check", metavar="RESULTS_FOLDER", help="only say whether the results in "

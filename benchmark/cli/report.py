@@ -10,7 +10,12 @@ from scenecl.benchmark.errors import UserError
 from scenecl.benchmark.home import project_path
 from scenecl.benchmark.path_names import check_name
 from scenecl.benchmark.report.sources import from_mlflow, from_results
-from scenecl.benchmark.report.writer import Report, _log_to_mlflow, write_report
+from scenecl.benchmark.report.writer import (
+    Report,
+    _log_to_mlflow,
+    write_report,
+    write_versus,
+)
 from scenecl.benchmark.tracking import provenance
 
 
@@ -37,13 +42,26 @@ def cli(args) -> int:
         return 0
     if args.experiment:
         raise UserError("--experiment needs --tracking-uri (the MLflow server to read it from)")
+    if args.versus is not None and not args.run:
+        raise UserError("--versus needs --run: the run to compare with it")
     if not args.run:
         raise UserError(
             "say which run: --run NAME (reads <results-dir>/NAME/metrics.csv) or "
             "--tracking-uri URI [--experiment NAME] (reads the runs logged to MLflow)"
         )
     run = from_results(results_dir, args.run)
-    _announce(write_report(run, args.out or results_dir / args.run))
+    baseline = None
+    if args.versus is not None:
+        check_name(args.versus, "--versus")
+        if args.versus == args.run:
+            raise UserError(f"--versus {args.versus}: name a run other than --run")
+        baseline = from_results(results_dir, args.versus)
+    out = args.out or results_dir / args.run
+    report = write_report(run, out)
+    if baseline is not None:
+        report.files += write_versus(run, baseline, out)
+        report.markdown += "\n" + (Path(out) / "versus.md").read_text()
+    _announce(report)
     return 0
 
 

@@ -18,7 +18,9 @@ Outputs, in ``<results-dir>/<run>/`` unless ``--out`` says otherwise:
   that ``scenecl run`` writes beside ``metrics.csv`` (``scenecl report --check`` compares it with
   the code's history);
 - ``bars_accuracy.png`` / ``bars_miou.png`` and the figures of ``figures_data/*.npz``
-  (``plots``).
+  (``plots``);
+- with ``--versus BASE``, ``versus.md`` / ``versus.csv``: the findings against another run of
+  the same scenes, paired by scene (``versus``).
 
 An online run (``protocol: online``) has its own table, findings and curves instead of the
 paper's (``online``): ``table.md`` / ``table.tex`` / ``table.csv`` one row per strategy
@@ -45,6 +47,7 @@ from scenecl.benchmark.report import (
     sequential,
     stats,
     tables,
+    versus,
 )
 from scenecl.benchmark.report.names import display_name, online_name
 from scenecl.benchmark.report.sources import RunData
@@ -194,6 +197,26 @@ def _claims(run: RunData, folder: _Folder, comparisons: list[stats.Comparison],
     folder.csv("findings.csv", findings.to_frame(tested))
 
 
+def write_versus(run: RunData, baseline: RunData, out: str | Path) -> list[Path]:
+    """``versus.md`` / ``versus.csv`` in ``out``: the paper's findings in ``run`` against
+    ``baseline``, paired by scene (:mod:`.versus`)."""
+    for r in (run, baseline):
+        if online.is_online(r):
+            raise UserError(f"--versus: run {r.name} is an online run; the comparison is of "
+                            "the paper's findings, which online runs do not measure")
+    run_table, base_table = (
+        tables.build_table(tables.check_metrics(r.metrics, r.source), scenes=r.scenes,
+                           title=r.name, source=r.source) for r in (run, baseline))
+    rows = versus.versus(run_table, base_table)
+    with reported_full(out):
+        folder = _Folder(Path(out))
+        folder.path.mkdir(parents=True, exist_ok=True)
+        folder.write("versus.md", f"## Run {run.name} against run {baseline.name}\n\n"
+                     + versus.to_markdown(rows, run.name, baseline.name))  # fmt: skip
+        folder.csv("versus.csv", versus.to_frame(rows))
+    return folder.files
+
+
 def _provenance(run: RunData) -> dict | None:
     """The provenance.json beside a results folder's metrics.csv (MLflow sources have none)."""
     path = Path(run.source).with_name(provenance.FILE)
@@ -215,4 +238,4 @@ def _log_to_mlflow(run: RunData, report: Report) -> None:
         c.log_artifact(run_id, str(f), "report")
 
 
-__all__ = ["write_report", "Report", "RunData"]
+__all__ = ["write_report", "write_versus", "Report", "RunData"]

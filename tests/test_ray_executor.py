@@ -10,11 +10,12 @@ import secrets
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
-from servers import free_port, killed_on_exit, start_mlflow_server, stop
+from servers import free_port, start_mlflow_server, stop
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
@@ -58,17 +59,32 @@ def stop_nodes(*procs: subprocess.Popen) -> None:
             proc.wait(timeout=30)
 
 
+# in a process of its own (this one would stay the cluster's driver), which imports Ray once
+# and asks until the cluster has the nodes or the time is up: its last line, the nodes alive
+PROBE = """
+import sys, time
+import ray
+address, n, deadline = sys.argv[1], int(sys.argv[2]), time.time() + float(sys.argv[3])
+while True:
+    try:
+        ray.init(address=address, logging_level="ERROR")
+        alive = sum(x["Alive"] for x in ray.nodes())
+    except Exception as e:  # the head not up yet
+        alive = repr(e)
+    finally:
+        ray.shutdown()
+    if alive == n or time.time() > deadline:
+        print(alive)
+        break
+    time.sleep(0.5)
+"""
+
+
 def wait_nodes(address: str, n: int, timeout: float = 120) -> None:
-    deadline = time.time() + timeout
-    probe = ("import ray, sys; ray.init(address=sys.argv[1], logging_level='ERROR'); "
-             "print(sum(x['Alive'] for x in ray.nodes()))")
-    while True:
-        out = subprocess.run([sys.executable, "-c", probe, address], capture_output=True,
-                             text=True, timeout=timeout)
-        if out.stdout.strip() == str(n):
-            return
-        assert time.time() < deadline, f"the Ray cluster did not reach {n} nodes: {out.stderr}"
-        time.sleep(1)
+    out = subprocess.run([sys.executable, "-c", PROBE, address, str(n), str(timeout)],
+                         capture_output=True, text=True, timeout=timeout + 60)
+    alive = out.stdout.strip().splitlines()[-1:]
+    assert alive == [str(n)], f"the Ray cluster did not reach {n} nodes: {alive} {out.stderr}"
 
 
 @pytest.fixture(scope="module")
@@ -158,30 +174,37 @@ def test_two_nodes_give_the_local_metrics_and_log_every_run(cluster, mlflow_serv
 
 
 def test_a_worker_killed_mid_job_is_retried_and_the_metrics_are_the_same(
-        cluster, mlflow_server, smoke_cfg, tmp_path, local_scores):
-    """On the grid's fine-tuning jobs (jobs are pure functions: their rows are the full grid's)."""
+        cluster, mlflow_server, smoke_cfg, tmp_path, local_scores, capsys):
+    """On the grid's fine-tuning jobs (jobs are pure functions: their rows are the full grid's).
+    The driver runs in this process; a thread kills the worker."""
     cfg = smoke_cfg.model_copy(update={"adapt": smoke_cfg.adapt.model_copy(
         update={"strategies": ["finetune"]})})
     path = smoke_file(cfg, tmp_path, "killed")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", str(path),
-         "--executor", "ray", "--ray-address", cluster, "--tracking-uri", mlflow_server],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    with killed_on_exit(proc):
-        victim = wait_for_worker("ray::finetune__", proc)
-        os.kill(victim, signal.SIGKILL)
-        _, err = proc.communicate(timeout=TIMEOUT)
-    assert proc.returncode == 0, err
+    killed = []
+    killer = threading.Thread(target=lambda: killed.append(kill_worker("ray::finetune__")),
+                              daemon=True)
+    killer.start()
+    try:
+        code = main(["run", "--config", str(path), "--executor", "ray", "--ray-address",
+                     cluster, "--tracking-uri", mlflow_server])
+    finally:
+        stop_killing.set()
+        killer.join(timeout=60)
+        stop_killing.clear()
+    assert killed == [True], "no worker was killed"
+    assert code == 0, capsys.readouterr().err
     expected = [r for r in local_scores if r[0].startswith(("pretrained__", "finetune__"))]
     assert scores(tmp_path / "killed" / "results" / "smoke" / "metrics.csv") == expected
 
 
-def wait_for_worker(title: str, proc: subprocess.Popen, timeout: float = TIMEOUT) -> int:
-    """The PID of a Ray worker running a task whose process title starts with ``title``, once
-    it has run for a second."""
+stop_killing = threading.Event()  # the run ended: the killer gives up
+
+
+def kill_worker(title: str, timeout: float = TIMEOUT) -> bool:
+    """SIGKILL to a Ray worker running a task whose process title starts with ``title``, once
+    it has run for a second; whether there was one."""
     deadline = time.time() + timeout
-    while time.time() < deadline:
-        assert proc.poll() is None, proc.stderr.read()
+    while time.time() < deadline and not stop_killing.is_set():
         for pid in os.listdir("/proc"):
             try:
                 cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
@@ -189,9 +212,10 @@ def wait_for_worker(title: str, proc: subprocess.Popen, timeout: float = TIMEOUT
                 continue
             if cmd.startswith(title):
                 time.sleep(1.0)
-                return int(pid)
+                os.kill(int(pid), signal.SIGKILL)
+                return True
         time.sleep(0.2)
-    raise AssertionError(f"no worker ran {title}*")
+    return False
 
 
 def failing_grid(smoke_cfg, tmp_path: Path, name: str) -> Path:

@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -194,15 +195,27 @@ def test_losing_the_tracking_server_is_one_line_and_the_rerun_resumes(cfg_file, 
     server = start_mlflow_server(store, port)
     try:
         run_dir = Path(cfg.runs_dir) / "smoke"
-        proc = subprocess.Popen(cli(path, "--tracking-uri", uri), stderr=subprocess.PIPE,
-                                text=True)
-        with killed_on_exit(proc):
-            wait_for(lambda: len(list((run_dir / "jobs").glob("*.json"))) >= 1, proc,
-                     "a job finished")
-            stop(server)
-            err = proc.communicate(timeout=300)[1]
-        assert proc.returncode == 2, err
-        one_line_error(err, f"MLflow tracking at {uri}", "rerun the same command to resume")
+        # the run in this process; a thread stops the server once a job has finished
+        done, stopped = threading.Event(), []
+
+        def stop_the_server():
+            deadline = time.time() + TIMEOUT
+            while time.time() < deadline and not done.is_set():
+                if list((run_dir / "jobs").glob("*.json")):
+                    stop(server)
+                    return stopped.append(True)
+                time.sleep(0.2)
+
+        stopper = threading.Thread(target=stop_the_server, daemon=True)
+        stopper.start()
+        try:
+            run = scenecl(capfd, *run_args(path, "--tracking-uri", uri))
+        finally:
+            done.set()
+            stopper.join(timeout=60)
+        assert stopped == [True], "the run ended before a job finished"
+        assert run.returncode == 2, run.stderr
+        one_line_error(run.stderr, f"MLflow tracking at {uri}", "rerun the same command to resume")
         server = start_mlflow_server(store, port)
         assert scenecl(capfd, *run_args(path, "--tracking-uri", uri)).returncode == 0
         assert all(r["tracked"] for r in records(run_dir))
@@ -464,7 +477,8 @@ def test_runs_started_together_on_a_fresh_folder_all_finish_alike(cfg_file, tmp_
     cfg, path = cfg_file
     fresh = tmp_path / "fresh"
     overrides = [f"runs_dir={fresh / 'runs'}", f"results_dir={fresh / 'results'}",
-                 f"data.cache_dir={fresh / 'cache'}"]
+                 f"data.cache_dir={fresh / 'cache'}",
+                 "pretrain.epochs=2"]  # the network is made once, however well it learns
     procs = [subprocess.Popen(cli(path, "--run-name", name, *overrides), text=True,
                               stderr=subprocess.PIPE) for name in ("a", "b")]
     for proc in procs:

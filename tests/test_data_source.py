@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -16,9 +14,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from conftest import smoke_config  # tests/ is on sys.path
+from in_process import scenecl
 from PIL import Image
 from test_bad_data import one_line_error
-from test_docs import docs_block, importable, package
+from test_docs import docs_block, package
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import load_config, save_config
@@ -99,15 +98,13 @@ def test_the_pages_reader_gives_the_frames_the_synthetic_reader_gives(folders, s
     assert np.array_equal(ours.poses, theirs.poses)
 
 
-def test_the_benchmark_runs_on_a_reader_of_ones_own(folders, smoke_cfg, tmp_path):
-    cmd = [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", "smoke",
-           "--run-name", "folders", f"data.source={READER}", f"data.root={folders.data}",
-           f"data.cache_dir={tmp_path / 'cache'}", f"runs_dir={tmp_path / 'runs'}",
-           f"results_dir={tmp_path / 'results'}", f"data.scenes=[{SCENE}]",
-           "adapt.strategies=[finetune]", "adapt.rounds=1", "pretrain.epochs=2",
-           "pretrain.log_mlflow=false"]  # fmt: skip
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
-                         env={**os.environ, **importable(folders.code)})
+def test_the_benchmark_runs_on_a_reader_of_ones_own(folders, smoke_cfg, tmp_path, capfd):
+    out = scenecl(capfd, "run", "--config", "smoke", "--run-name", "folders",
+                  f"data.source={READER}", f"data.root={folders.data}",
+                  f"data.cache_dir={tmp_path / 'cache'}", f"runs_dir={tmp_path / 'runs'}",
+                  f"results_dir={tmp_path / 'results'}", f"data.scenes=[{SCENE}]",
+                  "adapt.strategies=[finetune]", "adapt.rounds=1", "pretrain.epochs=2",
+                  "pretrain.log_mlflow=false", cwd=tmp_path, import_from=(folders.code,))
     assert out.returncode == 0, out.stderr[-3000:]
     with (tmp_path / "results" / "folders" / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))

@@ -5,10 +5,7 @@ exist, every page is in the site's navigation, and every ``make`` target they na
 Makefile."""
 
 import json
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -37,18 +34,7 @@ def package(root: Path, module: str, code: str) -> None:
     (pkg / f"{module}.py").write_text(code)
 
 
-def importable(root: Path) -> dict:
-    """The environment of a process that imports ``mylab`` from ``root`` (and scenecl as now)."""
-    paths = [str(root), *filter(None, [os.environ.get("PYTHONPATH")])]
-    return {"PYTHONPATH": os.pathsep.join(paths)}
-
-
-def run_python(code: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True,
-                          timeout=600, env={**os.environ, **(env or {})})
-
-
-def test_the_avalanche_script_runs_on_the_stream(smoke_root, smoke_cache, tmp_path):
+def test_the_avalanche_script_runs_on_the_stream(smoke_root, smoke_cache, tmp_path, capfd):
     # the preset's relative data and cache folders under the project home, pointing at the
     # session's smoke data; the script runs in another folder
     home, elsewhere = tmp_path / "home", tmp_path / "elsewhere"
@@ -56,8 +42,8 @@ def test_the_avalanche_script_runs_on_the_stream(smoke_root, smoke_cache, tmp_pa
     (home / ".cache" / "smoke-data").symlink_to(smoke_root)
     (home / ".cache" / "scenecl").symlink_to(smoke_cache)
     elsewhere.mkdir()
-    out = run_python(docs_block("extending/baseline.md", "docs-stream"), elsewhere,
-                     env={"SCENECL_HOME": str(home)})
+    out = python(capfd, docs_block("extending/baseline.md", "docs-stream"), cwd=elsewhere,
+                 env={"SCENECL_HOME": str(home)})
     assert out.returncode == 0, out.stderr[-3000:]
     # the data was found under the home, and nothing was made beside the script: no ./.cache,
     # ./runs, mlflow.db; nor a tracking store in the home

@@ -126,7 +126,7 @@ def test_installed_command_prints_its_version(venv, tmp_path):
 
 
 def test_installed_command_runs_the_smoke_preset(venv, tmp_path, smoke_root, smoke_cache):
-    # the run's outputs in tmp_path; one scene and one strategy to be quick, on the session's
+    # the run's outputs in tmp_path; one scene, strategy and round to be quick, on the session's
     # smoke data and caches (the network pre-trained for one scene, as other tests use it)
     overrides = [
         f"data.root={smoke_root}",
@@ -134,6 +134,7 @@ def test_installed_command_runs_the_smoke_preset(venv, tmp_path, smoke_root, smo
         f"runs_dir={tmp_path / 'runs'}",
         f"results_dir={tmp_path / 'results'}",
         "adapt.strategies=[finetune]",
+        "adapt.rounds=1",
         "data.scenes=[scene0000]",
     ]
     _run([venv / "bin" / "scenecl", "run", "--config", "smoke", *overrides], timeout=600,

@@ -226,6 +226,7 @@ def test_a_single_strategy_run_finishes_with_its_report(smoke_cfg, strategy):
     cfg = smoke_cfg.model_copy(deep=True)
     cfg.adapt.strategies = [strategy]
     cfg.data.scenes = ["scene0000"]
+    cfg.adapt.rounds = 1  # the report needs no second round
     name = strategy.replace(":", "-")
     path = run(cfg, name)
     methods = {r["method"] for r in read_rows(path)}
@@ -254,6 +255,7 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path, capfd):
     cfg = smoke_cfg.model_copy(deep=True)
     cfg.adapt.strategies = ["replay"]
     cfg.data.scenes = ["scene0000"]
+    cfg.adapt.rounds = 1  # two jobs: killed after the first
     reference = read_rows(run(cfg, "reference"))
 
     cfg_path = tmp_path / "cfg.yaml"
@@ -263,7 +265,7 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path, capfd):
     jobs = tmp_path / "runs" / "killed" / "jobs"
     deadline = time.time() + 240
     with killed_on_exit(proc):
-        while time.time() < deadline and len(list(jobs.glob("*.json"))) < 2:
+        while time.time() < deadline and len(list(jobs.glob("*.json"))) < 1:
             time.sleep(0.2)
             assert proc.poll() is None, "the run ended before it could be killed"
         proc.kill()

@@ -55,9 +55,9 @@ def smoke_cache(tmp_path_factory):
 # the slowest files first, so that xdist's workers (one file at a time, ``--dist loadfile``)
 # finish together; the others follow in their usual order. The second's first test makes the
 # shared smoke grid while the first file, which needs none, runs beside it.
-SLOW_FIRST = ("test_reliability.py", "test_process_executor.py", "test_ray_executor.py",
-              "test_runner.py", "test_scannet_end_to_end.py", "test_packaging.py",
-              "test_docs.py")
+SLOW_FIRST = ("test_reliability.py", "test_process_executor.py", "test_process_faults.py",
+              "test_ray_executor.py", "test_online.py", "test_scannet_end_to_end.py",
+              "test_runner.py", "test_packaging.py", "test_data_source.py", "test_docs.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -1,28 +1,19 @@
 """The local executor with two worker processes (``executor.workers: 2``, one thread per job) on
 the smoke grid's fine-tuning jobs, against the whole grid run one job at a time: the same
 ``metrics.csv`` lines to the byte; a job that raises (the run going on, or stopping in one
-line, the one of a job run in the driver, and its traceback in a file); a worker killed
-mid-job, its jobs run again; SIGTERM stopping the workers at once, and the rerun finishing the
-run. Workers are real spawned processes, found through ``/proc`` and killed by PID."""
+line as the one of a job run in the driver does, and its traceback in a file); a sequence of
+jobs kept in order. Workers are real spawned processes (test_process_faults.py kills them)."""
 
 import json
 import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
-from in_process import scenecl
-from servers import killed_on_exit
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
 from scenecl.benchmark.files import HOST
 
-TIMEOUT = 600
-HERE = Path(__file__).resolve().parent
 JOBS = ("smoke,independent,pretrained__", "smoke,independent,finetune__")
 
 
@@ -61,24 +52,6 @@ def workers_of(pid: int) -> list[int]:
         if b"spawn_main" in cmd:
             found.append(int(child))
     return found
-
-
-def start_run(path: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [
-        str(HERE), os.environ.get("PYTHONPATH")]))}
-    return subprocess.Popen([sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config",
-                             str(path)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, env=env)
-
-
-def wait_for_workers(proc: subprocess.Popen, n: int, timeout: float = TIMEOUT) -> list[int]:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        assert proc.poll() is None, proc.stderr.read()
-        if len(found := workers_of(proc.pid)) >= n:
-            return found
-        time.sleep(0.2)
-    raise AssertionError(f"the run never had {n} workers")
 
 
 def test_two_workers_give_the_lines_of_one_job_at_a_time(smoke_cfg, tmp_path, smoke_grid):
@@ -122,20 +95,6 @@ def test_a_job_that_raises_in_a_worker_fails_its_run_and_the_others_go_on(smoke_
                for r in runs)
 
 
-def test_a_job_that_raises_stops_the_run_with_one_line(smoke_cfg, tmp_path):
-    # on_error=stop terminates the workers mid-job: nothing of theirs (such as a semaphore
-    # Python warns about at exit) may follow the one-line error
-    from testlab.failing import MESSAGE
-
-    proc = start_run(finetune_grid(smoke_cfg, tmp_path, ["testlab.failing:make_failing"]))
-    with killed_on_exit(proc):
-        _, err = proc.communicate(timeout=TIMEOUT)
-    assert proc.returncode == 2, err
-    last = err.strip().splitlines()[-1]
-    assert last.startswith("scenecl run: error: job testlab.failing") and MESSAGE in last, err
-    assert "Traceback" not in err and "leaked" not in err, err
-
-
 @pytest.mark.parametrize("workers", [1, 2], ids=["in-process", "worker-processes"])
 def test_a_job_that_raises_is_one_line_and_its_traceback_a_file(smoke_cfg, tmp_path, capsys,
                                                                 workers):
@@ -162,36 +121,6 @@ def test_a_job_that_raises_is_one_line_and_its_traceback_a_file(smoke_cfg, tmp_p
     assert "in make_failing" in capsys.readouterr().err
 
 
-def test_a_worker_killed_mid_job_has_its_jobs_run_again(smoke_cfg, tmp_path, smoke_grid):
-    proc = start_run(finetune_grid(smoke_cfg, tmp_path))
-    with killed_on_exit(proc):
-        victim = wait_for_workers(proc, 1)[0]
-        time.sleep(1.0)  # inside its first job
-        os.kill(victim, signal.SIGKILL)
-        _, err = proc.communicate(timeout=TIMEOUT)
-    assert proc.returncode == 0, err
-    assert "is run again: its worker process died (try 1 of 3)" in err
-    assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)
-
-
-def test_sigterm_stops_the_workers_at_once_and_the_rerun_finishes(smoke_cfg, tmp_path,
-                                                                  smoke_grid, capfd):
-    path = finetune_grid(smoke_cfg, tmp_path)
-    proc = start_run(path)
-    with killed_on_exit(proc):
-        workers = wait_for_workers(proc, 2)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
-    assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
-    assert not [w for w in workers if Path(f"/proc/{w}").exists()
-                and b"spawn_main" in Path(f"/proc/{w}/cmdline").read_bytes()]
-
-    rerun = scenecl(capfd, "run", "--config", path)  # in this process: not stopped
-    assert rerun.returncode == 0, rerun.stderr
-    assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)
-
-
 def test_a_sequence_of_jobs_runs_in_order_and_as_one_job_at_a_time(smoke_cfg, tmp_path):
     """The sequential protocol is one chain per strategy (scene k's round 1 starts from scene
     k−1's last round): two workers keep its order, and give the one-at-a-time numbers."""
@@ -201,7 +130,8 @@ def test_a_sequence_of_jobs_runs_in_order_and_as_one_job_at_a_time(smoke_cfg, tm
         out.mkdir()
         cfg = smoke_cfg.model_copy(update={
             "protocol": "sequential", "runs_dir": str(out / "runs"),
-            "results_dir": str(out / "results")})
+            "results_dir": str(out / "results"),  # one round: the chain is across scenes
+            "adapt": smoke_cfg.adapt.model_copy(update={"rounds": 1})})
         path = finetune_grid(cfg, out, workers=workers)
         assert main(["run", "--config", str(path)]) == 0
         lines[workers] = metrics_lines(out)

@@ -99,3 +99,29 @@ def test_sigterm_stops_the_workers_at_once_and_the_rerun_finishes(smoke_cfg, tmp
     assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)
 
 
+
+
+def test_an_interrupt_while_a_worker_starts_waits_until_it_has_started():
+    # SIGTERM in the middle of spawning a worker left it reading a half-written pipe: it died
+    # with a traceback (EOFError in spawn_main) that no clean stop could catch
+    from scenecl.benchmark.executors.local import interrupts_held
+
+    seen: list[str] = []
+    previous = signal.signal(signal.SIGTERM, lambda *_: seen.append("handled"))
+    try:
+        with interrupts_held():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)  # time enough for the handler, were it not held
+            seen.append("block ended")
+        assert seen == ["block ended", "handled"]
+        assert signal.getsignal(signal.SIGTERM) is not previous  # the test's, put back
+        try:
+            with interrupts_held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)
+                seen.append("not interrupted")
+        except KeyboardInterrupt:
+            seen.append("interrupted after")
+        assert seen[2:] == ["not interrupted", "interrupted after"]
+    finally:
+        signal.signal(signal.SIGTERM, previous)

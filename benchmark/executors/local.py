@@ -85,6 +85,32 @@ def _worker_environment() -> Iterator[None]:
                 os.environ[k] = v
 
 
+INTERRUPTS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def interrupts_held() -> Iterator[None]:
+    """Ctrl-C and SIGTERM wait until the block ends, then act as they would have. Spawning a
+    worker writes its start-up data down a pipe; an interrupt in the middle leaves the worker
+    reading a closed pipe, to die with a traceback, and it is no child yet that the clean stop
+    could terminate. Only the main thread handles signals, so elsewhere nothing is held."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    handlers = {s: signal.getsignal(s) for s in INTERRUPTS}
+    held: list[int] = []
+    for s in INTERRUPTS:
+        signal.signal(s, lambda signum, _frame: held.append(signum))
+    try:
+        yield
+    finally:
+        for s, handler in handlers.items():
+            if handler is not None:  # None: set outside Python, left as it is
+                signal.signal(s, handler)
+        if held:  # the first one, to its own handler
+            signal.raise_signal(held[0])
+
+
 class LocalExecutor:
     """Runs jobs in ``workers`` spawned processes here."""
 
@@ -122,7 +148,8 @@ class LocalExecutor:
                 self._env_set = True
             self.pool = ProcessPoolExecutor(self.slots, multiprocessing.get_context("spawn"),
                                             initializer=_start_worker, initargs=(self.threads,))
-        self.running[self.pool.submit(job_in_worker, task)] = (task.job, self.pool)
+        with interrupts_held():  # a submit may spawn a worker
+            self.running[self.pool.submit(job_in_worker, task)] = (task.job, self.pool)
 
     def collect(self) -> list[tuple[Job, Outcome]]:
         finished, _ = wait(self.running, return_when=FIRST_COMPLETED)

@@ -108,6 +108,8 @@ def test_an_interrupt_while_a_worker_starts_waits_until_it_has_started():
 
     seen: list[str] = []
     previous = signal.signal(signal.SIGTERM, lambda *_: seen.append("handled"))
+    # Python's own Ctrl-C handler (a test worker may ignore SIGINT)
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with interrupts_held():
             os.kill(os.getpid(), signal.SIGTERM)
@@ -125,3 +127,4 @@ def test_an_interrupt_while_a_worker_starts_waits_until_it_has_started():
         assert seen[2:] == ["not interrupted", "interrupted after"]
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)

@@ -17,7 +17,7 @@ CONFIG ?= configs/synthetic.yaml
 # Debian packages the stack needs at run time (open3d loads libusb-1.0).
 SYSTEM_LIBS := libusb-1.0-0
 
-.PHONY: setup system-libs demo run full online sweep calibration test lint docs docs-build docs-src clean
+.PHONY: setup system-libs demo run full online sweep budget replay-share calibration test lint docs docs-build docs-src clean
 
 setup: system-libs $(STAMP)
 
@@ -62,6 +62,20 @@ online: setup
 
 sweep: setup
 	$(BIN)/scenecl sweep --config $(CONFIG)
+
+# one-factor experiments on the held-out benchmark's first seed (its data and network), each
+# with its findings against synthetic-full's, paired by scene (results/<name>/versus.md): the
+# adaptation budget (3x the epochs; the paper trains 50) and the replay share (one replayed
+# sample per new one instead of one per four)
+budget: setup
+	$(BIN)/scenecl run --config configs/synthetic-full.yaml 'seeds=[0]' adapt.epochs=24 \
+	  'adapt.strategies=[replay,urma]' name=synthetic-full-epochs24
+	$(BIN)/scenecl report --run synthetic-full-epochs24 --versus synthetic-full
+
+replay-share: setup
+	$(BIN)/scenecl run --config configs/synthetic-full.yaml 'seeds=[0]' \
+	  'adapt.replay.ratio=[1,1]' 'adapt.strategies=[replay]' name=synthetic-full-replay-1to1
+	$(BIN)/scenecl report --run synthetic-full-replay-1to1 --versus synthetic-full
 
 # the shift strength from properties of the data on the dev scenes: results/calibration/
 calibration: setup

@@ -10,6 +10,7 @@ import csv
 import hashlib
 import json
 import shutil
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from PIL import Image
 
 from scenecl.benchmark.config import ShiftConfig, load_config
 from scenecl.benchmark.data.scannet import LABELS_TSV, ScanNetScene, read_label_map, scene_sequences
+from scenecl.benchmark.data.synthetic.camera import _waypoints
 from scenecl.benchmark.data.synthetic.generate import (
     generate_dataset,
     generate_scene,
@@ -263,6 +265,35 @@ def test_revisit_walks_back_over_the_mapped_path(tmp_path, cfg):
     angle = np.degrees(np.arccos(np.clip((look[back] * look[nearest]).sum(1), -1, 1)))
     assert angle.max() < 45  # and looks about the same way: it sees what that frame mapped
     assert np.linalg.norm(pos[39] - pos[29]) > 0.2  # and it does move back
+
+
+def test_a_walk_that_starts_in_a_pocket_starts_elsewhere():
+    """Free-space pockets no step can leave (5 cm squares beside a 2.5 m strip) do not trap the
+    camera's walk: it starts again elsewhere. A room like this once hung the generator."""
+    dist = np.zeros((60, 60))  # clearance (m) per 5 cm cell: walls everywhere
+    for i in range(3, 30, 6):
+        for j in range(3, 57, 6):
+            dist[i:i + 2, j:j + 2] = 1.0
+    dist[40:44, 5:55] = 1.0
+    pocket_starts = 0
+
+    def hung(*_):
+        raise TimeoutError("the walk did not leave a pocket")
+
+    old = signal.signal(signal.SIGALRM, hung)
+    try:
+        for seed in range(20):
+            cells = np.argwhere(dist >= 0.3)  # the start _waypoints draws first
+            pocket_starts += cells[np.random.default_rng(seed).integers(len(cells))][0] < 30
+            signal.alarm(10)
+            way = _waypoints(dist, np.random.default_rng(seed), 3.0, 0.3)
+            signal.alarm(0)
+            assert (way[:, 0] > 2.0).all()  # on the strip, every waypoint
+            assert np.linalg.norm(np.diff(way, axis=0), axis=1).sum() >= 3.0
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    assert pocket_starts >= 3  # the case under test did occur
 
 
 def test_renamed_domain_shift_key_says_where_it_went():

@@ -31,6 +31,10 @@ MAX_TURN_PER_FRAME = np.deg2rad(3.0)
 VIEWPOINT_SHIFT = {"height": (0.6, 1.95), "pitch": (-40.0, 10.0), "clearance": 0.2,
                    "sweep": 1.5}
 RETURN_SPEED = 1.5  # walking back covers 1.5 frames of the outward path per frame
+# a start that no step has left after this many rounds of 40 tries is a pocket of free space:
+# the walk starts elsewhere (the rooms made so far needed at most 17 rounds to leave a start)
+POCKET_ROUNDS = 50
+MAX_STARTS = 20
 
 
 def intrinsics(depth_size: tuple[int, int], color_scale: int) -> tuple[np.ndarray, np.ndarray]:
@@ -85,6 +89,7 @@ def _waypoints(dist: np.ndarray, rng, length: float, clearance: float) -> np.nda
         raise RuntimeError("room has no free space for the camera")
     start = (cells[rng.integers(len(cells))] + 0.5) * GRID
     pts, heading, total = [start], rng.uniform(-np.pi, np.pi), 0.0
+    boxed, starts = 0, 1
     while total < length:
         for attempt in range(40):
             spread = 0.6 + attempt * 0.08
@@ -101,6 +106,10 @@ def _waypoints(dist: np.ndarray, rng, length: float, clearance: float) -> np.nda
             if len(pts) > 1:
                 pts.append(pts[-2])
                 total += np.linalg.norm(pts[-1] - pts[-2])
+            elif (boxed := boxed + 1) == POCKET_ROUNDS:
+                if starts == MAX_STARTS:
+                    raise RuntimeError(f"no camera path leaves {MAX_STARTS} starts in the room")
+                pts, boxed, starts = [(cells[rng.integers(len(cells))] + 0.5) * GRID], 0, starts + 1
     return np.array(pts)
 
 

@@ -561,6 +561,27 @@ def _is_png(path: Path) -> bool:
     return png and path.stat().st_size > 5000
 
 
+def test_the_bars_of_many_scenes_wrap_onto_rows_of_the_same_width(tmp_path):
+    """5 scenes and AVG fit one row of panels; 13 and AVG take three rows of that width, not a
+    figure three times as wide."""
+    from PIL import Image
+
+    hand = metrics_frame()
+
+    def figure(n: int) -> tuple[int, int]:
+        scenes = [f"scene{k:04d}" for k in range(n)]
+        parts = []
+        for k, scene in enumerate(scenes):
+            part = hand[hand["scene"] == S[k % 2]].copy()
+            part["eval_scene"] = part["eval_scene"].replace(S[k % 2], scene)
+            parts.append(part.assign(scene=scene))
+        table = tables.build_table(pd.concat(parts), scenes=scenes, title="many")
+        return Image.open(plots.bar_chart(table, "accuracy", tmp_path / f"bars{n}.png")).size
+
+    (w6, h6), (w14, h14) = figure(5), figure(13)
+    assert w14 == w6 and h14 > 2.5 * h6
+
+
 def test_figures_are_written(table, tmp_path):
     assert _is_png(plots.bar_chart(table, "accuracy", tmp_path / "bars.png"))
     rows = sequential.matrix_rows(sequential_frame())

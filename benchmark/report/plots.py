@@ -31,6 +31,7 @@ if TYPE_CHECKING:
 
 QUALITATIVE_ORDER = ("1-Pred", "1-Pse", "2-Pred", "2-Pse", "3-Pred", "GT-Pse", "GT")
 HIGH_CONFIDENCE = 0.9
+SCENES_PER_ROW = 6  # bar groups (scenes and AVG) per row of panels
 
 
 def _save(fig, path: str | Path) -> Path:
@@ -53,35 +54,44 @@ def method_colors(methods: list[str], palette: str = "tab20") -> dict[str, tuple
 
 def bar_chart(table: ResultTable, metric: str, path: str | Path) -> Path:
     """Grouped bars per scene (and AVG), one panel per block; error bars = std over seeds.
-    Pseudo-labels are hatched."""
+    Pseudo-labels are hatched. More than :data:`SCENES_PER_ROW` groups wrap onto further rows
+    of panels, so that a benchmark of many scenes stays a readable width."""
     plt = _pyplot()
     blocks = [b for b in table.blocks if table.methods(b)]
     all_methods = list(dict.fromkeys(m for b in blocks for m in table.methods(b)))
     colors = method_colors(all_methods)
     widths = [max(len(table.methods(b)), 1) for b in blocks]
+    chunks = [table.rows[i:i + SCENES_PER_ROW]
+              for i in range(0, len(table.rows), SCENES_PER_ROW)] or [[]]
+    per_row = max(len(c) for c in chunks)
     fig, axes = plt.subplots(
-        1, len(blocks), figsize=(2.0 + 0.16 * len(table.rows) * sum(widths), 3.6),
+        len(chunks), len(blocks), figsize=(2.0 + 0.16 * per_row * sum(widths),
+                                           0.6 + 3.0 * len(chunks)),
         squeeze=False, width_ratios=widths, layout="constrained", sharey=True,
     )  # fmt: skip
-    x = np.arange(len(table.rows))
+    for row, chunk in zip(axes, chunks, strict=True):
+        x = np.arange(len(chunk))
+        for ax, b in zip(row, blocks, strict=True):
+            methods = table.methods(b)
+            w = 0.8 / len(methods)
+            for k, m in enumerate(methods):
+                cells = [table.cell(metric, b, m, r) for r in chunk]
+                mean = np.array([c[0] if c else np.nan for c in cells])
+                std = np.array([c[1] if c else np.nan for c in cells])
+                ax.bar(  # error bars only where several seeds give a std
+                    x - 0.4 + (k + 0.5) * w, mean, w,
+                    yerr=np.nan_to_num(std) if np.isfinite(std).any() else None, capsize=1.5,
+                    color=colors[m], label=table.header(m), edgecolor="white", linewidth=0.3,
+                    hatch="///" if table.is_pse(m) else None, error_kw={"linewidth": 0.6},
+                )  # fmt: skip
+            ax.set_xticks(x, chunk, rotation=30 if per_row > 4 else 0, fontsize=8)
+            if len(chunks) > 1:  # a shorter last row keeps the bars' width
+                ax.set_xlim(-0.5, per_row - 0.5)
+            ax.grid(axis="y", alpha=0.3)
+            ax.set_axisbelow(True)
+        row[0].set_ylabel(f"{METRICS[metric]} (%)")
     for ax, b in zip(axes[0], blocks, strict=True):
-        methods = table.methods(b)
-        w = 0.8 / len(methods)
-        for k, m in enumerate(methods):
-            cells = [table.cell(metric, b, m, r) for r in table.rows]
-            mean = np.array([c[0] if c else np.nan for c in cells])
-            std = np.array([c[1] if c else np.nan for c in cells])
-            ax.bar(  # error bars only where several seeds give a std
-                x - 0.4 + (k + 0.5) * w, mean, w,
-                yerr=np.nan_to_num(std) if np.isfinite(std).any() else None, capsize=1.5,
-                color=colors[m], label=table.header(m), edgecolor="white", linewidth=0.3,
-                hatch="///" if table.is_pse(m) else None, error_kw={"linewidth": 0.6},
-            )  # fmt: skip
-        ax.set_xticks(x, table.rows, rotation=30 if len(table.rows) > 4 else 0, fontsize=8)
         ax.set_title(b.name, fontsize=10)
-        ax.grid(axis="y", alpha=0.3)
-        ax.set_axisbelow(True)
-    axes[0, 0].set_ylabel(f"{METRICS[metric]} (%)")
     handles: dict[str, Artist] = {}
     labels: dict[str, str] = {}
     for ax in axes[0]:

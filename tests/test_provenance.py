@@ -4,9 +4,12 @@ git repository of the test's own)."""
 from __future__ import annotations
 
 import json
+import os
 import platform
 import re
+import signal
 import subprocess
+import sys
 from pathlib import Path
 
 import pandas as pd
@@ -84,6 +87,20 @@ def test_results_of_the_current_commit(repo, capsys):
                           f"{git(repo, 'rev-parse', 'HEAD')}\n")
     for shown in ("c0ffee123456", "feed0123456789ab", "Some CPU", "torch 2.3.1", "clean tree"):
         assert shown in out
+
+
+def test_output_into_a_closed_pipe_ends_quietly(repo, capsys, monkeypatch):
+    """`scenecl report --check F | head -1`: once ``head`` has left, a write fails with EPIPE.
+    The command ends as SIGPIPE would end it, with nothing on stderr: no traceback, and no
+    advice about writable folders (an EPIPE is an OSError too)."""
+    read, write = os.pipe()
+    os.close(read)  # the reader has left before the first line
+    with os.fdopen(write, "w", buffering=1) as closed:
+        monkeypatch.setattr(sys, "stdout", closed)
+        rc = main(["report", "--check", str(repo / "results" / "r")])
+        monkeypatch.undo()
+    assert rc == 128 + signal.SIGPIPE
+    assert capsys.readouterr().err == ""
 
 
 def test_commits_to_results_and_docs_keep_the_code(repo, capsys):

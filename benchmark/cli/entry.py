@@ -4,6 +4,7 @@ slow to import and most commands need only part of the stack."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import importlib
 import logging
@@ -236,6 +237,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(importlib.import_module(module).cli(args) or 0)
     except UserError as e:
         return _fail(args, str(e), getattr(e, "trace", ""))
+    except BrokenPipeError:  # what reads the output left (`| head`): end as SIGPIPE would
+        with contextlib.suppress(OSError, ValueError):  # Python's flush at exit would fail too
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except OSError as e:  # an output or cache location: read-only, full, a file for a folder
         where = e.filename2 or e.filename or "a file"  # a rename names its target second
         if e.errno in DISK_FULL:

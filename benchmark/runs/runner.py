@@ -359,13 +359,15 @@ class Runner:
                      failed: dict[Job, str], bar) -> None:
         """Submit the waiting jobs whose input has finished, in plan order, while the executor
         has a free slot (so a job's MLflow run is RUNNING only while the job runs)."""
+        queued = set(waiting)  # membership in O(1): a run may hold thousands of jobs
         for job in list(waiting):
             if len(running) >= executor.slots:
                 return
             prev = self.jobs.after[job]
-            if prev in running or prev in waiting:
+            if prev in running or prev in queued:
                 continue
             waiting.remove(job)
+            queued.discard(job)
             if self.after_failure(job, failed):
                 bar.update()
                 continue

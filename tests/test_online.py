@@ -3,14 +3,14 @@
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
+import forked
 import numpy as np
 import pytest
 import torch
 from in_process import scenecl
+from servers import killed_on_exit
 
 from scenecl.benchmark.config import load_config, save_config
 from scenecl.benchmark.models.pretrained import pretrained_path
@@ -124,9 +124,10 @@ def test_an_online_run_killed_mid_stream_reruns_to_the_same_metrics(smoke_online
             "online.Learner.adapt = dying\n"
             "from scenecl.benchmark.cli import main\n"
             f"main(['run', '--config', {str(path)!r}])\n")
-    proc = subprocess.run([sys.executable, "-c", kill], capture_output=True, text=True,
-                          timeout=600)
-    assert proc.returncode == -9, proc.stderr
+    proc = forked.start(code=kill)
+    with killed_on_exit(proc):
+        err = proc.communicate(timeout=600)[1]
+    assert proc.returncode == -9, err
     jobs = Path(cfg.runs_dir) / "smoke" / "jobs"
     assert not (jobs / "replay__scene0000__r1__s0.json").exists()  # it died inside the stream
     assert scenecl(None, "run", "--config", path).returncode == 0

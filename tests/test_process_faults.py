@@ -6,12 +6,11 @@ once, and the rerun finishing the run. Workers are real spawned processes, found
 
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
+import forked
 from in_process import scenecl
 from servers import killed_on_exit
 from test_process_executor import finetune_grid, metrics_lines, the_grids_lines, workers_of
@@ -19,18 +18,14 @@ from test_process_executor import finetune_grid, metrics_lines, the_grids_lines,
 from scenecl.benchmark.cli import main
 
 TIMEOUT = 600
-HERE = Path(__file__).resolve().parent
 
 
-def start_run(path: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [
-        str(HERE), os.environ.get("PYTHONPATH")]))}
-    return subprocess.Popen([sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config",
-                             str(path)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, env=env)
+def start_run(path: Path) -> forked.Forked:
+    """``scenecl run --config PATH`` in a process of its own (the tests' ``testlab`` importable)."""
+    return forked.start("run", "--config", path)
 
 
-def wait_for_workers(proc: subprocess.Popen, n: int, timeout: float = TIMEOUT) -> list[int]:
+def wait_for_workers(proc: forked.Forked, n: int, timeout: float = TIMEOUT) -> list[int]:
     deadline = time.time() + timeout
     while time.time() < deadline:
         assert proc.poll() is None, proc.stderr.read()

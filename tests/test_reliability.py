@@ -10,11 +10,11 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
+import forked
 import pytest
 from in_process import scenecl
 from servers import free_port, killed_on_exit, start_mlflow_server, stop
@@ -40,9 +40,10 @@ def run_args(cfg_path, *args) -> list[str]:
     return ["run", "--config", str(cfg_path), *args]
 
 
-def cli(cfg_path, *args):
-    """The run in a process of its own, where the test kills it, stops it or starts two."""
-    return [sys.executable, "-m", "scenecl.benchmark.cli", *run_args(cfg_path, *args)]
+def cli(cfg_path, *args) -> forked.Forked:
+    """The run started in a process of its own, where the test kills it, stops it or starts
+    two."""
+    return forked.start(*run_args(cfg_path, *args))
 
 
 def wait_for(predicate, proc, what, timeout=TIMEOUT):
@@ -90,8 +91,7 @@ def test_an_interrupted_force_never_mixes_two_configs(cfg_file, tmp_path, capfd)
     run_dir = Path(cfg.runs_dir) / "smoke"
     old_hash = records(run_dir)[0]["config_hash"]
     # --force with another config, killed after its first job
-    proc = subprocess.Popen(cli(path, "adapt.epochs=2", "--force"), stdout=subprocess.PIPE,
-                            text=True)
+    proc = cli(path, "adapt.epochs=2", "--force")
     with killed_on_exit(proc):
         wait_for(lambda: any(r["config_hash"] != old_hash for r in records(run_dir)), proc,
                  "a job of the new config finished")
@@ -142,7 +142,7 @@ def test_sigterm_stops_cleanly_and_marks_the_runs_killed(cfg_file):
 
     cfg, path = cfg_file
     run_dir = Path(cfg.runs_dir) / "smoke"
-    proc = subprocess.Popen(cli(path), stderr=subprocess.PIPE, text=True)
+    proc = cli(path)
     with killed_on_exit(proc):
         wait_for(lambda: len(list((run_dir / "jobs").glob("*.json"))) >= 1, proc,
                  "a job finished")
@@ -392,9 +392,11 @@ def test_a_damaged_store_is_one_line_and_a_fresh_one_gets_the_finished_jobs(cfg_
                    "move it aside", "--tracking-uri")
     db.rename(db.with_name("mlflow.db.old"))
     # in a process of its own: this one's MLflow keeps a connection to the old file
-    rerun = subprocess.run(cli(path), capture_output=True, text=True, timeout=TIMEOUT)
-    assert rerun.returncode == 0, rerun.stderr
-    assert "finished earlier" in rerun.stdout  # nothing redone
+    rerun = cli(path)
+    with killed_on_exit(rerun):
+        out, err = rerun.communicate(timeout=TIMEOUT)
+    assert rerun.returncode == 0, err
+    assert "finished earlier" in out  # nothing redone
     assert finished_jobs(db) == jobs and len(jobs) == 2  # logged again from the records
 
 
@@ -479,8 +481,7 @@ def test_runs_started_together_on_a_fresh_folder_all_finish_alike(cfg_file, tmp_
     overrides = [f"runs_dir={fresh / 'runs'}", f"results_dir={fresh / 'results'}",
                  f"data.cache_dir={fresh / 'cache'}",
                  "pretrain.epochs=2"]  # the network is made once, however well it learns
-    procs = [subprocess.Popen(cli(path, "--run-name", name, *overrides), text=True,
-                              stderr=subprocess.PIPE) for name in ("a", "b")]
+    procs = [cli(path, "--run-name", name, *overrides) for name in ("a", "b")]
     for proc in procs:
         with killed_on_exit(proc):
             err = proc.communicate(timeout=TIMEOUT)[1]

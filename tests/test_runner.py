@@ -1,11 +1,10 @@
 """End to end on the smoke config: the grid, its metrics.csv, MLflow, resume and the CLI errors."""
 
 import csv
-import subprocess
-import sys
 import time
 from pathlib import Path
 
+import forked
 import psutil
 import pytest
 from in_process import scenecl
@@ -261,7 +260,7 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path, capfd):
     cfg_path = tmp_path / "cfg.yaml"
     save_config(cfg, cfg_path)
     argv = ["run", "--config", str(cfg_path), "--run-name", "killed"]
-    proc = subprocess.Popen([sys.executable, "-m", "scenecl.benchmark.cli", *argv])
+    proc = forked.start(*argv)
     jobs = tmp_path / "runs" / "killed" / "jobs"
     deadline = time.time() + 240
     with killed_on_exit(proc):

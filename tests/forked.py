@@ -151,13 +151,13 @@ class Forked:
         self.send_signal(signal.SIGKILL)
 
 
-def start(*argv, code: str | None = None, env: dict[str, str] | None = None,
+def start(*argv, code: str | None = None, env: dict[str, str | None] | None = None,
           cwd: Path | None = None) -> Forked:
     """``python -m scenecl.benchmark.cli ARGV``, or ``python -c CODE``, started now with this
-    process's environment updated by ``env`` and the tests' own packages (``testlab``) on its
-    import path, in ``cwd`` (this process's by default)."""
+    process's environment updated by ``env`` (``None``: a variable unset) and the tests' own
+    packages (``testlab``) on its import path, in ``cwd`` (this process's by default)."""
     here = str(Path(__file__).resolve().parent)
-    environ = {**os.environ, **(env or {})}
+    environ = {k: v for k, v in {**os.environ, **(env or {})}.items() if v is not None}
     environ["PYTHONPATH"] = os.pathsep.join(filter(None, [here, environ.get("PYTHONPATH")]))
     folder = Path(tempfile.mkdtemp(prefix="forked-"))
     request = {"cwd": str(cwd or Path.cwd()), "env": environ, "status": str(folder / "status"),

@@ -3,6 +3,7 @@ stopped by PID), against the local executor on the same smoke grid: the same met
 killed mid-job retried, every nested run in a real ``mlflow server``, node-local storage and a
 local tracking store refused, Ray missing explained."""
 
+import contextlib
 import csv
 import json
 import os
@@ -14,8 +15,9 @@ import threading
 import time
 from pathlib import Path
 
+import forked
 import pytest
-from servers import free_port, start_mlflow_server, stop
+from servers import free_port, killed_on_exit, start_mlflow_server, stop
 
 from scenecl.benchmark.cli import main
 from scenecl.benchmark.config import save_config
@@ -47,16 +49,20 @@ def start_node(args: list[str], prefix: list[str] = ()) -> subprocess.Popen:
 
 
 def stop_nodes(*procs: subprocess.Popen) -> None:
-    """SIGTERM to every node at once (each shuts its processes down), then wait for each."""
+    """SIGTERM to every node's ``ray start`` at once, which shuts its processes down in ~2 s
+    (SIGTERM to its whole group took ~50 s: each process stopping while the others wait for
+    it), then wait for each; SIGKILL to whatever of its group is left."""
     running = [p for p in procs if p.poll() is None]
     for proc in running:
-        os.killpg(proc.pid, signal.SIGTERM)
+        proc.send_signal(signal.SIGTERM)
     for proc in running:
         try:
             proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
+            pass
+        with contextlib.suppress(ProcessLookupError):  # nothing of it left
             os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=30)
+        proc.wait(timeout=30)
 
 
 # in a process of its own (this one would stay the cluster's driver), which imports Ray once
@@ -283,16 +289,16 @@ def test_a_driver_without_the_clusters_token_is_told_where_it_goes(cluster, smok
     if get_authentication_mode() != AuthenticationMode.TOKEN:
         pytest.skip("token authentication is off")
     path = smoke_file(smoke_cfg, tmp_path, "notoken")
-    env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN"}
-    out = subprocess.run(  # HOME: no ~/.ray/auth_token either
-        [sys.executable, "-m", "scenecl.benchmark.cli", "run", "--config", str(path),
-         "--executor", "ray", "--ray-address", cluster],
-        env={**env, "HOME": str(tmp_path)}, capture_output=True, text=True, timeout=TIMEOUT)
-    assert out.returncode == 2, out.stderr
-    last = out.stderr.strip().splitlines()[-1]  # after the log's lines: one line, what to do
+    proc = forked.start(  # HOME: no ~/.ray/auth_token either (its template has no Ray loaded)
+        "run", "--config", path, "--executor", "ray", "--ray-address", cluster,
+        env={"RAY_AUTH_TOKEN": None, "HOME": str(tmp_path)})
+    with killed_on_exit(proc):
+        err = proc.communicate(timeout=TIMEOUT)[1]
+    assert proc.returncode == 2, err
+    last = err.strip().splitlines()[-1]  # after the log's lines: one line, what to do
     assert last.startswith(f"scenecl run: error: the Ray cluster at {cluster} wants its token")
     assert "~/.ray/auth_token" in last and "RAY_AUTH_TOKEN" in last
-    assert "Traceback" not in out.stderr
+    assert "Traceback" not in err
     assert not (tmp_path / "notoken" / "runs" / "smoke" / "jobs").exists()
 
 

@@ -65,11 +65,11 @@ sweep: setup
 
 # one-factor experiments on the held-out benchmark's first seed (its data and network), each
 # with its findings against synthetic-full's, paired by scene (results/<name>/versus.md): the
-# adaptation budget (3x the epochs; the paper trains 50) and the replay share (one replayed
-# sample per new one instead of one per four)
+# adaptation budget (3x the epochs of replay and of URMA, which has its own; the paper trains
+# 50) and the replay share (one replayed sample per new one instead of one per four)
 budget: setup
 	$(BIN)/scenecl run --config configs/synthetic-full.yaml 'seeds=[0]' adapt.epochs=24 \
-	  'adapt.strategies=[replay,urma]' name=synthetic-full-epochs24
+	  adapt.urma.epochs=30 'adapt.strategies=[replay,urma]' name=synthetic-full-epochs24
 	$(BIN)/scenecl report --run synthetic-full-epochs24 --versus synthetic-full
 
 replay-share: setup

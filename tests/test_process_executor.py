@@ -2,7 +2,8 @@
 the smoke grid's fine-tuning jobs, against the whole grid run one job at a time: the same
 ``metrics.csv`` lines to the byte; a job that raises (the run going on, or stopping in one
 line as the one of a job run in the driver does, and its traceback in a file); a sequence of
-jobs kept in order. Workers are real spawned processes (test_process_faults.py kills them)."""
+jobs kept in order. Workers are real processes, forked by a fork server (test_process_faults.py
+kills them)."""
 
 import json
 import os
@@ -37,21 +38,24 @@ def the_grids_lines(smoke_grid) -> list[str]:
     return [header, *(r for r in rows if r.startswith(JOBS))]
 
 
-def workers_of(pid: int) -> list[int]:
-    """The running pool workers (spawned processes) of process ``pid``."""
+def children_of(pid: int) -> list[int]:
     try:
-        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
     except OSError:
         return []
-    found = []
-    for child in children:
-        try:
-            cmd = Path(f"/proc/{child}/cmdline").read_bytes()
-        except OSError:
-            continue
-        if b"spawn_main" in cmd:
-            found.append(int(child))
-    return found
+
+
+def is_fork_server(pid: int) -> bool:
+    try:
+        return b"multiprocessing.forkserver" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
+
+
+def workers_of(pid: int) -> list[int]:
+    """The running pool workers of process ``pid``: the children of its fork server."""
+    return [w for server in children_of(pid) if is_fork_server(server)
+            for w in children_of(server)]
 
 
 def test_two_workers_give_the_lines_of_one_job_at_a_time(smoke_cfg, tmp_path, smoke_grid):

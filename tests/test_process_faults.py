@@ -1,7 +1,7 @@
 """The local executor's worker processes under faults, on the smoke grid's fine-tuning jobs
 (tests/test_process_executor.py has the grid and its helpers): a job that raises stopping the
 run in one line, a worker killed mid-job, its jobs run again; SIGTERM stopping the workers at
-once, and the rerun finishing the run. Workers are real spawned processes, found through
+once, and the rerun finishing the run. Workers are real forked processes, found through
 ``/proc`` and killed by PID."""
 
 import os
@@ -13,7 +13,13 @@ from pathlib import Path
 import forked
 from in_process import scenecl
 from servers import killed_on_exit
-from test_process_executor import finetune_grid, metrics_lines, the_grids_lines, workers_of
+from test_process_executor import (
+    finetune_grid,
+    is_fork_server,
+    metrics_lines,
+    the_grids_lines,
+    workers_of,
+)
 
 from scenecl.benchmark.cli import main
 
@@ -86,8 +92,8 @@ def test_sigterm_stops_the_workers_at_once_and_the_rerun_finishes(smoke_cfg, tmp
         _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "interrupted; rerun the same command to resume" in err and "Traceback" not in err
-    assert not [w for w in workers if Path(f"/proc/{w}").exists()
-                and b"spawn_main" in Path(f"/proc/{w}/cmdline").read_bytes()]
+    # a live worker has its fork server's command line; a dead one has none
+    assert not [w for w in workers if is_fork_server(w)]
 
     rerun = scenecl(capfd, "run", "--config", path)  # in this process: not stopped
     assert rerun.returncode == 0, rerun.stderr

@@ -1,10 +1,13 @@
 """The local executor: jobs side by side in worker processes on this machine.
 
 With ``executor.workers`` above 1 (by default one per ``cpus_per_job`` cores when the jobs run
-on the CPU) each job runs in one of that many spawned processes with ``cpus_per_job`` torch
+on the CPU) each job runs in one of that many worker processes with ``cpus_per_job`` torch
 threads, as a Ray worker runs it, so the numbers are the same as Ray's and as one job at a time
-with those threads. A worker that dies (killed, out of memory) breaks its pool: each of the
-pool's jobs comes back :class:`~.base.WorkerLost`, and the next job starts a new pool.
+with those threads. The workers fork from a server process that has imported a job's code once
+(``forkserver``), where each would spend seconds importing it anew; that server is no fork of
+the driver, so it holds no CUDA context or thread pool that a fork could not take along. A
+worker that dies (killed, out of memory) breaks its pool: each of the pool's jobs comes back
+:class:`~.base.WorkerLost`, and the next job starts a new pool.
 """
 
 from __future__ import annotations
@@ -14,11 +17,15 @@ import logging
 import multiprocessing
 import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from multiprocessing import reduction
 from pathlib import Path
+from typing import Any
 
 import psutil
 from tqdm import tqdm
@@ -55,8 +62,36 @@ def local_workers(cfg: Config) -> int:
 
 
 # -- in a worker -------------------------------------------------------------------------------
-def _start_worker(threads: int) -> None:
-    """Each worker: ``threads`` torch threads; Ctrl-C is the driver's to handle (it stops us)."""
+@dataclass
+class DriverState:
+    """What a worker takes from the driver as it starts: the import path, the environment, and
+    standard output and error (so that the driver's capture of them holds the workers' lines).
+    A forked worker would otherwise have its fork server's, which are the driver's as they were
+    when the server started, for an earlier run of the same process perhaps."""
+
+    path: list[str] = field(default_factory=lambda: list(sys.path))
+    environ: dict[str, str] = field(default_factory=lambda: dict(os.environ))
+    streams: tuple[Any, ...] = ()  # in a worker: the driver's stdout and stderr (DupFd)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # pickled as a worker starts: the file descriptors travel with its start-up data
+        return DriverState, (self.path, self.environ, (reduction.DupFd(1), reduction.DupFd(2)))
+
+    def adopt(self) -> None:
+        """In the worker: take them on."""
+        sys.path[:] = self.path
+        os.environ.clear()
+        os.environ.update(self.environ)
+        for fd, stream, dup in zip((1, 2), (sys.stdout, sys.stderr), self.streams, strict=True):
+            stream.flush()
+            os.dup2(inherited := dup.detach(), fd)
+            os.close(inherited)
+
+
+def _start_worker(threads: int, driver: DriverState) -> None:
+    """Each worker: the driver's state as it is now, ``threads`` torch threads; Ctrl-C is the
+    driver's to handle (it stops us)."""
+    driver.adopt()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     configure_threads(threads)
     # tqdm's default lock is a multiprocessing semaphore: a worker the driver terminates would
@@ -69,10 +104,20 @@ def job_in_worker(task: JobTask) -> JobResult:
 
 
 # -- in the driver -----------------------------------------------------------------------------
+# what the fork server imports before it forks a worker: a job's code, and MLflow's client
+PRELOAD = [__name__, "mlflow.tracking"]
+
+
+def _worker_context() -> multiprocessing.context.ForkServerContext:
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)
+    return ctx
+
+
 @contextlib.contextmanager
 def _worker_environment() -> Iterator[None]:
-    """The workers are spawned (when a job is submitted) with :data:`WORKER_ENV`; this process's
-    own progress bar is made already."""
+    """The fork server starts (when the first job is submitted) with :data:`WORKER_ENV`, which
+    its workers inherit; this process's own progress bar is made already."""
     before = {k: os.environ.get(k) for k in WORKER_ENV}
     os.environ.update(WORKER_ENV)
     try:
@@ -90,7 +135,7 @@ INTERRUPTS = (signal.SIGINT, signal.SIGTERM)
 
 @contextlib.contextmanager
 def interrupts_held() -> Iterator[None]:
-    """Ctrl-C and SIGTERM wait until the block ends, then act as they would have. Spawning a
+    """Ctrl-C and SIGTERM wait until the block ends, then act as they would have. Starting a
     worker writes its start-up data down a pipe; an interrupt in the middle leaves the worker
     reading a closed pipe, to die with a traceback, and it is no child yet that the clean stop
     could terminate. Only the main thread handles signals, so elsewhere nothing is held."""
@@ -112,7 +157,7 @@ def interrupts_held() -> Iterator[None]:
 
 
 class LocalExecutor:
-    """Runs jobs in ``workers`` spawned processes here."""
+    """Runs jobs in ``workers`` worker processes here."""
 
     names_nodes = False
 
@@ -146,9 +191,10 @@ class LocalExecutor:
             if not self._env_set:  # after the driver's progress bar is made
                 self._env.enter_context(_worker_environment())
                 self._env_set = True
-            self.pool = ProcessPoolExecutor(self.slots, multiprocessing.get_context("spawn"),
-                                            initializer=_start_worker, initargs=(self.threads,))
-        with interrupts_held():  # a submit may spawn a worker
+            self.pool = ProcessPoolExecutor(self.slots, _worker_context(),
+                                            initializer=_start_worker,
+                                            initargs=(self.threads, DriverState()))
+        with interrupts_held():  # a submit may start a worker
             self.running[self.pool.submit(job_in_worker, task)] = (task.job, self.pool)
 
     def collect(self) -> list[tuple[Job, Outcome]]:

@@ -11,8 +11,9 @@ a caching allocator would. What is freed stays with the process for reuse; resul
 change, only time.
 
 :func:`keep_freed_memory` sets this process's malloc (the CLI does, first);
-:data:`MALLOC_ENV` is the same for spawned workers, read by glibc when they start. A
-``MALLOC_*_`` variable the user set wins. Without glibc (macOS, musl): nothing happens.
+:data:`MALLOC_ENV` is the same for worker processes, read by glibc when they (or the fork server
+they fork from) start. A ``MALLOC_*_`` variable the user set wins. Without glibc (macOS, musl):
+nothing happens.
 """
 
 from __future__ import annotations

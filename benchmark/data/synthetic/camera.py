@@ -87,8 +87,11 @@ def _waypoints(dist: np.ndarray, rng, length: float, clearance: float) -> np.nda
     cells = np.argwhere(dist >= clearance)
     if len(cells) == 0:
         raise RuntimeError("room has no free space for the camera")
-    start = (cells[rng.integers(len(cells))] + 0.5) * GRID
-    pts, heading, total = [start], rng.uniform(-np.pi, np.pi), 0.0
+
+    def draw_start() -> np.ndarray:
+        return (cells[rng.integers(len(cells))] + 0.5) * GRID
+
+    pts, heading, total = [draw_start()], rng.uniform(-np.pi, np.pi), 0.0
     boxed, starts = 0, 1
     while total < length:
         for attempt in range(40):
@@ -109,7 +112,7 @@ def _waypoints(dist: np.ndarray, rng, length: float, clearance: float) -> np.nda
             elif (boxed := boxed + 1) == POCKET_ROUNDS:
                 if starts == MAX_STARTS:
                     raise RuntimeError(f"no camera path leaves {MAX_STARTS} starts in the room")
-                pts, boxed, starts = [(cells[rng.integers(len(cells))] + 0.5) * GRID], 0, starts + 1
+                pts, boxed, starts = [draw_start()], 0, starts + 1
     return np.array(pts)
 
 

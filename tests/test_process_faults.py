@@ -64,7 +64,10 @@ def test_a_worker_killed_mid_job_has_its_jobs_run_again(smoke_cfg, tmp_path, smo
         while time.time() < deadline and not done.is_set():
             if found := workers_of(os.getpid()):
                 time.sleep(1.0)  # inside its first job
-                os.kill(found[0], signal.SIGKILL)
+                try:
+                    os.kill(found[0], signal.SIGKILL)
+                except ProcessLookupError:  # it ended first (an earlier pool's, leaving)
+                    continue
                 return killed.append(found[0])
             time.sleep(0.2)
 

@@ -80,8 +80,8 @@ def test_freed_memory_stays_on_the_heap_for_the_next_step():
 def test_workers_get_the_same_thresholds_from_their_environment():
     malloc = {k: v for k, v in WORKER_ENV.items() if k.startswith("MALLOC_")}
     assert malloc == allocator.MALLOC_ENV != {}
-    spawned = _steps("default", **malloc)  # what a spawned worker starts with
-    assert spawned["mapped_mib"] == 0 and spawned["free_in_heap_mib"] >= 67, spawned
+    started = _steps("default", **malloc)  # what a worker's fork server starts with
+    assert started["mapped_mib"] == 0 and started["free_in_heap_mib"] >= 67, started
 
 
 def test_the_users_own_setting_wins():

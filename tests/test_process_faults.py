@@ -103,8 +103,6 @@ def test_sigterm_stops_the_workers_at_once_and_the_rerun_finishes(smoke_cfg, tmp
     assert metrics_lines(tmp_path) == the_grids_lines(smoke_grid)
 
 
-
-
 def test_an_interrupt_while_a_worker_starts_waits_until_it_has_started():
     # SIGTERM in the middle of spawning a worker left it reading a half-written pipe: it died
     # with a traceback (EOFError in spawn_main) that no clean stop could catch

@@ -1,7 +1,12 @@
 """The Ray executor on a real local cluster of two nodes (``ray start`` processes on 127.0.0.1,
 stopped by PID), against the local executor on the same smoke grid: the same metrics, a worker
 killed mid-job retried, every nested run in a real ``mlflow server``, node-local storage and a
-local tracking store refused, Ray missing explained."""
+local tracking store refused, Ray missing explained.
+
+This process joins the cluster once, as the executor joins it (:meth:`RayExecutor.connect`),
+and the runs of these tests find it joined, as in a notebook that called ``ray.init``: a Ray
+worker serves one driver, so each run's own connection would start every worker anew, each
+importing torch and Avalanche."""
 
 import contextlib
 import csv
@@ -20,7 +25,8 @@ import pytest
 from servers import free_port, killed_on_exit, start_mlflow_server, stop
 
 from scenecl.benchmark.cli import main
-from scenecl.benchmark.config import save_config
+from scenecl.benchmark.config import load_config, save_config
+from scenecl.benchmark.executors.ray import RayExecutor
 
 ray = pytest.importorskip("ray", reason="the Ray executor's tests need scenecl[ray]")
 
@@ -65,8 +71,8 @@ def stop_nodes(*procs: subprocess.Popen) -> None:
         proc.wait(timeout=30)
 
 
-# in a process of its own (this one would stay the cluster's driver), which imports Ray once
-# and asks until the cluster has the nodes or the time is up: its last line, the nodes alive
+# in a process of its own, which imports Ray once and asks until the cluster has the nodes or
+# the time is up (its last line, the nodes alive): this process joins only a head that is up
 PROBE = """
 import sys, time
 import ray
@@ -86,31 +92,44 @@ while True:
 """
 
 
-def wait_nodes(address: str, n: int, timeout: float = 120) -> None:
-    out = subprocess.run([sys.executable, "-c", PROBE, address, str(n), str(timeout)],
+def wait_head(address: str, timeout: float = 120) -> None:
+    out = subprocess.run([sys.executable, "-c", PROBE, address, "1", str(timeout)],
                          capture_output=True, text=True, timeout=timeout + 60)
     alive = out.stdout.strip().splitlines()[-1:]
-    assert alive == [str(n)], f"the Ray cluster did not reach {n} nodes: {alive} {out.stderr}"
+    assert alive == ["1"], f"the Ray head did not come up: {alive} {out.stderr}"
+
+
+def wait_nodes(n: int, timeout: float = 120) -> None:
+    """Until this process's cluster has ``n`` live nodes."""
+    deadline = time.time() + timeout
+    while (alive := sum(x["Alive"] for x in ray.nodes())) != n:
+        assert time.time() < deadline, f"the Ray cluster did not reach {n} nodes: {alive}"
+        time.sleep(0.5)
 
 
 @pytest.fixture(scope="module")
 def cluster():
     """A head and a second node, one CPU each (one worker per core), with a token of their
     own (Ray 2.61 and later authenticate by token, and ``ray start`` refuses to start without
-    one; earlier versions ignore it): the nodes, and every driver and probe these tests start,
-    find it in ``RAY_AUTH_TOKEN``."""
+    one; earlier versions ignore it): the nodes, this process and every driver and probe these
+    tests start find it in ``RAY_AUTH_TOKEN``. This process joins it as the executor does."""
     port = free_port()
     address = f"127.0.0.1:{port}"
     with pytest.MonkeyPatch.context() as env:
         env.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
         head = start_node(["--head", "--port", str(port), "--include-dashboard=false"])
         nodes = [head]
+        driver = None
         try:
-            wait_nodes(address, 1)
+            wait_head(address)
+            driver = RayExecutor(load_config("smoke", [f"executor.address={address}"]), "smoke", "")
+            driver.connect()
             nodes.append(start_node(["--address", address]))
-            wait_nodes(address, 2)
+            wait_nodes(2)
             yield address
         finally:
+            if driver is not None:
+                driver.__exit__()  # leaves the cluster, as connect() joined it
             stop_nodes(*nodes)
 
 
@@ -324,7 +343,7 @@ def test_a_node_that_cannot_see_the_storage_is_named(cluster, mlflow_server, smo
         pytest.skip("needs a mount namespace (unshare --mount: root or user namespaces)")
     node = start_node(["--address", cluster], prefix=private)
     try:
-        wait_nodes(cluster, 3)
+        wait_nodes(3)
         cfg = smoke_cfg.model_copy(update={"runs_dir": str(shared / "runs")})
         path = tmp_path / "cfg.yaml"
         save_config(cfg, path)

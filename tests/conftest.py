@@ -13,6 +13,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import pytest  # noqa: E402
+from stores import TEMPLATE, empty_store  # noqa: E402
 
 from scenecl.benchmark.config import load_config  # noqa: E402
 from scenecl.benchmark.files import file_lock  # noqa: E402
@@ -52,6 +53,12 @@ def smoke_cache(tmp_path_factory):
     return shared_dir(tmp_path_factory, "smoke-cache")
 
 
+@pytest.fixture(scope="session")
+def store_template(smoke_cache):
+    """Where :func:`empty_store` keeps the session's store to copy."""
+    return Path(smoke_cache).parent / TEMPLATE
+
+
 # the slowest files first, so that xdist's workers (one file at a time, ``--dist loadfile``)
 # finish together; the others follow in their usual order. The second's first test makes the
 # shared smoke grid while the first file, which needs none, runs beside it.
@@ -67,17 +74,27 @@ def pytest_collection_modifyitems(items):
     items.sort(key=rank)  # stable: tests keep their order within a file
 
 
-def smoke_config(root, cache, out, *overrides):
-    """The smoke config on the shared dataset and caches, with its outputs under ``out``."""
-    return load_config("configs/smoke.yaml", [f"data.root={root}", f"data.cache_dir={cache}",
-                                              f"runs_dir={out / 'runs'}",
-                                              f"results_dir={out / 'results'}", *overrides])
+def smoke_config(root, cache, out, *overrides, store: bool = True):
+    """The smoke config on the shared dataset and caches, with its outputs under ``out``; its
+    runs folder starts with an empty tracking store (:func:`empty_store`) unless not ``store``."""
+    cfg = load_config("configs/smoke.yaml", [f"data.root={root}", f"data.cache_dir={cache}",
+                                             f"runs_dir={out / 'runs'}",
+                                             f"results_dir={out / 'results'}", *overrides])
+    if store:
+        empty_store(Path(cfg.runs_dir), Path(cache).parent / TEMPLATE)
+    return cfg
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "no_store: the smoke config's runs folder starts absent "
+                            "(the test checks that a refused run writes nothing)")
 
 
 @pytest.fixture
-def smoke_cfg(smoke_root, smoke_cache, tmp_path):
+def smoke_cfg(smoke_root, smoke_cache, tmp_path, request):
     """The smoke config with per-test outputs."""
-    return smoke_config(smoke_root, smoke_cache, tmp_path)
+    store = request.node.get_closest_marker("no_store") is None
+    return smoke_config(smoke_root, smoke_cache, tmp_path, store=store)
 
 
 @pytest.fixture(scope="session")

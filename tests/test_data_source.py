@@ -16,6 +16,7 @@ import pytest
 from conftest import smoke_config  # tests/ is on sys.path
 from in_process import scenecl
 from PIL import Image
+from stores import empty_store
 from test_bad_data import one_line_error
 from test_docs import docs_block, package
 
@@ -98,7 +99,9 @@ def test_the_pages_reader_gives_the_frames_the_synthetic_reader_gives(folders, s
     assert np.array_equal(ours.poses, theirs.poses)
 
 
-def test_the_benchmark_runs_on_a_reader_of_ones_own(folders, smoke_cfg, tmp_path, capfd):
+def test_the_benchmark_runs_on_a_reader_of_ones_own(folders, smoke_cfg, tmp_path, capfd,
+                                                   store_template):
+    empty_store(tmp_path / "runs", store_template)
     out = scenecl(capfd, "run", "--config", "smoke", "--run-name", "folders",
                   f"data.source={READER}", f"data.root={folders.data}",
                   f"data.cache_dir={tmp_path / 'cache'}", f"runs_dir={tmp_path / 'runs'}",
@@ -120,6 +123,7 @@ def test_the_benchmark_runs_on_a_reader_of_ones_own(folders, smoke_cfg, tmp_path
     assert sorted(pool["train_scenes"] + pool["test_scenes"]) == folders.scenes[1:]
 
 
+@pytest.mark.no_store
 @pytest.mark.parametrize("source, message", [
     ("nosuch.module:Reader", "data.source 'nosuch.module:Reader': cannot import module "
                              "'nosuch.module' (No module named 'nosuch'); install it or put its "

@@ -19,6 +19,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from stores import empty_store
 
 from scenecl import __version__
 from scenecl.benchmark.cli import main
@@ -125,7 +126,8 @@ def test_installed_command_prints_its_version(venv, tmp_path):
     assert out.strip() == f"scenecl {__version__}"
 
 
-def test_installed_command_runs_the_smoke_preset(venv, tmp_path, smoke_root, smoke_cache):
+def test_installed_command_runs_the_smoke_preset(venv, tmp_path, smoke_root, smoke_cache,
+                                                store_template):
     # the run's outputs in tmp_path; one scene, strategy and round to be quick, on the session's
     # smoke data and caches (the network pre-trained for one scene, as other tests use it)
     overrides = [
@@ -137,6 +139,7 @@ def test_installed_command_runs_the_smoke_preset(venv, tmp_path, smoke_root, smo
         "adapt.rounds=1",
         "data.scenes=[scene0000]",
     ]
+    empty_store(tmp_path / "runs", store_template)
     _run([venv / "bin" / "scenecl", "run", "--config", "smoke", *overrides], timeout=600,
          cwd=tmp_path)  # fmt: skip
     assert (tmp_path / "results" / "smoke" / "metrics.csv").is_file()

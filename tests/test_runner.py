@@ -239,6 +239,7 @@ def test_a_single_strategy_run_finishes_with_its_report(smoke_cfg, strategy):
     assert [r.info.status for r in parent] == ["FINISHED"]
 
 
+@pytest.mark.no_store
 def test_unreachable_tracking_server_fails_before_any_work(smoke_cfg, tmp_path, capsys):
     cfg_path = tmp_path / "cfg.yaml"
     save_config(smoke_cfg, cfg_path)
@@ -276,6 +277,7 @@ def test_killed_run_resumes_with_identical_metrics(smoke_cfg, tmp_path, capfd):
     assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in reference]
 
 
+@pytest.mark.no_store
 @pytest.mark.parametrize("override, message", [
     ("adapt.rounds={replya: 2}", "adapt.rounds: unknown strategy 'replya'"),
     ("adapt.strategies=[replay, 'avalanche:EWK']", "avalanche:EWK is neither a plugin"),

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import scannet_export as export  # tests/ is on sys.path (rootdir-relative test modules)
 from in_process import scenecl
+from stores import empty_store
 
 REPO = Path(__file__).resolve().parents[1]
 PRESET = REPO / "configs" / "scannet.yaml"
@@ -48,8 +49,9 @@ def expected_split(frames: int, invalid: tuple, missing: tuple, fraction: float 
 
 
 @pytest.fixture(scope="module")
-def scannet_run(tmp_path_factory):
+def scannet_run(tmp_path_factory, store_template):
     tmp = tmp_path_factory.mktemp("scannet-e2e")
+    empty_store(tmp / "runs", store_template)
     root = tmp / "scannet"
     root.mkdir()
     export.write_label_tsv(root)

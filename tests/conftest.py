@@ -7,6 +7,8 @@ each entry while it is built, as jobs on a cluster do. Each worker then gets its
 cores as torch threads (``SCENECL_THREADS``, inherited by the runs the tests start)."""
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 # before torch loads (as `scenecl` sets it): spinning OpenMP threads collapse on shared cores
@@ -85,9 +87,36 @@ def smoke_config(root, cache, out, *overrides, store: bool = True):
     return cfg
 
 
+# one fusion of a tiny frame: numba compiles the map's kernels and caches them (cache=True, in
+# mapping/__pycache__), which costs ~20-30 s of CPU in each process that finds no cache yet
+COMPILE_MAPPING = """
+import numpy as np
+from scenecl.mapping import SemanticVolume
+K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+SemanticVolume(voxel_size=0.05).integrate(np.full((48, 64), 1.0, np.float32), K, np.eye(4),
+                                          np.ones((48, 64), np.uint8), K)
+"""
+_compiling: list[subprocess.Popen] = []
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "no_store: the smoke config's runs folder starts absent "
                             "(the test checks that a refused run writes nothing)")
+    if config.getoption("numprocesses", None) and not hasattr(config, "workerinput"):
+        # xdist's controller: in a fresh clone the map's kernels are compiled once, while the
+        # workers start and make the smoke data and network, rather than by every worker that
+        # maps at once (a run without -n, of a file or two, is not held up by it)
+        _compiling.append(subprocess.Popen([sys.executable, "-c", COMPILE_MAPPING],
+                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+
+
+def pytest_unconfigure(config):
+    for proc in _compiling:
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=30)
 
 
 @pytest.fixture
